@@ -1,0 +1,60 @@
+"""Helpers shared by the ``lyap`` subcommands: parameter files and output."""
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any
+
+import numpy as np
+import yaml
+
+from lyap_monitor import systems
+from lyap_monitor.cli import UsageError
+
+
+def load_system(name: str) -> systems.System:
+    """The registered system ``name``, or a `UsageError` listing the known names."""
+    try:
+        return systems.get(name)
+    except KeyError as exc:
+        raise UsageError(exc.args[0]) from None
+
+
+def load_params(system: systems.System, path: str | None) -> dict[str, np.ndarray]:
+    """Default parameters of ``system`` updated from a YAML/JSON file of ``name: value``.
+
+    Raises:
+      UsageError: unreadable file, not a mapping, unknown key, or invalid value.
+    """
+    if path is None:
+        return {k: np.asarray(v, dtype=np.float64) for k, v in system.params.items()}
+    try:
+        text = pathlib.Path(path).read_text()
+        data = yaml.safe_load(text)  # YAML is a superset of JSON
+    except (OSError, yaml.YAMLError) as exc:
+        raise UsageError(f"cannot read parameter file {path}: {exc}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise UsageError(f"parameter file {path} must hold a mapping of name: value")
+    try:
+        return systems.validate_params(system, data)
+    except systems.ParameterError as exc:
+        raise UsageError(f"{path}: {exc}") from None
+
+
+def to_jsonable(value: Any) -> Any:
+    """numpy arrays and scalars to lists and floats, recursively."""
+    if isinstance(value, dict):
+        return {k: to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def print_json(obj: dict) -> None:
+    print(json.dumps(to_jsonable(obj)))

@@ -1,0 +1,487 @@
+"""Lyapunov spectra of discrete maps: the numerical core (pure JAX, no ROS, no MuJoCo).
+
+Units
+-----
+``dt`` is the number of seconds per application of the map.  Every estimator
+returns exponents **per second** (``exponents``) and **per step**
+(``exponents_per_step = exponents * dt``), sorted in descending order.  The
+robustness metric of the paper is their sum, L_λ = 1ᵀλ.
+
+Estimators over a sequence of Jacobians ``J`` of shape ``(N, d, d)``
+-----------------------------------------------------------------------
+* ``"qr"`` (default): the Benettin / QR method.  An orthonormal basis is
+  carried through ``Q_{i+1} R_{i+1} = J_i Q_i`` and ``λ_j = mean_i log|R_jj|``.
+  These are the Lyapunov exponents.
+* ``"svd"``: the paper's Algorithm 1, the per-step singular values of
+  ``J_iᵀ J_i`` averaged in log space.  **Only its sum is a Lyapunov quantity**
+  (``Σ_j log σ_j(J_i) = log|det J_i|``); the individual values are
+  "instantaneous" exponents that depend on coordinates (a damped oscillator
+  with exponents (−0.2, −0.2) gives about (+1.3, −1.7)).
+* `log_det_sum`: the sum alone, through ``slogdet`` — the cheapest exact L_λ.
+
+Invalid Jacobians
+-----------------
+A Jacobian with a NaN or inf entry, or one that is singular (some
+``log|R_jj| = -inf``), is excluded from the averages and counted in
+``n_dropped``; with ``"qr"`` the basis is left as it was, so a bad sample never
+poisons later ones.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+METHODS = ("qr", "svd")
+
+
+class Spectrum(NamedTuple):
+    """Result of a spectrum estimate.
+
+    Attributes:
+      exponents: ``(d,)`` per second, descending.
+      exponents_per_step: ``(d,)`` per step (= exponents × dt), descending.
+      sum: L_λ per second (sum of ``exponents``).
+      sum_per_step: L_λ per step.
+      n_used: number of Jacobians that entered the averages.
+      n_dropped: number of non-finite or singular Jacobians excluded.
+      dt: seconds per step.
+      method: ``"qr"`` or ``"svd"``.
+    """
+
+    exponents: np.ndarray
+    exponents_per_step: np.ndarray
+    sum: float
+    sum_per_step: float
+    n_used: int
+    n_dropped: int
+    dt: float
+    method: str
+
+
+def _check_jacobians(jacobians, dt: float) -> jax.Array:
+    jacobians = jnp.asarray(jacobians, dtype=jnp.float64)
+    if jacobians.ndim != 3 or jacobians.shape[1] != jacobians.shape[2]:
+        raise ValueError(f"jacobians must have shape (N, d, d); got {tuple(jacobians.shape)}")
+    if jacobians.shape[0] == 0 or jacobians.shape[1] == 0:
+        raise ValueError(f"jacobians must be non-empty; got shape {tuple(jacobians.shape)}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number of seconds per step; got {dt!r}")
+    return jacobians
+
+
+def _check_basis(basis, d: int) -> jax.Array:
+    if basis is None:
+        return jnp.eye(d)
+    basis = jnp.asarray(basis, dtype=jnp.float64)
+    if basis.shape != (d, d):
+        raise ValueError(f"basis must have shape ({d}, {d}); got {tuple(basis.shape)}")
+    return basis
+
+
+def _qr_step(basis: jax.Array, jacobian: jax.Array):
+    """One Benettin step.  Returns (new basis, log|R_jj| (d,), valid flag)."""
+    q, r = jnp.linalg.qr(jacobian @ basis)
+    log_r = jnp.log(jnp.abs(jnp.diagonal(r)))
+    valid = jnp.all(jnp.isfinite(jacobian)) & jnp.all(jnp.isfinite(log_r))
+    return jnp.where(valid, q, basis), jnp.where(valid, log_r, 0.0), valid
+
+
+@jax.jit
+def qr_log_r(jacobians: jax.Array, basis: jax.Array):
+    """Per-step ``log|R_jj|`` of the QR method, with the basis carried through.
+
+    Args:
+      jacobians: ``(N, d, d)``.
+      basis: ``(d, d)`` orthonormal starting basis.
+
+    Returns:
+      ``(final_basis (d, d), log_r (N, d), valid (N,) bool)``; rows of invalid
+      steps are zero.
+    """
+    def body(q, jac):
+        q, log_r, valid = _qr_step(q, jac)
+        return q, (log_r, valid)
+
+    basis, (log_r, valid) = jax.lax.scan(body, basis, jacobians)
+    return basis, log_r, valid
+
+
+@jax.jit
+def svd_log_sigma(jacobians: jax.Array):
+    """Per-step ``½ log eig(JᵀJ)`` of the paper's Algorithm 1, parallel over steps.
+
+    The eigenvalues of ``JᵀJ`` are the squared singular values of ``J``; they
+    are computed from ``J`` itself, which avoids squaring its condition number.
+
+    Returns:
+      ``(half_log_sigma (N, d) descending per row, valid (N,) bool)``.
+    """
+    sigma = jnp.linalg.svd(jacobians, compute_uv=False)
+    log_sigma = jnp.log(sigma)
+    valid = jnp.all(jnp.isfinite(jacobians), axis=(1, 2)) & jnp.all(jnp.isfinite(log_sigma), axis=1)
+    return jnp.where(valid[:, None], log_sigma, 0.0), valid
+
+
+@jax.jit
+def log_abs_det(jacobians: jax.Array):
+    """``log|det J_i|`` for each of ``(N, d, d)``; returns ``(values (N,), valid (N,))``."""
+    _, logdet = jnp.linalg.slogdet(jacobians)
+    valid = jnp.all(jnp.isfinite(jacobians), axis=(1, 2)) & jnp.isfinite(logdet)
+    return jnp.where(valid, logdet, 0.0), valid
+
+
+def _summarise(per_step_rows: np.ndarray, valid: np.ndarray, dt: float, method: str) -> Spectrum:
+    n_used = int(valid.sum())
+    n_dropped = int(valid.size - n_used)
+    d = per_step_rows.shape[1]
+    if n_used == 0:
+        per_step = np.full(d, np.nan)
+    else:
+        per_step = np.sort(per_step_rows.sum(axis=0) / n_used)[::-1]
+    return Spectrum(
+        exponents=per_step / dt,
+        exponents_per_step=per_step,
+        sum=float(per_step.sum() / dt),
+        sum_per_step=float(per_step.sum()),
+        n_used=n_used,
+        n_dropped=n_dropped,
+        dt=float(dt),
+        method=method,
+    )
+
+
+def spectrum_from_jacobians(jacobians, dt: float, *, method: str = "qr", basis=None) -> Spectrum:
+    """Lyapunov spectrum from a sequence of tangent-map Jacobians.
+
+    Args:
+      jacobians: ``(N, d, d)`` array, ``J_i = dΦ(x_i)``, in trajectory order.
+      dt: seconds per step.
+      method: ``"qr"`` (Lyapunov exponents) or ``"svd"`` (the paper's
+        Algorithm 1; only the sum is meaningful).
+      basis: optional ``(d, d)`` orthonormal starting basis for ``"qr"``
+        (identity by default).
+
+    Returns:
+      A `Spectrum`.  All-invalid input gives NaN exponents and ``n_used = 0``.
+
+    Raises:
+      ValueError: on a wrong shape, a non-positive ``dt`` or an unknown method.
+    """
+    jacobians = _check_jacobians(jacobians, dt)
+    if method == "qr":
+        _, rows, valid = qr_log_r(jacobians, _check_basis(basis, jacobians.shape[1]))
+    elif method == "svd":
+        rows, valid = svd_log_sigma(jacobians)
+    else:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    return _summarise(np.asarray(rows), np.asarray(valid), dt, method)
+
+
+def log_det_sum(jacobians, dt: float) -> tuple[float, int]:
+    """L_λ per second from ``slogdet``, and the number of dropped Jacobians.
+
+    ``Σ_j λ_j = mean_i log|det J_i| / dt`` exactly, whatever the basis.
+    """
+    jacobians = _check_jacobians(jacobians, dt)
+    values, valid = log_abs_det(jacobians)
+    valid = np.asarray(valid)
+    n_used = int(valid.sum())
+    total = float(np.asarray(values).sum() / n_used / dt) if n_used else float("nan")
+    return total, int(valid.size - n_used)
+
+
+def robustness(spectrum: Spectrum) -> float:
+    """The paper's metric L_λ = 1ᵀλ, per second (negative = perturbations die out)."""
+    return spectrum.sum
+
+
+# ---------------------------------------------------------------------------
+# Model-level entry points
+# ---------------------------------------------------------------------------
+
+def tangent_jacobian(step_fn: Callable, x: jax.Array, retract=None, difference=None) -> jax.Array:
+    """``dΦ(x)`` in the tangent space: ``d/dδ [Φ(x ⊕ δ) ⊖ Φ(x)]`` at ``δ = 0``.
+
+    With ``retract``/``difference`` left out, the state space is Euclidean and
+    this is ``jax.jacfwd(step_fn)(x)``.
+    """
+    if retract is None:
+        return jax.jacfwd(step_fn)(x)
+    x_next = step_fn(x)
+    n_tangent = difference(x_next, x_next).shape[0]
+    return jax.jacfwd(lambda delta: difference(step_fn(retract(x, delta)), x_next))(
+        jnp.zeros(n_tangent, dtype=x.dtype))
+
+
+def _rollout(step_fn, x0, n_steps: int):
+    """States ``x_0 … x_{n-1}`` (n, state_dim) and the final state ``x_n``."""
+    def body(x, _):
+        return step_fn(x), x
+    x_final, states = jax.lax.scan(body, x0, None, length=n_steps)
+    return states, x_final
+
+
+def _bind(step_fn, params):
+    """``x -> step_fn(x)``, or ``x -> step_fn(x, params)`` when params are given."""
+    if params is None:
+        return step_fn
+    return lambda x: step_fn(x, params)
+
+
+@functools.partial(jax.jit, static_argnames=("step_fn", "n_steps", "retract", "difference"))
+def _qr_fused(step_fn, params, x0, basis, n_steps, retract, difference):
+    """Rollout and QR in one scan: memory O(d²), independent of ``n_steps``."""
+    step_fn = _bind(step_fn, params)
+
+    def body(carry, _):
+        x, q = carry
+        jac = tangent_jacobian(step_fn, x, retract, difference)
+        q, log_r, valid = _qr_step(q, jac)
+        return (step_fn(x), q), (log_r, valid)
+    (x_final, basis), (rows, valid) = jax.lax.scan(body, (x0, basis), None, length=n_steps)
+    return x_final, basis, rows, valid
+
+
+@functools.partial(jax.jit, static_argnames=("step_fn", "n_steps", "retract", "difference"))
+def _jacobians_parallel(step_fn, params, x0, n_steps, retract, difference):
+    """Algorithm 1, lines 2–6: rollout first, then every Jacobian at once (vmap)."""
+    step_fn = _bind(step_fn, params)
+    states, x_final = _rollout(step_fn, x0, n_steps)
+    jacs = jax.vmap(lambda x: tangent_jacobian(step_fn, x, retract, difference))(states)
+    return x_final, jacs
+
+
+@functools.partial(jax.jit, static_argnames=("step_fn", "n_steps"))
+def _advance(step_fn, params, x0, n_steps):
+    return _rollout(_bind(step_fn, params), x0, n_steps)[1]
+
+
+def lyapunov_spectrum(step_fn: Callable, x0, n_steps: int, *, dt: float, transient_steps: int = 0,
+                      method: str = "qr", parallel: bool = False, params=None,
+                      retract=None, difference=None) -> Spectrum:
+    """Lyapunov spectrum of the autonomous map ``x -> step_fn(x)`` from ``x0``.
+
+    Args:
+      step_fn: pure JAX function ``x (n,) -> x_next (n,)``, or
+        ``(x, params) -> x_next`` when ``params`` is given.  It is a static
+        argument of the compiled code: the same function object reuses the
+        compilation.
+      params: optional pytree of parameters θ passed to ``step_fn``; they are
+        traced, so new values do not recompile.
+      x0: initial state ``(n,)``.
+      n_steps: number of Jacobians averaged (after the transient).
+      dt: seconds per step.
+      transient_steps: steps discarded first.  With ``"qr"`` the basis is
+        propagated through them too, so that it is aligned when averaging starts.
+      method: ``"qr"`` or ``"svd"`` (see the module docstring).
+      parallel: follow Algorithm 1 literally — roll out all ``n_steps`` states
+        first, then compute all Jacobians in parallel with ``vmap``
+        (memory O(n_steps·d²)).  Otherwise rollout, Jacobian and QR are fused
+        in one scan (memory O(d²)).  ``"svd"`` always uses the parallel form.
+      retract, difference: manifold operations for non-Euclidean states (see
+        `lyap_monitor.systems.base`); ``None`` for R^n.
+
+    Returns:
+      A `Spectrum` (per second and per step, descending).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    if int(n_steps) < 1 or int(transient_steps) < 0:
+        raise ValueError(f"need n_steps >= 1 and transient_steps >= 0; got {n_steps}, {transient_steps}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number of seconds per step; got {dt!r}")
+    x = jnp.asarray(x0, dtype=jnp.float64)
+    d = int(jnp.shape(x)[0]) if retract is None else int(difference(x, x).shape[0])
+    basis = jnp.eye(d)
+    if transient_steps:
+        if method == "qr":
+            x, basis, _, _ = _qr_fused(step_fn, params, x, basis, int(transient_steps),
+                                       retract, difference)
+        else:
+            x = _advance(step_fn, params, x, int(transient_steps))
+    if method == "qr" and not parallel:
+        _, _, rows, valid = _qr_fused(step_fn, params, x, basis, int(n_steps), retract, difference)
+        return _summarise(np.asarray(rows), np.asarray(valid), dt, method)
+    _, jacs = _jacobians_parallel(step_fn, params, x, int(n_steps), retract, difference)
+    return spectrum_from_jacobians(jacs, dt, method=method, basis=basis)
+
+
+# ---------------------------------------------------------------------------
+# Streaming, windowed estimator (the monitor's core)
+# ---------------------------------------------------------------------------
+
+class StreamState(NamedTuple):
+    """State of the streaming QR estimator; an immutable pytree.
+
+    Attributes:
+      basis: ``(d, d)`` orthonormal basis carried across windows.
+      ring: ``(W, d)`` per-step ``log|R_jj|`` of the last W steps.
+      ring_valid: ``(W,)`` bool, whether each ring slot holds a valid step.
+      ring_pos: index of the next slot to write.
+      total: ``(d,)`` sum of ``log|R_jj|`` since the start (valid steps).
+      n_used, n_dropped: counts since the start.
+      block: ``(d,)`` running sum over the current batch-means block.
+      block_n: valid steps in the current block (block length = W steps, counted
+        with dropped ones).
+      block_steps: steps (valid or not) in the current block.
+      n_blocks: completed blocks.
+      block_mean, block_m2: ``(d+1,)`` Welford mean and M2 of the completed
+        blocks' per-step means (the last entry is their sum).
+    """
+
+    basis: jax.Array
+    ring: jax.Array
+    ring_valid: jax.Array
+    ring_pos: jax.Array
+    total: jax.Array
+    n_used: jax.Array
+    n_dropped: jax.Array
+    block: jax.Array
+    block_n: jax.Array
+    block_steps: jax.Array
+    n_blocks: jax.Array
+    block_mean: jax.Array
+    block_m2: jax.Array
+
+
+class WindowEstimate(NamedTuple):
+    """What one `stream_update` reports (numpy, per second unless stated).
+
+    Attributes:
+      exponents: ``(d,)`` finite-time spectrum of the last W steps, descending.
+      sum: L_λ of the window.
+      cumulative: ``(d,)`` spectrum since the start (or the last reset), descending.
+      cumulative_sum: L_λ since the start.
+      cumulative_stderr: ``(d,)`` batch-means standard error of ``cumulative``
+        (blocks of W steps; NaN until two blocks are complete), in the same order.
+      cumulative_sum_stderr: standard error of ``cumulative_sum``.
+      n_window: valid steps in the window.
+      n_dropped_update: Jacobians dropped in this update.
+      n_used, n_dropped: totals since the start.
+    """
+
+    exponents: np.ndarray
+    sum: float
+    cumulative: np.ndarray
+    cumulative_sum: float
+    cumulative_stderr: np.ndarray
+    cumulative_sum_stderr: float
+    n_window: int
+    n_dropped_update: int
+    n_used: int
+    n_dropped: int
+
+
+def stream_init(d: int, window: int, basis=None) -> StreamState:
+    """Empty estimator for ``d``-dimensional tangent maps and windows of ``window`` steps."""
+    if int(d) < 1 or int(window) < 1:
+        raise ValueError(f"need d >= 1 and window >= 1; got d={d}, window={window}")
+    zeros_i = jnp.zeros((), dtype=jnp.int64)
+    return StreamState(
+        basis=_check_basis(basis, int(d)),
+        ring=jnp.zeros((int(window), int(d))),
+        ring_valid=jnp.zeros(int(window), dtype=bool),
+        ring_pos=zeros_i, total=jnp.zeros(int(d)), n_used=zeros_i, n_dropped=zeros_i,
+        block=jnp.zeros(int(d)), block_n=zeros_i, block_steps=zeros_i, n_blocks=zeros_i,
+        block_mean=jnp.zeros(int(d) + 1), block_m2=jnp.zeros(int(d) + 1),
+    )
+
+
+def _stream_step(state: StreamState, jacobian: jax.Array) -> StreamState:
+    """Advance the estimator by one Jacobian (d, d)."""
+    basis, log_r, valid = _qr_step(state.basis, jacobian)
+    window = state.ring.shape[0]
+    block = state.block + log_r
+    block_n = state.block_n + valid
+    block_steps = state.block_steps + 1
+    # Close the block after W steps: fold its per-step mean into Welford's statistics.
+    close = (block_steps >= window) & (block_n > 0)
+    block_value = jnp.concatenate([block, block.sum()[None]]) / jnp.maximum(block_n, 1)
+    n_blocks = state.n_blocks + close
+    delta = block_value - state.block_mean
+    mean = jnp.where(close, state.block_mean + delta / jnp.maximum(n_blocks, 1), state.block_mean)
+    m2 = jnp.where(close, state.block_m2 + delta * (block_value - mean), state.block_m2)
+    reset_block = block_steps >= window
+    return StreamState(
+        basis=basis,
+        ring=state.ring.at[state.ring_pos].set(log_r),
+        ring_valid=state.ring_valid.at[state.ring_pos].set(valid),
+        ring_pos=(state.ring_pos + 1) % window,
+        total=state.total + log_r,
+        n_used=state.n_used + valid,
+        n_dropped=state.n_dropped + (~valid),
+        block=jnp.where(reset_block, 0.0, block),
+        block_n=jnp.where(reset_block, 0, block_n),
+        block_steps=jnp.where(reset_block, 0, block_steps),
+        n_blocks=n_blocks, block_mean=mean, block_m2=m2,
+    )
+
+
+@jax.jit
+def _stream_scan(state: StreamState, jacobians: jax.Array) -> StreamState:
+    return jax.lax.scan(lambda s, j: (_stream_step(s, j), None), state, jacobians)[0]
+
+
+def stream_update(state: StreamState, jacobians, dt: float) -> tuple[StreamState, WindowEstimate]:
+    """Feed the next Jacobians (in trajectory order) and report the window.
+
+    Call it once per hop with the ``(hop, d, d)`` Jacobians of the states that
+    arrived since the last call; the reported window is the last W steps
+    (fewer until W have arrived).  The compiled update is reused as long as the
+    hop length stays the same.
+
+    Args:
+      state: from `stream_init` or a previous `stream_update`.
+      jacobians: ``(n, d, d)``.
+      dt: seconds per step.
+
+    Returns:
+      ``(new_state, WindowEstimate)``; ``state`` itself is not modified.
+    """
+    jacobians = _check_jacobians(jacobians, dt)
+    d = state.basis.shape[0]
+    if jacobians.shape[1] != d:
+        raise ValueError(f"jacobians must be (n, {d}, {d}) for this estimator; got {tuple(jacobians.shape)}")
+    new = _stream_scan(state, jacobians)
+    return new, window_estimate(new, dt, n_dropped_before=int(state.n_dropped))
+
+
+def window_estimate(state: StreamState, dt: float, n_dropped_before: int | None = None) -> WindowEstimate:
+    """Summarise ``state`` (see `WindowEstimate`) without advancing it."""
+    ring = np.asarray(state.ring)
+    ring_valid = np.asarray(state.ring_valid)
+    n_window = int(ring_valid.sum())
+    n_used = int(state.n_used)
+    n_dropped = int(state.n_dropped)
+    window = np.sort(ring.sum(axis=0) / n_window)[::-1] / dt if n_window else np.full(ring.shape[1], np.nan)
+    d = ring.shape[1]
+    if n_used:
+        cum_unsorted = np.asarray(state.total) / n_used / dt
+        order = np.argsort(cum_unsorted)[::-1]
+        cumulative = cum_unsorted[order]
+    else:
+        order = np.arange(d)
+        cumulative = np.full(d, np.nan)
+    n_blocks = int(state.n_blocks)
+    if n_blocks >= 2:
+        stderr = np.sqrt(np.asarray(state.block_m2) / (n_blocks - 1) / n_blocks) / dt
+    else:
+        stderr = np.full(d + 1, np.nan)
+    return WindowEstimate(
+        exponents=window,
+        sum=float(window.sum()),
+        cumulative=cumulative,
+        cumulative_sum=float(cumulative.sum()),
+        cumulative_stderr=stderr[:d][order],
+        cumulative_sum_stderr=float(stderr[d]),
+        n_window=n_window,
+        n_dropped_update=n_dropped - (n_dropped if n_dropped_before is None else n_dropped_before),
+        n_used=n_used,
+        n_dropped=n_dropped,
+    )

@@ -1,0 +1,56 @@
+"""Registry of the built-in systems, by name.
+
+Robots import MuJoCo lazily, so ``names()`` is cheap and ``get(name)`` builds
+only what is asked for.  The CLI, the nodes and the tests all list systems
+through this module.
+"""
+from __future__ import annotations
+
+import functools
+import importlib
+
+from lyap_monitor.systems.base import ParameterError, ParamSpec, System, validate_params
+
+# name -> (module, factory, is_robot).  Factories take no arguments.
+_REGISTRY: dict[str, tuple[str, str, bool]] = {
+    "vanderpol": ("lyap_monitor.systems.plain", "vanderpol", False),
+    "lorenz": ("lyap_monitor.systems.plain", "lorenz", False),
+    "logistic": ("lyap_monitor.systems.plain", "logistic", False),
+    "oscillator": ("lyap_monitor.systems.plain", "damped_oscillator", False),
+    "manipulator": ("lyap_monitor.systems.manipulator", "make", True),
+    "spider": ("lyap_monitor.systems.spider", "make", True),
+    "quadruped": ("lyap_monitor.systems.quadruped", "make", True),
+}
+
+
+def register(name: str, module: str, factory: str, *, robot: bool) -> None:
+    """Add a system factory ``module:factory`` under ``name``."""
+    _REGISTRY[name] = (module, factory, robot)
+
+
+def names() -> list[str]:
+    """All registered system names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def robot_names() -> list[str]:
+    """Names of the MJX robots (those the ROS nodes can run)."""
+    return sorted(n for n, (_, _, robot) in _REGISTRY.items() if robot)
+
+
+@functools.cache
+def get(name: str) -> System:
+    """The `System` registered as ``name`` (built once per process).
+
+    Raises:
+      KeyError: with the list of known names, if ``name`` is unknown.
+    """
+    try:
+        module, factory, _ = _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown system {name!r}; known: {', '.join(names())}") from None
+    return getattr(importlib.import_module(module), factory)()
+
+
+__all__ = ["System", "ParamSpec", "ParameterError", "validate_params",
+           "get", "names", "robot_names", "register"]

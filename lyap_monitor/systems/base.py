@@ -1,0 +1,143 @@
+"""The `System` record: one autonomous transition map x_{i+1} = Φ(x_i; θ).
+
+Every built-in system, plain JAX or MJX robot, is one immutable `System`.
+The numerical core only needs `step`, `retract`, `difference`, `dt` and
+`tangent_dim`; the rest is metadata for the CLI, the nodes and the tests.
+
+State conventions
+-----------------
+* ``x`` is a flat float64 vector of shape ``(state_dim,)``.  For MJX robots it
+  is ``concat(qpos, qvel[, act][, t])``; extra non-tangent entries (such as the
+  gait clock ``t``) are carried in ``x`` but excluded from the tangent space.
+* The tangent space has dimension ``tangent_dim`` (``2 nv + na`` for robots).
+  ``retract(x, δ)`` maps a tangent vector ``δ`` (shape ``(tangent_dim,)``) to
+  the state ``x ⊕ δ``; ``difference(x_a, x_b)`` returns ``δ`` with
+  ``x_b ⊕ δ = x_a``.  For Euclidean systems these are ``+`` and ``-``.
+* ``params`` is a flat ``dict[str, array]`` of controller gains and hardware
+  parameters θ.  It is a traced input of ``step``: new values never trigger a
+  recompilation.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+import jax
+import numpy as np
+
+Params = Mapping[str, jax.Array]
+StepFn = Callable[[jax.Array, Params], jax.Array]
+
+
+def euclidean_retract(x: jax.Array, delta: jax.Array) -> jax.Array:
+    """``x ⊕ δ = x + δ`` for systems whose state space is R^d."""
+    return x + delta
+
+
+def euclidean_difference(x_a: jax.Array, x_b: jax.Array) -> jax.Array:
+    """``x_a ⊖ x_b = x_a - x_b`` for systems whose state space is R^d."""
+    return x_a - x_b
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """Description and admissible range of one entry of θ.
+
+    Attributes:
+      shape: array shape of the parameter (``()`` for a scalar).
+      lower, upper: inclusive bounds applied elementwise; a value outside is
+        invalid (not clipped).
+      unit: physical unit, for docs, ROS parameter descriptors and tables.
+      description: one line.
+      kind: ``"gain"`` (controller) or ``"hardware"`` (plant).
+    """
+
+    shape: tuple[int, ...]
+    lower: float
+    upper: float
+    unit: str
+    description: str
+    kind: str = "gain"
+
+
+@dataclasses.dataclass(frozen=True)
+class System:
+    """An autonomous discrete-time system x_{i+1} = step(x_i, params).
+
+    Attributes:
+      name: registry name (``"vanderpol"``, ``"manipulator"``, ...).
+      summary: one-line description.
+      dt: seconds per application of ``step`` (timestep × substeps).
+        Exponents per second = exponents per step / dt.
+      step: pure JAX function ``(x (state_dim,), params) -> x_next (state_dim,)``.
+      x0: default initial state, shape ``(state_dim,)``.
+      params: default θ, ``dict[str, np.ndarray]``.
+      param_specs: ``dict[str, ParamSpec]`` with the same keys as ``params``.
+      tangent_dim: dimension d of the tangent space (Jacobians are d×d).
+      default_steps: rollout length used by ``lyap spectrum/analyze`` when
+        ``--steps`` is not given.
+      default_transient: steps discarded before averaging by default.
+      retract, difference: the manifold operations described in the module
+        docstring (Euclidean by default).
+      state_labels: optional names of the tangent coordinates, ``(tangent_dim,)``.
+      robot: optional robot-specific extras (MuJoCo model, joint names, ...),
+        defined by the robot modules; ``None`` for plain systems.
+    """
+
+    name: str
+    summary: str
+    dt: float
+    step: StepFn
+    x0: np.ndarray
+    params: Mapping[str, np.ndarray]
+    param_specs: Mapping[str, ParamSpec]
+    tangent_dim: int
+    default_steps: int
+    default_transient: int = 0
+    retract: Callable[[jax.Array, jax.Array], jax.Array] = euclidean_retract
+    difference: Callable[[jax.Array, jax.Array], jax.Array] = euclidean_difference
+    state_labels: tuple[str, ...] = ()
+    robot: Any = None
+
+    @property
+    def state_dim(self) -> int:
+        """Length of the stored state vector ``x`` (may exceed ``tangent_dim``)."""
+        return int(np.shape(self.x0)[0])
+
+
+class ParameterError(ValueError):
+    """An invalid parameter set: unknown name, wrong shape, non-finite or out of range."""
+
+
+def validate_params(system: System, updates: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Return ``system.params`` updated by ``updates``, or raise `ParameterError`.
+
+    Every update is checked before any is applied, so a batch that mixes valid
+    and invalid entries changes nothing.  Scalars are broadcast to the
+    parameter's shape.
+
+    Raises:
+      ParameterError: naming the first offending key and the reason.
+    """
+    merged = {k: np.asarray(v, dtype=np.float64) for k, v in system.params.items()}
+    for key, value in updates.items():
+        spec = system.param_specs.get(key)
+        if spec is None:
+            known = ", ".join(sorted(system.param_specs))
+            raise ParameterError(f"unknown parameter {key!r} for {system.name} (known: {known})")
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ParameterError(f"parameter {key!r}: not a number ({exc})") from None
+        try:
+            arr = np.broadcast_to(arr, spec.shape).copy()
+        except ValueError:
+            raise ParameterError(
+                f"parameter {key!r}: shape {arr.shape} does not fit {spec.shape}") from None
+        if not np.all(np.isfinite(arr)):
+            raise ParameterError(f"parameter {key!r}: non-finite value {arr.tolist()}")
+        if np.any(arr < spec.lower) or np.any(arr > spec.upper):
+            raise ParameterError(
+                f"parameter {key!r}: {arr.tolist()} outside [{spec.lower}, {spec.upper}] {spec.unit}")
+        merged[key] = arr
+    return merged
