@@ -353,13 +353,19 @@ class StreamState(NamedTuple):
 class WindowEstimate(NamedTuple):
     """What one `stream_update` reports (numpy, per second unless stated).
 
+    Exponents are ordered by Lyapunov index j (the j-th column of the carried
+    QR basis).  That order is descending for converged estimates; a short
+    window's finite-time values may be out of order, and are deliberately not
+    re-sorted, so that the mean of consecutive windows equals the cumulative
+    spectrum exactly.
+
     Attributes:
-      exponents: ``(d,)`` finite-time spectrum of the last W steps, descending.
+      exponents: ``(d,)`` finite-time spectrum of the last W steps.
       sum: L_λ of the window.
-      cumulative: ``(d,)`` spectrum since the start (or the last reset), descending.
+      cumulative: ``(d,)`` spectrum since the start (or the last reset).
       cumulative_sum: L_λ since the start.
       cumulative_stderr: ``(d,)`` batch-means standard error of ``cumulative``
-        (blocks of W steps; NaN until two blocks are complete), in the same order.
+        (blocks of W steps; NaN until two blocks are complete).
       cumulative_sum_stderr: standard error of ``cumulative_sum``.
       n_window: valid steps in the window.
       n_dropped_update: Jacobians dropped in this update.
@@ -393,9 +399,15 @@ def stream_init(d: int, window: int, basis=None) -> StreamState:
     )
 
 
-def _stream_step(state: StreamState, jacobian: jax.Array) -> StreamState:
+def _svd_step(basis: jax.Array, jacobian: jax.Array):
+    """One step of the paper's per-step estimator; the basis is not used."""
+    log_sigma, valid = svd_log_sigma(jacobian[None])
+    return basis, log_sigma[0], valid[0]
+
+
+def _stream_step(state: StreamState, jacobian: jax.Array, method: str) -> StreamState:
     """Advance the estimator by one Jacobian (d, d)."""
-    basis, log_r, valid = _qr_step(state.basis, jacobian)
+    basis, log_r, valid = (_qr_step if method == "qr" else _svd_step)(state.basis, jacobian)
     window = state.ring.shape[0]
     block = state.block + log_r
     block_n = state.block_n + valid
@@ -423,12 +435,13 @@ def _stream_step(state: StreamState, jacobian: jax.Array) -> StreamState:
     )
 
 
-@jax.jit
-def _stream_scan(state: StreamState, jacobians: jax.Array) -> StreamState:
-    return jax.lax.scan(lambda s, j: (_stream_step(s, j), None), state, jacobians)[0]
+@functools.partial(jax.jit, static_argnames="method")
+def _stream_scan(state: StreamState, jacobians: jax.Array, method: str) -> StreamState:
+    return jax.lax.scan(lambda s, j: (_stream_step(s, j, method), None), state, jacobians)[0]
 
 
-def stream_update(state: StreamState, jacobians, dt: float) -> tuple[StreamState, WindowEstimate]:
+def stream_update(state: StreamState, jacobians, dt: float,
+                  method: str = "qr") -> tuple[StreamState, WindowEstimate]:
     """Feed the next Jacobians (in trajectory order) and report the window.
 
     Call it once per hop with the ``(hop, d, d)`` Jacobians of the states that
@@ -440,15 +453,19 @@ def stream_update(state: StreamState, jacobians, dt: float) -> tuple[StreamState
       state: from `stream_init` or a previous `stream_update`.
       jacobians: ``(n, d, d)``.
       dt: seconds per step.
+      method: ``"qr"`` (Lyapunov exponents) or ``"svd"`` (the paper's per-step
+        estimator: only the window sums are Lyapunov quantities).
 
     Returns:
       ``(new_state, WindowEstimate)``; ``state`` itself is not modified.
     """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
     jacobians = _check_jacobians(jacobians, dt)
     d = state.basis.shape[0]
     if jacobians.shape[1] != d:
         raise ValueError(f"jacobians must be (n, {d}, {d}) for this estimator; got {tuple(jacobians.shape)}")
-    new = _stream_scan(state, jacobians)
+    new = _stream_scan(state, jacobians, method)
     return new, window_estimate(new, dt, n_dropped_before=int(state.n_dropped))
 
 
@@ -459,15 +476,9 @@ def window_estimate(state: StreamState, dt: float, n_dropped_before: int | None 
     n_window = int(ring_valid.sum())
     n_used = int(state.n_used)
     n_dropped = int(state.n_dropped)
-    window = np.sort(ring.sum(axis=0) / n_window)[::-1] / dt if n_window else np.full(ring.shape[1], np.nan)
     d = ring.shape[1]
-    if n_used:
-        cum_unsorted = np.asarray(state.total) / n_used / dt
-        order = np.argsort(cum_unsorted)[::-1]
-        cumulative = cum_unsorted[order]
-    else:
-        order = np.arange(d)
-        cumulative = np.full(d, np.nan)
+    window = ring.sum(axis=0) / n_window / dt if n_window else np.full(d, np.nan)
+    cumulative = np.asarray(state.total) / n_used / dt if n_used else np.full(d, np.nan)
     n_blocks = int(state.n_blocks)
     if n_blocks >= 2:
         stderr = np.sqrt(np.asarray(state.block_m2) / (n_blocks - 1) / n_blocks) / dt
@@ -478,7 +489,7 @@ def window_estimate(state: StreamState, dt: float, n_dropped_before: int | None 
         sum=float(window.sum()),
         cumulative=cumulative,
         cumulative_sum=float(cumulative.sum()),
-        cumulative_stderr=stderr[:d][order],
+        cumulative_stderr=stderr[:d],
         cumulative_sum_stderr=float(stderr[d]),
         n_window=n_window,
         n_dropped_update=n_dropped - (n_dropped if n_dropped_before is None else n_dropped_before),
