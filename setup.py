@@ -30,7 +30,9 @@ setup(
     extras_require={
         # A real ROS 2 Jazzy install brings rclpy and the messages itself.
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7.1,<7.2", "ros-jazzy-common-interfaces>=5.3,<5.4"],
-        "test": ["pytest>=8,<10", "hypothesis>=6.100,<7"],
+        "test": ["pytest>=8,<10", "hypothesis>=6.100,<7", "colcon-common-extensions>=0.3,<0.4"],
+        # Peers compared in bench/spectrum_vs_peers.py.
+        "bench": ["lyapax>=0.3,<0.4", "pynamicalsys>=1.7,<2"],
     },
     zip_safe=True,
     maintainer="lyap_monitor developers",

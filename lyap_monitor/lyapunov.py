@@ -84,10 +84,39 @@ def _check_basis(basis, d: int) -> jax.Array:
     return basis
 
 
+_GRAM_SCHMIDT_MAX_DIM = 8
+
+
+def _gram_schmidt(a: jax.Array):
+    """Modified Gram–Schmidt QR of a small ``(d, d)`` matrix: ``(Q, |diag R|)``.
+
+    Unrolled in plain XLA ops; for d ≤ 8 this runs about twice as fast inside
+    a ``scan`` as the LAPACK call (Lorenz: 0.10 s against 0.20 s for 1e5 steps).
+    A rank-deficient ``a`` gives NaN, which the caller treats as invalid.
+    """
+    columns, norms = [], []
+    for j in range(a.shape[1]):
+        v = a[:, j]
+        for q in columns:
+            v = v - jnp.dot(q, v) * q
+        norm = jnp.sqrt(jnp.dot(v, v))
+        columns.append(v / norm)
+        norms.append(norm)
+    return jnp.stack(columns, axis=1), jnp.stack(norms)
+
+
+def _qr_abs_diag(a: jax.Array):
+    """``(Q, |diag R|)`` of the QR decomposition of a square matrix."""
+    if a.shape[0] <= _GRAM_SCHMIDT_MAX_DIM:
+        return _gram_schmidt(a)
+    q, r = jnp.linalg.qr(a)
+    return q, jnp.abs(jnp.diagonal(r))
+
+
 def _qr_step(basis: jax.Array, jacobian: jax.Array):
     """One Benettin step.  Returns (new basis, log|R_jj| (d,), valid flag)."""
-    q, r = jnp.linalg.qr(jacobian @ basis)
-    log_r = jnp.log(jnp.abs(jnp.diagonal(r)))
+    q, r_diag = _qr_abs_diag(jacobian @ basis)
+    log_r = jnp.log(r_diag)
     valid = jnp.all(jnp.isfinite(jacobian)) & jnp.all(jnp.isfinite(log_r))
     return jnp.where(valid, q, basis), jnp.where(valid, log_r, 0.0), valid
 

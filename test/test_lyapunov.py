@@ -60,12 +60,11 @@ def test_svd_gets_oscillator_values_wrong_but_sum_right():
     assert abs(svd.sum - (-0.4)) < 1e-9
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_linear_map_gives_log_eigenvalue_moduli(seed):
+@pytest.mark.parametrize("seed,d", [(0, 4), (1, 4), (2, 10)])  # d > 8 uses LAPACK's QR
+def test_linear_map_gives_log_eigenvalue_moduli(seed, d):
     rng = np.random.default_rng(seed)
-    d = 4
     # Real-diagonalisable matrix with distinct eigenvalue moduli.
-    eig = np.array([1.3, -0.9, 0.5, 0.2])
+    eig = np.array([1.3, -0.9, 0.5, 0.2, 1.1, -0.7, 0.35, 0.15, 0.8, -0.6])[:d]
     basis = rng.normal(size=(d, d))
     a = basis @ np.diag(eig) @ np.linalg.inv(basis)
     jac = np.broadcast_to(a, (2000, d, d))
