@@ -88,16 +88,18 @@ _GRAM_SCHMIDT_MAX_DIM = 8
 
 
 def _gram_schmidt(a: jax.Array):
-    """Modified Gram–Schmidt QR of a small ``(d, d)`` matrix: ``(Q, |diag R|)``.
+    """Gram–Schmidt QR of a small ``(d, d)`` matrix, twice: ``(Q, |diag R|)``.
 
-    Unrolled in plain XLA ops; for d ≤ 8 this runs about twice as fast inside
-    a ``scan`` as the LAPACK call (Lorenz: 0.10 s against 0.20 s for 1e5 steps).
-    A rank-deficient ``a`` gives NaN, which the caller treats as invalid.
+    Each column is orthogonalised against the previous ones in two modified
+    Gram–Schmidt passes ("twice is enough"), so ``Q`` stays orthonormal to
+    working precision even for nearly rank-deficient ``a``.  Unrolled in plain
+    XLA ops, this is faster inside a ``scan`` than the LAPACK call for d ≤ 8.
+    An exactly rank-deficient ``a`` gives NaN, which the caller treats as invalid.
     """
     columns, norms = [], []
     for j in range(a.shape[1]):
         v = a[:, j]
-        for q in columns:
+        for q in columns + columns:
             v = v - jnp.dot(q, v) * q
         norm = jnp.sqrt(jnp.dot(v, v))
         columns.append(v / norm)
@@ -106,11 +108,19 @@ def _gram_schmidt(a: jax.Array):
 
 
 def _qr_abs_diag(a: jax.Array):
-    """``(Q, |diag R|)`` of the QR decomposition of a square matrix."""
+    """``(Q, |diag R|)`` of the QR decomposition of a square matrix.
+
+    A direction whose ``|R_jj|`` is below 64 ε of its column's norm is
+    numerically singular: its ``|R_jj|`` is reported as 0 (log = −inf), so the
+    step is dropped rather than its rounding noise taken as a direction.
+    """
     if a.shape[0] <= _GRAM_SCHMIDT_MAX_DIM:
-        return _gram_schmidt(a)
-    q, r = jnp.linalg.qr(a)
-    return q, jnp.abs(jnp.diagonal(r))
+        q, r_diag = _gram_schmidt(a)
+    else:
+        q, r = jnp.linalg.qr(a)
+        r_diag = jnp.abs(jnp.diagonal(r))
+    floor = 64 * jnp.finfo(a.dtype).eps * jnp.linalg.norm(a, axis=0)
+    return q, jnp.where(r_diag > floor, r_diag, 0.0)
 
 
 def _qr_step(basis: jax.Array, jacobian: jax.Array):
