@@ -1,0 +1,271 @@
+"""State vector <-> ROS message fields, in plain numpy (no JAX on the hot path).
+
+A robot state is ``x = concat(qpos (nq,), qvel (nv,)[, t])`` (see
+`lyap_monitor.systems.base`).  On the wire it is split into
+
+* ``sensor_msgs/JointState``: one entry per hinge joint in
+  ``RobotInfo.joint_names`` — position (rad), velocity (rad/s) and effort
+  (the joint torque commanded by the controller, N·m);
+* ``nav_msgs/Odometry`` (floating-base robots only): the free joint of the
+  base body.
+
+Frame conventions (floating base)
+---------------------------------
+MuJoCo's free joint stores ``qpos[0:3]`` = base position in the world frame
+(m), ``qpos[3:7]`` = orientation quaternion ``(w, x, y, z)`` (body to world),
+``qvel[0:3]`` = linear velocity **in the world frame** (m/s) and
+``qvel[3:6]`` = angular velocity **in the body frame** (rad/s).
+
+ROS ``nav_msgs/Odometry`` gives the pose in ``header.frame_id`` (the world,
+``"odom"``) and the twist in ``child_frame_id`` (the base body), so:
+
+* ``pose.position = qpos[0:3]``, ``pose.orientation = (x, y, z, w)``;
+* ``twist.linear = Rᵀ qvel[0:3]`` (world → base frame, ``R`` = body-to-world);
+* ``twist.angular = qvel[3:6]`` (already in the base frame).
+
+The inverse maps are exact up to rounding (tested as a round trip).
+
+The gait clock ``t`` (quadruped) is not sent as a field: the simulator
+stamps every message with the simulation time, and for a system with a clock
+entry that time *is* ``t`` (see `JointLayout.has_clock`).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import mujoco
+import numpy as np
+
+WORLD_FRAME = "odom"
+
+
+@dataclasses.dataclass(frozen=True)
+class JointLayout:
+    """Where each published quantity lives in the state vector.
+
+    Attributes:
+      joint_names: hinge joints, in the order the simulator publishes them.
+      qpos_index, qvel_index: ``(n_joints,)`` int indices of each joint's
+        position in ``qpos`` and velocity in ``qvel``.
+      nq, nv: sizes of ``qpos`` and ``qvel``.
+      base_qpos: start of the free joint's 7 entries in ``qpos`` (or ``None``).
+      base_qvel: start of the free joint's 6 entries in ``qvel`` (or ``None``).
+      base_frame: ``child_frame_id`` of the odometry (the base body's name).
+      has_clock: the state carries a trailing clock entry ``t`` (seconds).
+      effort_matrix: ``(n_joints, nu)``; joint effort (N·m) = ``effort_matrix @ ctrl``
+        (the gear of every actuator that drives that joint).
+    """
+
+    joint_names: tuple[str, ...]
+    qpos_index: np.ndarray
+    qvel_index: np.ndarray
+    nq: int
+    nv: int
+    base_qpos: int | None
+    base_qvel: int | None
+    base_frame: str
+    has_clock: bool
+    effort_matrix: np.ndarray
+
+    @property
+    def floating_base(self) -> bool:
+        return self.base_qpos is not None
+
+    @property
+    def state_dim(self) -> int:
+        return self.nq + self.nv + int(self.has_clock)
+
+
+def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
+                      base_body: str | None, state_dim: int) -> JointLayout:
+    """Build the `JointLayout` of a MuJoCo model.
+
+    Args:
+      model: the robot's ``mujoco.MjModel``.
+      joint_names: the hinge joints to publish (``RobotInfo.joint_names``).
+      base_body: name of the floating base body (``None`` for a fixed base);
+        its free joint provides the odometry.
+      state_dim: length of the system's state vector (``nq + nv`` or
+        ``nq + nv + 1`` with a clock entry).
+    """
+    qpos_index, qvel_index = [], []
+    for name in joint_names:
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise ValueError(f"joint {name!r} is not in the model")
+        qpos_index.append(int(model.jnt_qposadr[jid]))
+        qvel_index.append(int(model.jnt_dofadr[jid]))
+    base_qpos = base_qvel = None
+    if base_body is not None:
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, base_body)
+        free = [j for j in range(model.njnt)
+                if model.jnt_bodyid[j] == bid and model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        if not free:
+            raise ValueError(f"base body {base_body!r} has no free joint")
+        base_qpos, base_qvel = int(model.jnt_qposadr[free[0]]), int(model.jnt_dofadr[free[0]])
+    extra = state_dim - model.nq - model.nv
+    if extra not in (0, 1):
+        raise ValueError(f"state_dim {state_dim} is not nq + nv (+1 clock) = {model.nq} + {model.nv}")
+    effort = np.zeros((len(joint_names), model.nu))
+    for a in range(model.nu):
+        if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT:
+            jid = int(model.actuator_trnid[a, 0])
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, jid)
+            if name in joint_names:
+                effort[list(joint_names).index(name), a] = model.actuator_gear[a, 0]
+    return JointLayout(
+        joint_names=tuple(joint_names),
+        qpos_index=np.asarray(qpos_index, dtype=np.intp),
+        qvel_index=np.asarray(qvel_index, dtype=np.intp),
+        nq=int(model.nq), nv=int(model.nv),
+        base_qpos=base_qpos, base_qvel=base_qvel,
+        base_frame=base_body or "",
+        has_clock=extra == 1,
+        effort_matrix=effort,
+    )
+
+
+def layout_for(system) -> JointLayout:
+    """The `JointLayout` of a robot `System` (one with ``system.robot``)."""
+    robot = system.robot
+    return layout_from_model(robot.mj_model, robot.joint_names,
+                             base_body=robot.base_body if robot.floating_base else None,
+                             state_dim=system.state_dim)
+
+
+# --- quaternions (MuJoCo order w, x, y, z) ---------------------------------
+
+def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` (body to world) of a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = np.asarray(quat_wxyz, dtype=np.float64) / np.linalg.norm(quat_wxyz)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+# --- state -> message fields -----------------------------------------------
+
+def joint_fields(x: np.ndarray, layout: JointLayout) -> tuple[np.ndarray, np.ndarray]:
+    """``(positions (n_joints,) rad, velocities (n_joints,) rad/s)`` of state ``x``."""
+    x = np.asarray(x, dtype=np.float64)
+    return x[layout.qpos_index], x[layout.nq + layout.qvel_index]
+
+
+def joint_efforts(ctrl: np.ndarray, layout: JointLayout) -> np.ndarray:
+    """Joint efforts ``(n_joints,)`` in N·m from the actuator controls ``ctrl (nu,)``."""
+    return layout.effort_matrix @ np.asarray(ctrl, dtype=np.float64)
+
+
+def odometry_fields(x: np.ndarray, layout: JointLayout):
+    """Base pose and twist of ``x`` in the ROS Odometry convention (module docstring).
+
+    Returns:
+      ``(position (3,) m world, orientation (4,) (x, y, z, w),
+      linear (3,) m/s base frame, angular (3,) rad/s base frame)``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    p, v = layout.base_qpos, layout.nq + layout.base_qvel
+    quat = x[p + 3:p + 7]
+    rot = quat_to_matrix(quat)
+    linear = rot.T @ x[v:v + 3]
+    return x[p:p + 3].copy(), np.array([quat[1], quat[2], quat[3], quat[0]]), linear, x[v + 3:v + 6].copy()
+
+
+def clock_of(x: np.ndarray, layout: JointLayout) -> float | None:
+    """The clock entry ``t`` (seconds) of ``x``, or ``None`` if the state has none."""
+    return float(x[-1]) if layout.has_clock else None
+
+
+# --- message fields -> state ------------------------------------------------
+
+class JointStateDecoder:
+    """Maps JointState arrays into a state vector, by joint name.
+
+    The permutation from a message's name order to the layout's is computed
+    once per distinct name tuple and cached, so reordered names cost nothing
+    after the first message.  Decoding writes into a caller-provided buffer.
+    """
+
+    def __init__(self, layout: JointLayout):
+        self._layout = layout
+        self._wanted = set(layout.joint_names)
+        self._perm: dict[tuple[str, ...], np.ndarray | None] = {}
+
+    def permutation(self, names: Sequence[str]) -> np.ndarray | None:
+        """Index array ``p`` with ``positions[p]`` in layout order, or ``None`` if
+        the names are not exactly the layout's joints (missing, extra or repeated)."""
+        key = tuple(names)
+        if key not in self._perm:
+            ok = len(key) == len(self._wanted) and set(key) == self._wanted
+            self._perm[key] = (np.array([key.index(n) for n in self._layout.joint_names], dtype=np.intp)
+                               if ok else None)
+        return self._perm[key]
+
+    def decode(self, names: Sequence[str], positions, velocities, out: np.ndarray) -> str | None:
+        """Write the joint entries of the state into ``out`` (state_dim,).
+
+        Args:
+          names: joint names of the message.
+          positions, velocities: sequences of floats (rad, rad/s), same order.
+          out: destination state vector; only the joint entries are written.
+
+        Returns:
+          ``None`` on success, else the rejection reason: ``"names"``,
+          ``"length"``, ``"no_velocity"`` or ``"non_finite"``.  ``out`` may be
+          partly written when a reason is returned.
+        """
+        perm = self.permutation(names)
+        if perm is None:
+            return "names"
+        n = perm.shape[0]
+        if len(velocities) == 0:
+            return "no_velocity"
+        if len(positions) != n or len(velocities) != n:
+            return "length"
+        pos = np.asarray(positions, dtype=np.float64)
+        vel = np.asarray(velocities, dtype=np.float64)
+        layout = self._layout
+        out[layout.qpos_index] = pos[perm]
+        out[layout.nq + layout.qvel_index] = vel[perm]
+        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+            return "non_finite"
+        return None
+
+
+def write_base(position, orientation_xyzw, linear_base, angular_base,
+               layout: JointLayout, out: np.ndarray) -> str | None:
+    """Inverse of `odometry_fields`: write the free-joint entries into ``out``.
+
+    Returns ``None`` on success, else ``"non_finite"`` or ``"quaternion"``
+    (a quaternion far from unit norm).  The quaternion is normalised.
+    """
+    quat = np.array([orientation_xyzw[3], orientation_xyzw[0], orientation_xyzw[1], orientation_xyzw[2]],
+                    dtype=np.float64)
+    vals = np.concatenate([np.asarray(position, float), quat, np.asarray(linear_base, float),
+                           np.asarray(angular_base, float)])
+    if not np.isfinite(vals).all():
+        return "non_finite"
+    norm = np.linalg.norm(quat)
+    if abs(norm - 1.0) > 1e-3:
+        return "quaternion"
+    quat = quat / norm
+    p, v = layout.base_qpos, layout.nq + layout.base_qvel
+    out[p:p + 3] = vals[0:3]
+    out[p + 3:p + 7] = quat
+    out[v:v + 3] = quat_to_matrix(quat) @ vals[7:10]
+    out[v + 3:v + 6] = vals[10:13]
+    return None
+
+
+def stamp_to_seconds(sec: int, nanosec: int) -> float:
+    """``builtin_interfaces/Time`` fields to seconds."""
+    return sec + nanosec * 1e-9
+
+
+def seconds_to_stamp(t: float) -> tuple[int, int]:
+    """Seconds (t ≥ 0) to ``(sec, nanosec)``, rounded to the nearest nanosecond."""
+    total = int(round(t * 1e9))
+    return total // 1_000_000_000, total % 1_000_000_000

@@ -1,0 +1,414 @@
+"""The ``monitor`` node: Lyapunov spectrum of the robot states it receives.
+
+Pipeline
+--------
+``/joint_states`` (best effort, so it hears reliable publishers too) and, for
+a floating base, ``/odom`` with the identical stamp are decoded into the full
+state ``x`` (`lyap_monitor.nodes.conversions`) in a preallocated numpy block.
+Every ``hop`` consecutive valid states the block is queued to a worker
+thread, which computes their tangent-space Jacobians ``dΦ(x_i; θ)`` and
+advances the streaming estimator (`lyap_monitor.nodes.window`); the
+subscription callback never calls JAX.  θ follows the simulator's parameters
+(``param_source: simulator``, through ``/parameter_events`` and an initial
+``get_parameters``) so the Jacobians match the running controller, or is the
+monitor's own θ parameters (``param_source: own``).
+
+Consecutive states must be one step apart: a stamp that does not advance by
+``dt`` (± dt/2) — a lost message, a simulator reset, a backwards stamp —
+restarts the window and the cumulative estimate, and ``transient`` states
+are then ignored again.
+
+Parameters (read-only unless noted)
+-----------------------------------
+robot, window [steps], hop [steps], backend (mjx|fd), method (qr|svd: svd is
+the paper's per-step estimator, only its sum meaningful), transient [steps],
+param_source (simulator|own), simulator_node, queue_depth (subscription depth),
+max_backlog [blocks]; thresholds, settable: warn_robustness, error_robustness,
+warn_lambda1, error_lambda1 [1/s].
+
+Outputs (all exponents per second)
+----------------------------------
+``~/spectrum`` (Float64MultiArray, window exponents, descending; one dimension
+labelled ``exponent_per_second``, size = stride = d), ``~/spectrum_cumulative``
+(same since the start or the last restart), ``~/robustness`` (Float64: window
+L_λ = Σλ), ``/diagnostics`` (one status ``lyap_monitor: <robot>``; level
+ERROR if L_λ > error_robustness or λ1 > error_lambda1 or the estimate is not
+finite, WARN if above the warn thresholds, STALE before the first window;
+values listed in `Monitor._diagnostics`).
+"""
+from __future__ import annotations
+
+import collections
+import queue
+import sys
+import threading
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterEvent, SetParametersResult
+from rcl_interfaces.srv import GetParameters
+from rclpy.exceptions import ParameterException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_parameter_events, qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+
+from lyap_monitor import lyapunov, systems
+from lyap_monitor.nodes import conversions, params, shutdown, window
+from lyap_monitor.nodes.jacobian_source import make_jacobian_fn
+
+DEFAULT_ROBOT = "manipulator"
+BACKENDS = ("mjx", "fd")
+PARAM_SOURCES = ("simulator", "own")
+REJECT_REASONS = ("names", "length", "no_velocity", "non_finite", "quaternion", "unmatched")
+RESTART_REASONS = ("stamp_gap", "stamp_backwards", "backlog")
+ODOM_PENDING = 64  # unmatched JointState/Odometry halves kept, each
+
+
+def spectrum_message(values: np.ndarray) -> Float64MultiArray:
+    """Float64MultiArray of ``values (d,)`` per second with a labelled 1-D layout."""
+    msg = Float64MultiArray()
+    d = int(values.shape[0])
+    msg.layout.dim = [MultiArrayDimension(label="exponent_per_second", size=d, stride=d)]
+    msg.data = [float(v) for v in values]
+    return msg
+
+
+def diagnostic_level(robustness: float, lambda1: float, thresholds: dict) -> tuple[bytes, str]:
+    """``(level, reason)`` from the window L_λ and λ1 [1/s] and the four thresholds."""
+    if not (np.isfinite(robustness) and np.isfinite(lambda1)):
+        return DiagnosticStatus.ERROR, "estimate not finite"
+    if robustness > thresholds["error_robustness"]:
+        return DiagnosticStatus.ERROR, f"L_lambda {robustness:.4g} 1/s > {thresholds['error_robustness']:g}"
+    if lambda1 > thresholds["error_lambda1"]:
+        return DiagnosticStatus.ERROR, f"lambda1 {lambda1:.4g} 1/s > {thresholds['error_lambda1']:g}"
+    if robustness > thresholds["warn_robustness"]:
+        return DiagnosticStatus.WARN, f"L_lambda {robustness:.4g} 1/s > {thresholds['warn_robustness']:g}"
+    if lambda1 > thresholds["warn_lambda1"]:
+        return DiagnosticStatus.WARN, f"lambda1 {lambda1:.4g} 1/s > {thresholds['warn_lambda1']:g}"
+    return DiagnosticStatus.OK, f"robust: L_lambda {robustness:.4g} 1/s"
+
+
+class Monitor(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("monitor", **kwargs)
+        declare = self.declare_parameter
+        robot = declare("robot", DEFAULT_ROBOT, params.setting(
+            f"robot whose states arrive, one of {systems.robot_names()}", read_only=True)).value
+        if robot not in systems.robot_names():
+            raise systems.ParameterError(f"robot {robot!r} is not one of {systems.robot_names()}")
+        self.system = systems.get(robot)
+        self.layout = conversions.layout_for(self.system)
+        self.window = declare("window", 1000, params.setting(
+            "window length [steps]", read_only=True, lower=2, upper=10_000_000, integer=True)).value
+        self.hop = declare("hop", 100, params.setting(
+            "states per estimator update and publication [steps]", read_only=True,
+            lower=1, upper=1_000_000, integer=True)).value
+        self.backend = declare("backend", "mjx", params.setting(
+            f"Jacobian backend, one of {BACKENDS}", read_only=True)).value
+        self.method = declare("method", "qr", params.setting(
+            "qr (Lyapunov exponents) or svd (paper's per-step estimator; only the sum is meaningful)",
+            read_only=True)).value
+        self.transient = declare("transient", 200, params.setting(
+            "states ignored at the start and after every restart [steps]", read_only=True,
+            lower=0, upper=10_000_000, integer=True)).value
+        self.param_source = declare("param_source", "simulator", params.setting(
+            "simulator: follow the simulator's θ via /parameter_events; own: this node's θ parameters",
+            read_only=True)).value
+        self.simulator_node = declare("simulator_node", "simulator", params.setting(
+            "name of the simulator node whose parameters are followed", read_only=True)).value
+        depth = declare("queue_depth", 1000, params.setting(
+            "depth of the best-effort /joint_states subscription", read_only=True,
+            lower=1, upper=100_000, integer=True)).value
+        self.max_backlog = declare("max_backlog", 50, params.setting(
+            "blocks queued for the worker before the oldest data is dropped (restart)", read_only=True,
+            lower=1, upper=100_000, integer=True)).value
+        self.thresholds = {
+            "warn_robustness": declare("warn_robustness", -1.0, params.setting(
+                "WARN when the window L_lambda [1/s] exceeds this")).value,
+            "error_robustness": declare("error_robustness", 0.0, params.setting(
+                "ERROR when the window L_lambda [1/s] exceeds this")).value,
+            "warn_lambda1": declare("warn_lambda1", 0.0, params.setting(
+                "WARN when the window lambda1 [1/s] exceeds this")).value,
+            "error_lambda1": declare("error_lambda1", 1.0, params.setting(
+                "ERROR when the window lambda1 [1/s] exceeds this")).value,
+        }
+        for name, choices in (("backend", BACKENDS), ("method", lyapunov.METHODS),
+                              ("param_source", PARAM_SOURCES)):
+            if getattr(self, name) not in choices:
+                raise systems.ParameterError(f"{name} {getattr(self, name)!r} is not one of {choices}")
+        if self.hop > self.window:
+            raise systems.ParameterError(f"hop {self.hop} must not exceed window {self.window}")
+        self.theta = ({k: np.asarray(v) for k, v in self.system.params.items()}
+                      if self.param_source == "simulator" else params.declare_robot_params(self, self.system))
+        self._theta_from_events = False
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        # Receiving side (executor thread only).
+        self._decoder = conversions.JointStateDecoder(self.layout)
+        self._block = np.zeros((self.hop, self.system.state_dim))
+        self._fill = 0
+        self._skip = self.transient
+        self._generation = 0
+        self._last_t = None
+        self._js_pending: collections.OrderedDict = collections.OrderedDict()
+        self._odom_pending: collections.OrderedDict = collections.OrderedDict()
+        self.received = 0
+        self.rejected = collections.Counter({r: 0 for r in REJECT_REASONS})
+        self.restarts = collections.Counter({r: 0 for r in RESTART_REASONS})
+
+        # Worker side.
+        self._jacobians = make_jacobian_fn(self.system, self.backend)
+        self._queue: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._windows = 0
+        self._dropped = 0
+        self._latency_ms = float("nan")
+        self._compute_ms = float("nan")
+        self._estimate = None
+        self._status = (DiagnosticStatus.STALE, "waiting for joint states")
+
+        self._pub_spec = self.create_publisher(Float64MultiArray, "~/spectrum", 10)
+        self._pub_cum = self.create_publisher(Float64MultiArray, "~/spectrum_cumulative", 10)
+        self._pub_rob = self.create_publisher(Float64, "~/robustness", 10)
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        sensor = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
+                            durability=qos_profile_sensor_data.durability,
+                            history=qos_profile_sensor_data.history)
+        self.create_subscription(JointState, "/joint_states", self._on_joint_state, sensor)
+        if self.layout.floating_base:
+            self.create_subscription(Odometry, "/odom", self._on_odom, sensor)
+        if self.param_source == "simulator":
+            self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event,
+                                     qos_profile_parameter_events)
+            self._get_client = self.create_client(GetParameters, f"/{self.simulator_node}/get_parameters")
+            self._get_future = None
+            self._get_timer = self.create_timer(0.5, self._request_simulator_params)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+        start = time.perf_counter()
+        self._warm_up()
+        self.get_logger().info(
+            f"ready: robot={robot} d={self.system.tangent_dim} window={self.window} hop={self.hop} "
+            f"backend={self.backend} method={self.method} (compile {time.perf_counter() - start:.1f} s)")
+        self._worker = threading.Thread(target=self._work, name="estimator", daemon=True)
+        self._worker.start()
+
+    # --- start-up ---------------------------------------------------------
+    def _warm_up(self) -> None:
+        """Compile the Jacobians and the estimator update for ``hop`` states once."""
+        states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.hop, axis=0)
+        jacs, _ = self._jacobians(states, self.theta)
+        window.update(window.init(self.method, self.system.tangent_dim, self.window), jacs, self.system.dt)
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        try:
+            new_theta = (params.robot_updates(self.system, parameters, self.theta)
+                         if self.param_source == "own" else self.theta)
+        except systems.ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        for p in parameters:
+            if p.name in self.thresholds:
+                self.thresholds[p.name] = float(p.value)
+        self.theta = new_theta
+        return SetParametersResult(successful=True)
+
+    # --- following the simulator's θ ------------------------------------------
+    def _request_simulator_params(self) -> None:
+        if self._get_future is not None and not self._get_future.done():
+            return
+        if self._get_future is not None:
+            response = self._get_future.result()
+            self._get_timer.cancel()
+            names = ["robot", *self.system.param_specs]
+            values = [Parameter(n, value=parameter_value_to_python(v))
+                      for n, v in zip(names, response.values)]
+            self._adopt_simulator_params(values, initial=True)
+            return
+        if self._get_client.service_is_ready():
+            request = GetParameters.Request(names=["robot", *self.system.param_specs])
+            self._get_future = self._get_client.call_async(request)
+
+    def _adopt_simulator_params(self, parameters, initial: bool = False) -> None:
+        robot = [p.value for p in parameters if p.name == "robot"]
+        if robot and robot[0] != self.system.name:
+            self._status = (DiagnosticStatus.ERROR,
+                            f"simulator runs {robot[0]!r}, monitor is set up for {self.system.name!r}")
+            return
+        if initial and self._theta_from_events:
+            return  # a parameter event already brought newer values
+        relevant = [p for p in parameters if p.name in self.system.param_specs]
+        if not relevant:
+            return
+        try:
+            self.theta = params.robot_updates(self.system, relevant, self.theta)
+        except systems.ParameterError as exc:
+            self.get_logger().warning(f"ignoring simulator parameters: {exc}")
+            return
+        self._theta_from_events |= not initial
+        self.get_logger().info("following simulator parameters: " + ", ".join(
+            f"{p.name}={p.value!r}" for p in relevant))
+
+    def _on_parameter_event(self, event: ParameterEvent) -> None:
+        if event.node.lstrip("/") != self.simulator_node.lstrip("/"):
+            return
+        msgs = list(event.new_parameters) + list(event.changed_parameters)
+        self._adopt_simulator_params([Parameter.from_parameter_msg(m) for m in msgs])
+
+    # --- receiving ----------------------------------------------------------
+    def _on_joint_state(self, msg: JointState) -> None:
+        self.received += 1
+        x = np.empty(self.system.state_dim)
+        reason = self._decoder.decode(msg.name, msg.position, msg.velocity, x)
+        if reason is not None:
+            self.rejected[reason] += 1
+            return
+        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        if not self.layout.floating_base:
+            self._accept(x, stamp)
+            return
+        base = self._odom_pending.pop(stamp, None)
+        if base is None:
+            self._stash(self._js_pending, stamp, x)
+        else:
+            self._merge(x, base, stamp)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        pose, twist = msg.pose.pose, msg.twist.twist
+        base = ((pose.position.x, pose.position.y, pose.position.z),
+                (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
+                (twist.linear.x, twist.linear.y, twist.linear.z),
+                (twist.angular.x, twist.angular.y, twist.angular.z))
+        x = self._js_pending.pop(stamp, None)
+        if x is None:
+            self._stash(self._odom_pending, stamp, base)
+        else:
+            self._merge(x, base, stamp)
+
+    def _stash(self, pending: collections.OrderedDict, stamp, item) -> None:
+        pending[stamp] = item
+        while len(pending) > ODOM_PENDING:
+            pending.popitem(last=False)
+            self.rejected["unmatched"] += 1
+
+    def _merge(self, x: np.ndarray, base, stamp) -> None:
+        reason = conversions.write_base(*base, self.layout, x)
+        if reason is not None:
+            self.rejected[reason] += 1
+            return
+        self._accept(x, stamp)
+
+    def _restart(self, reason: str) -> None:
+        self.restarts[reason] += 1
+        self._generation += 1
+        self._fill = 0
+        self._skip = self.transient
+
+    def _accept(self, x: np.ndarray, stamp) -> None:
+        t = conversions.stamp_to_seconds(*stamp)
+        if self.layout.has_clock:
+            x[-1] = t
+        dt = self.system.dt
+        if self._last_t is not None:
+            step = t - self._last_t
+            if step <= 0.0:
+                self._restart("stamp_backwards")
+            elif abs(step - dt) > 0.5 * dt:
+                self._restart("stamp_gap")
+        self._last_t = t
+        if self._skip > 0:
+            self._skip -= 1
+            return
+        self._block[self._fill] = x
+        self._fill += 1
+        if self._fill == self.hop:
+            self._fill = 0
+            if self._queue.qsize() >= self.max_backlog:
+                self._restart("backlog")
+                return
+            self._queue.put((self._generation, self._block.copy(), self.theta, time.perf_counter()))
+
+    # --- estimating (worker thread) --------------------------------------------
+    def _work(self) -> None:
+        d = self.system.tangent_dim
+        generation, state = None, None
+        while not self._stop.is_set():
+            try:
+                gen, states, theta, received = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            start = time.perf_counter()
+            if gen != generation:
+                generation, state = gen, window.init(self.method, d, self.window)
+            jacs, finite = self._jacobians(states, theta)
+            state, est = window.update(state, jacs, self.system.dt)
+            done = time.perf_counter()
+            self._dropped += int(np.sum(~finite))
+            self._publish(est)
+            self._windows += 1
+            self._compute_ms = (done - start) * 1e3
+            self._latency_ms = (time.perf_counter() - received) * 1e3
+
+    def _publish(self, est: lyapunov.WindowEstimate) -> None:
+        self._estimate = est
+        self._pub_spec.publish(spectrum_message(est.exponents))
+        self._pub_cum.publish(spectrum_message(est.cumulative))
+        self._pub_rob.publish(Float64(data=float(est.sum)))
+        self._status = diagnostic_level(float(est.sum), float(est.exponents[0]), self.thresholds)
+        self._publish_diagnostics()
+
+    def _diagnostics(self) -> DiagnosticStatus:
+        est = self._estimate
+        level, message = self._status
+        values = {
+            "robustness": f"{est.sum:.6g}" if est else "nan",
+            "lambda1": f"{est.exponents[0]:.6g}" if est else "nan",
+            "cumulative_robustness": f"{est.cumulative_sum:.6g}" if est else "nan",
+            "windows_computed": str(self._windows),
+            "samples_received": str(self.received),
+            **{f"rejected_{r}": str(n) for r, n in self.rejected.items()},
+            **{f"restart_{r}": str(n) for r, n in self.restarts.items()},
+            "dropped_jacobians": str(self._dropped),
+            "compute_latency_ms": f"{self._compute_ms:.3f}",
+            "publish_latency_ms": f"{self._latency_ms:.3f}",
+            "backlog_blocks": str(self._queue.qsize()),
+            "backend": self.backend,
+            "method": self.method,
+        }
+        return DiagnosticStatus(level=level, name=f"lyap_monitor: {self.system.name}", message=message,
+                                hardware_id=self.system.name,
+                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+    def _publish_diagnostics(self) -> None:
+        msg = DiagnosticArray(status=[self._diagnostics()])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(msg)
+
+    def stop(self) -> None:
+        """Stop the worker thread (called before the node is destroyed)."""
+        self._stop.set()
+        self._worker.join(timeout=5.0)
+
+
+def main(args=None) -> int:
+    shutdown.init(args)
+    stop = shutdown.install_stop_handlers()
+    try:
+        node = Monitor()
+    except (systems.ParameterError, ParameterException) as exc:
+        print(f"monitor: error: {exc}", file=sys.stderr)
+        shutdown.rclpy.try_shutdown()
+        return 2
+    shutdown.spin_until_signal(SingleThreadedExecutor(), [node], stop, on_stop=node.stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

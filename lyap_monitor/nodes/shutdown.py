@@ -1,0 +1,62 @@
+"""Spin a node until SIGINT/SIGTERM, then shut down exactly once.
+
+GUIDE §4: with rclpy 7.1, a second SIGINT arriving during the usual
+``except KeyboardInterrupt: ... finally: destroy_node()`` teardown (a launch
+file and the process group both forward it) segfaults or hangs.  Here rclpy's
+own handlers are not installed; the first SIGINT or SIGTERM sets an event and
+every later one is ignored, while the main thread stops the executor,
+destroys the nodes and shuts rclpy down in order.
+"""
+from __future__ import annotations
+
+import signal
+import threading
+from typing import Callable, Iterable
+
+import rclpy
+from rclpy.executors import Executor
+from rclpy.signals import SignalHandlerOptions
+
+
+def init(args=None) -> None:
+    """``rclpy.init`` without rclpy's signal handlers (this module installs its own)."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+
+
+def install_stop_handlers() -> threading.Event:
+    """Route SIGINT and SIGTERM to a returned event; ignore both after the first."""
+    stop = threading.Event()
+
+    def handler(signum, frame):  # noqa: ARG001 - signal API
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event,
+                      on_stop: Callable[[], None] | None = None) -> None:
+    """Spin ``executor`` in a thread until ``stop`` is set, then tear down.
+
+    Order: ``on_stop`` (e.g. join the node's worker threads), executor
+    shutdown, destroy every node, ``rclpy.try_shutdown``.  The main thread
+    only waits on the event (with a timeout, so Python signal handlers run).
+    """
+    nodes = list(nodes)
+    for node in nodes:
+        executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, name="executor", daemon=True)
+    spinner.start()
+    while not stop.wait(0.2):
+        if not spinner.is_alive():  # the executor died (context shut down elsewhere)
+            break
+    if on_stop is not None:
+        on_stop()
+    executor.shutdown(timeout_sec=5.0)
+    spinner.join(timeout=5.0)
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown()

@@ -1,0 +1,166 @@
+"""Helpers for tests over real DDS: private domains, node processes, a probe node.
+
+* `private_domain` picks a ``ROS_DOMAIN_ID`` in 1–101 for this test process
+  and sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so runs stay isolated.
+* `NodeProcess` starts a node executable as its own process group
+  (``start_new_session=True``) and stops it by signalling the group
+  (GUIDE §4), collecting its log.
+* `Probe` is a test-side node in an isolated ``rclpy.Context`` spun by a
+  background executor, with blocking helpers for topics, services and
+  parameters.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import Callable
+
+import rclpy
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+
+BIN = pathlib.Path(sys.executable).parent
+
+
+def private_domain(seed: int | None = None) -> int:
+    """Choose a ROS domain in 1–101 and configure this process's environment for it."""
+    rng = random.Random(seed if seed is not None else os.getpid() * 1000 + time.time_ns() % 1000)
+    domain = rng.randint(1, 101)
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return domain
+
+
+class NodeProcess:
+    """A node executable (``simulator``, ``monitor``, ``optimizer``) as a process group."""
+
+    def __init__(self, executable: str, *ros_args: str, params: dict | None = None,
+                 params_file: str | None = None):
+        args = [str(BIN / executable), "--ros-args"]
+        for key, value in (params or {}).items():
+            args += ["-p", f"{key}:={_ros_literal(value)}"]
+        if params_file:
+            args += ["--params-file", params_file]
+        args += list(ros_args)
+        self.name = executable
+        self._log = tempfile.NamedTemporaryFile("w+", prefix=f"{executable}-", suffix=".log", delete=False)
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True, env=dict(os.environ))
+
+    def log(self) -> str:
+        return pathlib.Path(self._log.name).read_text()
+
+    def wait_for_log(self, text: str, timeout: float) -> float:
+        """Seconds since start until ``text`` appears in the log; raises on timeout or exit."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.log():
+                return time.monotonic() - self.started
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{self.name} exited with {self.proc.returncode}:\n{self.log()}")
+            time.sleep(0.1)
+        raise TimeoutError(f"{self.name}: no {text!r} within {timeout} s:\n{self.log()}")
+
+    def stop(self, sig=signal.SIGINT, timeout: float = 15.0) -> int:
+        """Signal the process group, wait, and return the exit status (kill on timeout)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        return self.proc.returncode
+
+
+def _ros_literal(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_ros_literal(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+class Probe:
+    """A test-side node on an isolated context, spun in a background thread."""
+
+    def __init__(self, name: str = "probe"):
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+        self.node = Node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+        self._lock = threading.Lock()
+
+    def collect(self, msg_type, topic: str, qos=10) -> list:
+        """Subscribe; returns the list that incoming messages are appended to."""
+        box: list = []
+
+        def on_msg(msg):
+            with self._lock:
+                box.append(msg)
+        self.node.create_subscription(msg_type, topic, on_msg, qos)
+        return box
+
+    @staticmethod
+    def wait_for(predicate: Callable[[], bool], timeout: float, what: str = "condition") -> float:
+        """Poll ``predicate`` until true; returns the seconds waited, raises TimeoutError."""
+        start = time.monotonic()
+        while time.monotonic() - start < timeout:
+            if predicate():
+                return time.monotonic() - start
+            time.sleep(0.05)
+        raise TimeoutError(f"no {what} within {timeout} s")
+
+    def call(self, srv_type, name: str, request, timeout: float = 30.0):
+        """Call a service and wait for the response (raises TimeoutError)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f"service {name} not available within {timeout} s")
+            future = client.call_async(request)
+            self.wait_for(future.done, timeout, f"answer from {name}")
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, node_name: str, values: dict, timeout: float = 10.0):
+        """``SetParameters`` on ``node_name``; returns the list of results."""
+        request = SetParameters.Request(
+            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        return self.call(SetParameters, f"/{node_name}/set_parameters", request, timeout).results
+
+    def set_raw_parameters(self, node_name: str, parameters, timeout: float = 10.0):
+        """``SetParameters`` with prepared ``rcl_interfaces/Parameter`` messages."""
+        request = SetParameters.Request(parameters=list(parameters))
+        return self.call(SetParameters, f"/{node_name}/set_parameters", request, timeout).results
+
+    def get_parameters(self, node_name: str, names, timeout: float = 10.0) -> dict:
+        """``GetParameters`` on ``node_name`` as ``{name: python value}``."""
+        response = self.call(GetParameters, f"/{node_name}/get_parameters",
+                             GetParameters.Request(names=list(names)), timeout)
+        return {n: parameter_value_to_python(v) for n, v in zip(names, response.values)}
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=5.0)
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
