@@ -113,9 +113,18 @@ def _regulation_cost(x0, states, params, dt):
     return jnp.mean(jnp.sum(states ** 2, axis=1)), {}
 
 
-def _arm_end_effector(robot, x, params):
-    """End-effector position (2,) [m] of the two-link arm from its RobotInfo."""
-    return robot.end_effector(x, params)
+def arm_end_effector(x, params) -> jax.Array:
+    """End-effector position (2,) [m] of the planar two-link arm.
+
+    ``(L1 cos q1 + L2 cos(q1+q2), L1 sin q1 + L2 sin(q1+q2))`` in the arm's
+    x-y plane, as in ``systems/assets/manipulator.xml`` (hinges about +z,
+    q = 0 along +x, site ``ee`` at the end of link 2); ``x = (q1, q2, q̇1, q̇2)``.
+    Works on a batch ``x (..., 4)`` too.
+    """
+    q1, q12 = x[..., 0], x[..., 0] + x[..., 1]
+    length = params["L"]
+    return jnp.stack([length[0] * jnp.cos(q1) + length[1] * jnp.cos(q12),
+                      length[0] * jnp.sin(q1) + length[1] * jnp.sin(q12)], axis=-1)
 
 
 MANIPULATOR_TARGET = np.array([0.7, 0.7])
@@ -123,14 +132,9 @@ QUADRUPED_SPEED = 0.4   # m/s along +y
 QUADRUPED_HEIGHT = 0.3  # m
 
 
-def _manipulator_cost_factory(system: System):
-    robot = system.robot
-
-    def cost(x0, states, params, dt):
-        ee = jax.vmap(lambda x: _arm_end_effector(robot, x, params))(states)
-        err2 = jnp.sum((ee - MANIPULATOR_TARGET) ** 2, axis=1)
-        return jnp.mean(err2), {"final_error": jnp.sqrt(err2[-1])}
-    return cost
+def _manipulator_cost(x0, states, params, dt):
+    err2 = jnp.sum((arm_end_effector(states, params) - MANIPULATOR_TARGET) ** 2, axis=1)
+    return jnp.mean(err2), {"final_error": jnp.sqrt(err2[-1])}
 
 
 def _quadruped_cost(x0, states, params, dt):
@@ -147,7 +151,7 @@ def _task_for(system: System) -> Task:
     name = system.name
     if name == "manipulator":
         return Task(
-            cost=_manipulator_cost_factory(system),
+            cost=_manipulator_cost,
             description="time-averaged squared end-effector distance to x_ref=(0.7, 0.7) m [m^2]",
             robustness_weight=0.05, gradient="reverse",
             start_spread=lambda s: np.concatenate([np.full(2, 1.0), np.full(2, 1.0)]))
@@ -176,6 +180,16 @@ def _quadruped_spread(system: System) -> np.ndarray:
 
 
 TASKS = ("manipulator", "quadruped", "oscillator", "vanderpol")
+
+
+def task_description(system: System) -> str:
+    """One line defining the task cost of ``system`` and its unit."""
+    return _task_for(system).description
+
+
+def default_weight(system: System) -> float:
+    """The task's default robustness weight ``w`` [s]."""
+    return _task_for(system).robustness_weight
 
 
 # ---------------------------------------------------------------------------
@@ -382,6 +396,23 @@ def initial_states(system: System, n_starts: int, seed: int = 0, spread=None) ->
     return np.stack(starts)
 
 
+@functools.partial(jax.jit, static_argnames=("step", "n_steps", "batch"))
+def _simulate(step, params, x0s, n_steps, batch):
+    def one(x0):
+        def body(x, _):
+            x_next = step(x, params)
+            return x_next, x_next
+        return jnp.concatenate([x0[None], jax.lax.scan(body, x0, None, length=n_steps)[1]])
+    return jax.vmap(one)(x0s) if batch == "vmap" else jax.lax.map(one, x0s)
+
+
+def simulate(system: System, params, x0s, n_steps: int) -> np.ndarray:
+    """Trajectories ``(S, n_steps + 1, state_dim)`` from ``x0s (S, state_dim)`` (for figures)."""
+    params = validate_params(system, params or {})
+    batch = _task_for(system).batch if system.name in TASKS else "vmap"
+    return np.asarray(_simulate(system.step, params, jnp.asarray(x0s), int(n_steps), batch))
+
+
 def _horizon(system: System, task: Task, horizon_steps: int | None) -> int:
     n = horizon_steps or task.horizon_steps or system.default_steps
     if int(n) < 1:
@@ -518,7 +549,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              horizon_steps: int | None = None, keys: Sequence[str] | None = None, seed: int = 0,
              n_starts: int = 1, robustness_weight: float | None = None,
              callback: Callable[[dict], None] | None = None,
-             should_stop: Callable[[], bool] | None = None,
+             should_stop: Callable[[], bool] | None = None, gradient: str | None = None,
              wrap_objective: Callable[[Callable], Callable] | None = None) -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
 
@@ -534,6 +565,8 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
       robustness_weight: ``w`` in seconds (default: the task's).
       callback: receives each history entry as it is made.
       should_stop: polled before each iteration; ``True`` stops early.
+      gradient: ``"reverse"`` or ``"forward"`` (default: the task's); both
+        give the same gradient to rounding.
       wrap_objective: optional ``f -> f'`` applied to the compiled
         ``objective(u) -> (loss, aux, grad)`` (for tests: inject failures).
 
@@ -552,7 +585,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
     fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
-    _, value_and_grad = _compiled(_system_key(system), horizon, keys, task.gradient)
+    _, value_and_grad = _compiled(_system_key(system), horizon, keys, gradient or task.gradient)
 
     def objective(u):
         return value_and_grad(u, fixed, x0s, weight)

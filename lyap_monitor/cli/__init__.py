@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-SUBCOMMANDS = ("spectrum",)
+SUBCOMMANDS = ("spectrum", "optimize")
 
 
 class UsageError(Exception):

@@ -1,0 +1,145 @@
+"""``lyap optimize <system>``: co-optimise parameters for task cost and robustness.
+
+Writes ``DIR/results.json`` (``nominal``, ``optimized``: params, cost,
+robustness [1/s], robustness_per_step [1/step], metrics; ``history``; the
+settings) and PNG figures in ``DIR``; ``--json`` also prints the results.  A
+plain-text progress bar goes to stderr.  The loss and its units are defined in
+`lyap_monitor.optimize`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from lyap_monitor import optimize as opt
+from lyap_monitor.cli import UsageError
+from lyap_monitor.cli.common import load_params, load_system, print_json, to_jsonable
+
+# Per-system CLI defaults: iterations, Adam learning rate, starts.
+DEFAULTS = {
+    "manipulator": {"iterations": 30, "learning_rate": 0.2, "n_starts": 1},
+    "quadruped": {"iterations": 15, "learning_rate": 0.05, "n_starts": 1},
+    "oscillator": {"iterations": 30, "learning_rate": 0.1, "n_starts": 1},
+    "vanderpol": {"iterations": 30, "learning_rate": 0.1, "n_starts": 1},
+}
+N_FIGURE_TRAJECTORIES = 100
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("optimize", help="co-optimise gains and hardware for task cost + robustness",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("system", help=f"one of: {', '.join(opt.TASKS)}")
+    p.add_argument("--iterations", type=int, default=None, help="Adam iterations (default: per system)")
+    p.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default: per system)")
+    p.add_argument("--horizon-steps", type=int, default=None, help="rollout length (default: the system's)")
+    p.add_argument("--n-starts", type=int, default=None, help="initial states in the loss (x0 + random)")
+    p.add_argument("--robustness-weight", type=float, default=None,
+                   help="w [s] in loss = cost + w * L_lambda[1/s] (default: the task's)")
+    p.add_argument("--keys", default=None, help="comma-separated parameters to optimise (default: all)")
+    p.add_argument("--params", default=None, help="YAML/JSON file of starting parameter overrides")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random initial states")
+    p.add_argument("--out", default="optimize_out", help="output directory (results.json, PNGs)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--json", action="store_true", help="print the results JSON on stdout")
+    p.set_defaults(func=run)
+
+
+class ProgressBar:
+    """``[#####.....] 5/10 loss=... L=... 1/s`` on one rewritten stderr line."""
+
+    def __init__(self, total: int, stream=sys.stderr, width: int = 30):
+        self.total, self.stream, self.width = total, stream, width
+        self.start = time.monotonic()
+
+    def __call__(self, entry: dict) -> None:
+        done = entry["iteration"]
+        filled = int(self.width * done / max(self.total, 1))
+        bar = "#" * filled + "." * (self.width - filled)
+        mark = "" if entry["accepted"] else f" ({entry['reason']})"
+        self.stream.write(f"\r[{bar}] {done}/{self.total} loss={entry['loss']:.4g} "
+                          f"cost={entry['cost']:.4g} L={entry['robustness']:.4g} 1/s "
+                          f"{time.monotonic() - self.start:.0f}s{mark}   ")
+        if done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _evaluation_json(e: opt.Evaluation) -> dict:
+    return {"params": e.params, "loss": e.loss, "cost": e.cost, "robustness": e.robustness,
+            "robustness_per_step": e.robustness_per_step, "metrics": e.metrics}
+
+
+def results_json(system, result: opt.OptimizationResult, settings: dict) -> dict:
+    """The JSON document written to results.json (numpy converted to lists)."""
+    return to_jsonable({
+        "system": system.name, "dt": system.dt, "status": result.status,
+        "cost_definition": opt.task_description(system),
+        "nominal": _evaluation_json(result.nominal),
+        "optimized": _evaluation_json(result.optimized),
+        "robustness_per_step": {"nominal": result.nominal.robustness_per_step,
+                                "optimized": result.optimized.robustness_per_step},
+        "history": result.history, "settings": settings,
+    })
+
+
+def table(system, result: opt.OptimizationResult) -> str:
+    """The paper's Table layout: parameters, cost and L_λ (both units), nominal vs optimised."""
+    rows = [f"| Parameter | Nominal | Optimized |", "|---|---|---|"]
+    for key in system.params:
+        spec = system.param_specs[key]
+        fmt = lambda v: "(" + ", ".join(f"{x:.3g}" for x in np.atleast_1d(v)) + ")"  # noqa: E731
+        rows.append(f"| {key} [{spec.unit}] | {fmt(result.nominal.params[key])} | "
+                    f"{fmt(result.optimized.params[key])} |")
+    n, o = result.nominal, result.optimized
+    rows.append(f"| **Cost** | {n.cost:.4g} | {o.cost:.4g} |")
+    rows.append(f"| **L_λ [1/s]** | {n.robustness:.4g} | {o.robustness:.4g} |")
+    rows.append(f"| **L_λ [1/step]** | {n.robustness_per_step:.3e} | {o.robustness_per_step:.3e} |")
+    for key in n.metrics:
+        rows.append(f"| {key} | {n.metrics[key]:.4g} | {o.metrics.get(key, float('nan')):.4g} |")
+    return "\n".join(rows)
+
+
+def run(args) -> int:
+    if args.system not in opt.TASKS:
+        raise UsageError(f"no optimisation task for {args.system!r}; choose one of {', '.join(opt.TASKS)}")
+    system = load_system(args.system)
+    params0 = load_params(system, args.params)
+    defaults = DEFAULTS[args.system]
+    iterations = defaults["iterations"] if args.iterations is None else args.iterations
+    lr = defaults["learning_rate"] if args.learning_rate is None else args.learning_rate
+    n_starts = defaults["n_starts"] if args.n_starts is None else args.n_starts
+    keys = None if args.keys is None else [k.strip() for k in args.keys.split(",") if k.strip()]
+    if iterations < 0 or not lr > 0 or n_starts < 1:
+        raise UsageError("need --iterations >= 0, --learning-rate > 0 and --n-starts >= 1")
+    if args.horizon_steps is not None and args.horizon_steps < 1:
+        raise UsageError(f"--horizon-steps must be >= 1; got {args.horizon_steps}")
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"{system.name}: compiling the loss gradient (once), then {iterations} Adam iterations",
+          file=sys.stderr)
+    started = time.monotonic()
+    result = opt.optimize(system, params0, iterations=iterations, learning_rate=lr,
+                          horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
+                          n_starts=n_starts, robustness_weight=args.robustness_weight,
+                          callback=ProgressBar(iterations))
+    settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
+                "horizon_steps": args.horizon_steps or system.default_steps, "keys": keys,
+                "robustness_weight": args.robustness_weight or opt.default_weight(system),
+                "wall_s": time.monotonic() - started}
+    doc = results_json(system, result, settings)
+    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    if not args.no_figures:
+        from lyap_monitor.cli import optimize_figures
+        optimize_figures.write_all(system, result, out, seed=args.seed, n=N_FIGURE_TRAJECTORIES)
+    if args.json:
+        print_json(doc)
+    else:
+        print(f"{system.name}: {result.status}; cost = {opt.task_description(system)}")
+        print(table(system, result))
+        print(f"results in {out}/results.json")
+    return 0 if not result.status.startswith("failed") else 1

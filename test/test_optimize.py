@@ -1,0 +1,245 @@
+"""Tests of lyap_monitor.optimize and ``lyap optimize``.
+
+The loop's behaviour (descent, feasibility, rejection, reproducibility) is
+tested on the damped oscillator, whose L_λ is exact (−2ζω per second); the
+gradient against finite differences on a short manipulator rollout.
+"""
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import lyap_monitor  # noqa: F401  (float64, XLA flags)
+from lyap_monitor import optimize as opt
+from lyap_monitor import systems
+from lyap_monitor.cli import main as lyap_main
+
+OSC_HORIZON = 200
+
+
+@pytest.fixture(scope="module")
+def osc():
+    return systems.get("oscillator")
+
+
+def _within_bounds(system, params):
+    for key, value in params.items():
+        spec = system.param_specs[key]
+        value = np.asarray(value)
+        if np.any(value <= spec.lower) or np.any(value >= spec.upper):
+            return False
+    return True
+
+
+# --------------------------------------------------------------------------- box map
+
+def test_box_map_round_trip_and_strict_bounds(osc):
+    params = {"omega": np.array(3.0), "zeta": np.array(0.2)}
+    u = opt.to_unconstrained(osc, params, ["omega", "zeta"])
+    back = opt.from_unconstrained(osc, {k: jnp.asarray(v) for k, v in u.items()})
+    for key in params:
+        np.testing.assert_allclose(back[key], params[key], rtol=1e-12)
+    extreme = opt.from_unconstrained(osc, {"omega": jnp.array(-50.0), "zeta": jnp.array(50.0)})
+    assert 0.0 < float(extreme["omega"]) < 1e-15 * 1e3 + 1e-12
+    assert float(extreme["zeta"]) <= 0.999
+
+
+# --------------------------------------------------------------------------- loss terms
+
+def test_oscillator_robustness_is_exact(osc):
+    """L_λ over any rollout of the linear oscillator is exactly −2ζω per second."""
+    ev = opt.evaluate(osc, {"omega": 3.0, "zeta": 0.25}, horizon_steps=OSC_HORIZON)
+    assert ev.robustness == pytest.approx(-2 * 0.25 * 3.0, rel=1e-10)
+    assert ev.robustness_per_step == pytest.approx(-2 * 0.25 * 3.0 * osc.dt, rel=1e-10)
+    assert ev.loss == pytest.approx(ev.cost + opt.default_weight(osc) * ev.robustness, rel=1e-12)
+    # The cost is mean |x_i|² over x_1..x_N of the exact flow.
+    states = opt.simulate(osc, ev.params, np.asarray(osc.x0)[None], OSC_HORIZON)[0]
+    assert ev.cost == pytest.approx(np.mean(np.sum(states[1:] ** 2, axis=1)), rel=1e-12)
+
+
+def test_initial_states_seeded(osc):
+    a = opt.initial_states(osc, 4, seed=3)
+    b = opt.initial_states(osc, 4, seed=3)
+    c = opt.initial_states(osc, 4, seed=4)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a[0], osc.x0)
+    assert not np.allclose(a[1:], c[1:])
+    assert np.all(np.abs(a - osc.x0) <= 0.5)
+
+
+# --------------------------------------------------------------------------- the loop
+
+def _run_osc(osc, **kw):
+    args = dict(iterations=8, learning_rate=0.1, horizon_steps=OSC_HORIZON, n_starts=3, seed=1)
+    args.update(kw)
+    return opt.optimize(osc, **args)
+
+
+def test_short_optimisation_lowers_loss_and_stays_feasible(osc):
+    seen = []
+    result = _run_osc(osc, callback=seen.append)
+    assert result.status == "improved"
+    assert result.optimized.loss < result.nominal.loss - 0.1
+    assert seen == result.history and len(seen) == 9
+    assert all(h["accepted"] for h in result.history)
+    assert result.optimized.loss == min(h["loss"] for h in result.history)
+    for h in result.history:
+        assert _within_bounds(osc, h["params"])
+    assert _within_bounds(osc, result.optimized.params)
+    # The optimized Evaluation is consistent with a fresh evaluation of its parameters.
+    x0s = opt.initial_states(osc, 3, seed=1)
+    fresh = opt.evaluate(osc, result.optimized.params, horizon_steps=OSC_HORIZON, x0s=x0s)
+    assert fresh.loss == pytest.approx(result.optimized.loss, rel=1e-9)
+
+
+def test_only_selected_keys_move(osc):
+    result = _run_osc(osc, keys=["zeta"], iterations=3)
+    assert float(result.optimized.params["omega"]) == 2.0
+    assert float(result.optimized.params["zeta"]) != pytest.approx(0.1, abs=1e-6)
+
+
+def test_seeded_runs_are_reproducible(osc):
+    a = _run_osc(osc, seed=5)
+    b = _run_osc(osc, seed=5)
+    c = _run_osc(osc, seed=6)
+    assert a.history == b.history
+    assert a.history != c.history
+
+
+def _inject(at_call: int, what: str):
+    """Wrap an objective so that its ``at_call``-th call returns a NaN loss or gradient."""
+    def wrap(objective):
+        calls = []
+
+        def wrapped(u):
+            calls.append(1)
+            loss, aux, grad = objective(u)
+            if len(calls) == at_call:
+                if what == "grad":
+                    grad = {k: v * jnp.nan for k, v in grad.items()}
+                else:
+                    loss = loss * jnp.nan
+            return loss, aux, grad
+        return wrapped
+    return wrap
+
+
+@pytest.mark.parametrize("what", ["grad", "loss"])
+def test_non_finite_step_is_rejected_and_not_applied(osc, what):
+    result = _run_osc(osc, iterations=5, wrap_objective=_inject(3, what))  # call 3 = iteration 2
+    h = result.history
+    assert [e["accepted"] for e in h] == [True, True, False, True, True, True]
+    assert h[2]["reason"] == f"rejected: {'gradient' if what == 'grad' else 'loss'} not finite"
+    # Nothing was applied: the next proposal starts from iteration 1's point with
+    # Adam's unchanged update halved, u3 - u1 = (u2 - u1) / 2 in the box-mapped space.
+    u = [opt.to_unconstrained(osc, h[i]["params"], ["omega", "zeta"]) for i in (1, 2, 3)]
+    for key in ("omega", "zeta"):
+        np.testing.assert_allclose(u[2][key] - u[0][key], 0.5 * (u[1][key] - u[0][key]), rtol=1e-7)
+    assert np.isfinite(result.optimized.loss) and result.status == "improved"
+
+
+def test_non_finite_nominal_fails_cleanly(osc):
+    result = _run_osc(osc, iterations=3, wrap_objective=_inject(1, "loss"))
+    assert result.status == "failed: nominal loss not finite"
+    assert len(result.history) == 1 and not result.history[0]["accepted"]
+
+
+def test_should_stop_ends_early(osc):
+    result = _run_osc(osc, iterations=10, should_stop=lambda: True)
+    assert len(result.history) == 1
+
+
+def test_bad_arguments(osc):
+    with pytest.raises(ValueError, match="keys"):
+        opt.optimize(osc, iterations=1, learning_rate=0.1, keys=["nope"], horizon_steps=10)
+    with pytest.raises(ValueError, match="no optimisation task"):
+        opt.evaluate(systems.get("lorenz"))
+
+
+# --------------------------------------------------------------------------- CLI
+
+def test_cli_writes_results(osc, tmp_path, capsys):
+    rc = lyap_main(["optimize", "oscillator", "--iterations", "3", "--horizon-steps", str(OSC_HORIZON),
+                    "--out", str(tmp_path), "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert out == saved
+    for key in ("nominal", "optimized", "robustness_per_step", "history"):
+        assert key in saved
+    assert saved["nominal"]["robustness"] == pytest.approx(-0.4, rel=1e-9)
+    assert saved["robustness_per_step"]["nominal"] == pytest.approx(-0.4 * osc.dt, rel=1e-9)
+    assert len(saved["history"]) == 4
+    assert (tmp_path / "cost.png").stat().st_size > 1000
+
+
+def test_cli_rejects_system_without_task(tmp_path, capsys):
+    assert lyap_main(["optimize", "lorenz", "--out", str(tmp_path)]) == 2
+    assert "no optimisation task" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- manipulator
+
+ARM_HORIZON = 100
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return systems.get("manipulator")
+
+
+def test_arm_end_effector_matches_mujoco_site(arm):
+    params = {"L": np.array([0.8, 0.4]), "m": np.array([0.5, 0.5])}
+    model = arm.robot.mj_model_for({**arm.params, **params})
+    data = mujoco.MjData(model)
+    for q in ([0.3, -1.1], [2.0, 0.5], [-0.7, 2.9]):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        ee = opt.arm_end_effector(jnp.array([*q, 0.0, 0.0]), params)
+        np.testing.assert_allclose(ee, data.site("ee").xpos[:2], atol=1e-12)
+
+
+def test_arm_gradient_matches_central_differences(arm):
+    """d loss / d u (all 10 box-mapped parameters) vs central differences, rel. err ≤ 1e-4."""
+    keys = tuple(sorted(arm.params))
+    _, value_and_grad = opt._compiled(opt._system_key(arm), ARM_HORIZON, keys, "forward")
+    x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
+    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, arm.params, keys).items()}
+    weight = opt.default_weight(arm)
+    loss, aux, grad = value_and_grad(u0, {}, x0s, weight)
+    assert np.isfinite(float(loss)) and float(aux["robustness"]) < 0
+    h = 1e-5
+    for key in keys:
+        for j in range(2):
+            plus = {k: v.at[j].add(h) if k == key else v for k, v in u0.items()}
+            minus = {k: v.at[j].add(-h) if k == key else v for k, v in u0.items()}
+            fd = (float(value_and_grad(plus, {}, x0s, weight)[0])
+                  - float(value_and_grad(minus, {}, x0s, weight)[0])) / (2 * h)
+            g = float(grad[key][j])
+            assert abs(g - fd) <= 1e-4 * max(abs(g), 1e-3), (key, j, g, fd)
+
+
+def test_arm_short_codesign_improves_and_stays_feasible(arm):
+    result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON,
+                          n_starts=2, gradient="forward")
+    assert result.status == "improved"
+    assert result.optimized.loss < result.nominal.loss
+    assert all(h["accepted"] for h in result.history)
+    for h in result.history:
+        assert _within_bounds(arm, h["params"])
+    assert set(result.optimized.params) == set(arm.params)
+
+
+@pytest.mark.slow
+def test_arm_reverse_mode_matches_forward_mode(arm):
+    keys = tuple(sorted(arm.params))
+    x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
+    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, arm.params, keys).items()}
+    grads = [opt._compiled(opt._system_key(arm), ARM_HORIZON, keys, mode)[1](
+        u0, {}, x0s, opt.default_weight(arm))[2] for mode in ("forward", "reverse")]
+    for key in keys:
+        np.testing.assert_allclose(grads[1][key], grads[0][key], rtol=1e-8)
