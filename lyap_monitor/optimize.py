@@ -21,7 +21,8 @@ each task documents its default.  ``cost`` is task-specific (see `TASKS`):
 * ``manipulator``: time-averaged squared end-effector distance to the target
   ``x_ref = (0.7, 0.7)`` m, ``mean_{s,i=1..N} |p(x_i) − x_ref|²`` [m²], where
   ``p`` is the end-effector position of the two-link arm with the current
-  link lengths.  Default ``w = 0.05`` s.
+  link lengths.  Default ``w = dt = 1e-3`` s: the loss adds L_λ per step,
+  the unit of the paper's Table.
 * ``quadruped``: ``(v̄_y − 0.4)² + mean_i (z_i − 0.3)²`` with ``v̄_y`` the mean
   forward velocity over the rollout (base displacement along +y / duration,
   m/s) and ``z_i`` the base height [m]; default ``w = 1`` s (the issue's
@@ -54,7 +55,11 @@ Parameters and initial states are traced inputs: one compilation per
 The Adam loop (`descend`)
 -------------------------
 Each iteration proposes ``u + s · adam_update(g)``.  A proposal whose loss or
-gradient is not finite is rejected: nothing is applied, Adam's state is kept,
+gradient is not finite, or whose rollout has a step with ``det dΦ ≤ 0``, is
+rejected.  (The flow of an ODE has ``det = exp(∫ tr A) > 0`` (Liouville); a
+step map that reverses orientation means the time step no longer resolves
+the dynamics, and its ``log|det|`` → −∞ near the sign change would reward
+exactly that.)  On rejection nothing is applied, Adam's state is kept,
 and the step scale ``s`` is halved for the next proposal (it returns to 1 after
 an accepted step).  The best accepted point is returned.  Everything is
 deterministic given ``seed``, which only picks the random extra initial
@@ -153,7 +158,7 @@ def _task_for(system: System) -> Task:
         return Task(
             cost=_manipulator_cost,
             description="time-averaged squared end-effector distance to x_ref=(0.7, 0.7) m [m^2]",
-            robustness_weight=0.05, gradient="reverse",
+            robustness_weight=1e-3, gradient="reverse",
             start_spread=lambda s: np.concatenate([np.full(2, 1.0), np.full(2, 1.0)]))
     if name == "quadruped":
         return Task(
@@ -284,7 +289,7 @@ def from_unconstrained(system: System, u: Mapping[str, jax.Array]):
 # ---------------------------------------------------------------------------
 
 def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint: bool = True):
-    """States ``x_1..x_N`` ``(N, n)`` and ``log|det dΦ(x_i)|`` for i=0..N-1 ``(N,)``.
+    """States ``x_1..x_N`` ``(N, n)``, ``log|det dΦ(x_i)|`` and ``sign det dΦ(x_i)``, i=0..N-1 ``(N,)``.
 
     Each step is wrapped in `jax.checkpoint` (when ``checkpoint``) so that a
     reverse-mode gradient stores only the states.
@@ -292,29 +297,33 @@ def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint:
     def body(x, _):
         step = lambda y: system.step(y, params)  # noqa: E731
         jac = tangent_jacobian(step, x, system.retract, system.difference)
-        _, logdet = jnp.linalg.slogdet(jac)
+        sign, logdet = jnp.linalg.slogdet(jac)
         x_next = step(x)
-        return x_next, (x_next, logdet)
+        return x_next, (x_next, logdet, sign)
 
     if checkpoint:
         body = jax.checkpoint(body)
-    _, (states, logdets) = jax.lax.scan(body, x0, None, length=horizon_steps)
-    return states, logdets
+    _, (states, logdets, signs) = jax.lax.scan(body, x0, None, length=horizon_steps)
+    return states, logdets, signs
 
 
 def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, weight):
-    """``(loss, aux)`` averaged over the starts ``x0s (S, n)``; aux holds cost, L_λ, metrics."""
+    """``(loss, aux)`` averaged over the starts ``x0s (S, n)``.
+
+    ``aux``: ``cost``, ``robustness`` (L_λ [1/s]), ``n_flipped`` (steps with
+    ``det dΦ ≤ 0``, all starts) and the task's ``metrics``.
+    """
     def one(x0):
-        states, logdets = rollout_terms(system, params, x0, horizon_steps)
+        states, logdets, signs = rollout_terms(system, params, x0, horizon_steps)
         cost, metrics = task.cost(x0, states, params, system.dt)
-        return cost, jnp.mean(logdets) / system.dt, metrics
+        return cost, jnp.mean(logdets) / system.dt, jnp.sum(signs <= 0), metrics
 
     if task.batch == "vmap":
-        costs, lams, metrics = jax.vmap(one)(x0s)
+        costs, lams, flipped, metrics = jax.vmap(one)(x0s)
     else:
-        costs, lams, metrics = jax.lax.map(one, x0s)
+        costs, lams, flipped, metrics = jax.lax.map(one, x0s)
     cost, lam = jnp.mean(costs), jnp.mean(lams)
-    aux = {"cost": cost, "robustness": lam,
+    aux = {"cost": cost, "robustness": lam, "n_flipped": jnp.sum(flipped),
            "metrics": jax.tree_util.tree_map(jnp.mean, metrics)}
     return cost + weight * lam, aux
 
@@ -483,7 +492,10 @@ class Descent(NamedTuple):
 def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
             callback: Callable[[dict], None] | None = None,
             should_stop: Callable[[], bool] | None = None, describe: Callable | None = None):
-    """Adam on ``objective(u) -> (loss, aux, grad)`` with rejection of non-finite steps.
+    """Adam on ``objective(u) -> (loss, aux, grad)`` with rejection of invalid steps.
+
+    ``aux`` holds ``cost``, ``robustness`` and optionally ``n_flipped`` (see
+    `_loss_terms`); invalid means a non-finite loss or gradient or ``n_flipped > 0``.
 
     Args:
       objective: any function of the unconstrained pytree ``u``; tests can wrap
@@ -505,7 +517,8 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
 
     def record(iteration, u, loss, aux, grad, accepted, reason):
         entry = {"iteration": iteration, "loss": float(loss), "cost": float(aux["cost"]),
-                 "robustness": float(aux["robustness"]), "grad_norm": _grad_norm(grad),
+                 "robustness": float(aux["robustness"]), "n_flipped": int(aux.get("n_flipped", 0)),
+                 "grad_norm": _grad_norm(grad),
                  "accepted": bool(accepted), "reason": reason, **describe(u, loss, aux)}
         history.append(entry)
         if callback is not None:
@@ -518,6 +531,10 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
     if not _finite_tree(grad):
         record(0, u0, loss, aux, grad, False, "nominal gradient not finite")
         return Descent(history, u0, float(loss), aux, float(loss), aux, "nominal gradient not finite")
+    if int(aux.get("n_flipped", 0)) > 0:
+        reason = f"nominal rollout has det dPhi <= 0 at {int(aux['n_flipped'])} steps"
+        record(0, u0, loss, aux, grad, False, reason)
+        return Descent(history, u0, float(loss), aux, float(loss), aux, reason)
     record(0, u0, loss, aux, grad, True, "nominal")
     u, opt_state = u0, optimizer.init(u0)
     best = (u0, float(loss), aux)
@@ -532,6 +549,8 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
             reason = "rejected: loss not finite"
         elif not _finite_tree(p_grad):
             reason = "rejected: gradient not finite"
+        elif int(p_aux.get("n_flipped", 0)) > 0:
+            reason = f"rejected: det dPhi <= 0 at {int(p_aux['n_flipped'])} steps"
         else:
             reason = "accepted"
         accepted = reason == "accepted"

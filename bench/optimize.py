@@ -1,0 +1,114 @@
+"""Benchmark of the co-optimisation loop (lyap_monitor.optimize) on this machine.
+
+For each system, in its own subprocess (so that peak RSS is per system):
+compile time of the loss gradient, seconds per Adam iteration (min / median;
+one iteration = one loss + gradient evaluation at the proposal), peak RSS,
+and the nominal -> optimised cost and L_λ.  Writes a markdown table to
+docs/bench_optimize.md (or --out) and prints it.
+
+    .venv/bin/python bench/optimize.py [--systems manipulator quadruped] [--iterations 10]
+
+Compile time = wall time of iteration 0 (compilation + one evaluation) minus
+the median iteration time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+# Per system: settings of the timed run (the CLI defaults unless stated).
+SETTINGS = {
+    "manipulator": {"learning_rate": 0.2, "horizon_steps": 2000, "n_starts": 1},
+    "quadruped": {"learning_rate": 0.05, "horizon_steps": None, "n_starts": 1},
+}
+
+
+def measure(name: str, iterations: int) -> dict:
+    """Run `optimize` once for ``name`` and time it (called in a subprocess)."""
+    import lyap_monitor  # noqa: F401
+    from lyap_monitor import optimize, systems
+
+    system = systems.get(name)
+    settings = SETTINGS[name]
+    stamps = [time.perf_counter()]
+    result = optimize.optimize(system, iterations=iterations, learning_rate=settings["learning_rate"],
+                               horizon_steps=settings["horizon_steps"], n_starts=settings["n_starts"],
+                               callback=lambda entry: stamps.append(time.perf_counter()))
+    durations = [b - a for a, b in zip(stamps, stamps[1:])]
+    per_iter = sorted(durations[1:]) or [float("nan")]
+    median = per_iter[len(per_iter) // 2]
+    horizon = settings["horizon_steps"] or system.default_steps
+    return {
+        "system": name, "horizon_steps": horizon, "dt": system.dt, "n_starts": settings["n_starts"],
+        "iterations": len(durations) - 1, "compile_s": durations[0] - median,
+        "iter_min_s": per_iter[0], "iter_median_s": median,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "gradient": optimize._task_for(system).gradient, "status": result.status,
+        "cost": [result.nominal.cost, result.optimized.cost],
+        "robustness": [result.nominal.robustness, result.optimized.robustness],
+    }
+
+
+def versions() -> str:
+    import jax
+    import mujoco
+    import optax
+    from importlib.metadata import version
+    return (f"python {platform.python_version()}, jax {jax.__version__}, mujoco {mujoco.__version__}, "
+            f"mujoco-mjx {version('mujoco-mjx')}, optax {optax.__version__}, "
+            f"{platform.machine()} CPU x{__import__('os').cpu_count()}")
+
+
+def markdown(rows: list[dict], command: str) -> str:
+    lines = [
+        "# Co-optimisation benchmark", "",
+        f"Command: `{command}`", "",
+        f"Versions: {versions()}", "",
+        "| system | horizon [steps] | dt [s] | starts | gradient | compile [s] | s/iteration min | "
+        "s/iteration median | peak RSS [MB] | cost nominal -> optimised | L_λ [1/s] nominal -> optimised |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['system']} | {r['horizon_steps']} | {r['dt']:g} | {r['n_starts']} | {r['gradient']} | "
+            f"{r['compile_s']:.1f} | {r['iter_min_s']:.2f} | {r['iter_median_s']:.2f} | "
+            f"{r['peak_rss_mb']:.0f} | {r['cost'][0]:.4g} -> {r['cost'][1]:.4g} | "
+            f"{r['robustness'][0]:.4g} -> {r['robustness'][1]:.4g} |")
+    lines += ["", "One iteration = one loss + gradient evaluation of an Adam proposal over the whole "
+              "rollout. Compile = iteration 0 minus the median iteration. Timings on a shared 2-core "
+              "CPU with other jobs running; treat them as indicative.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--systems", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--out", default="docs/bench_optimize.md")
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one system, print JSON
+    args = parser.parse_args(argv)
+    if args.one:
+        print(json.dumps(measure(args.one, args.iterations)))
+        return 0
+    rows = []
+    for name in args.systems:
+        proc = subprocess.run([sys.executable, __file__, "--one", name, "--iterations", str(args.iterations)],
+                              capture_output=True, text=True, check=True)
+        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        print(json.dumps(rows[-1]), file=sys.stderr)
+    command = "python bench/optimize.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = markdown(rows, command.strip())
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(args.out).write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
