@@ -47,10 +47,10 @@ class NodeProcess:
     def __init__(self, executable: str, *ros_args: str, params: dict | None = None,
                  params_file: str | None = None):
         args = [str(BIN / executable), "--ros-args"]
-        for key, value in (params or {}).items():
-            args += ["-p", f"{key}:={_ros_literal(value)}"]
         if params_file:
             args += ["--params-file", params_file]
+        for key, value in (params or {}).items():  # after the file, so these win
+            args += ["-p", f"{key}:={_ros_literal(value)}"]
         args += list(ros_args)
         self.name = executable
         self._log = tempfile.NamedTemporaryFile("w+", prefix=f"{executable}-", suffix=".log", delete=False)
@@ -109,6 +109,7 @@ class Probe:
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
         self._thread.start()
         self._lock = threading.Lock()
+        self._subscriptions: list = []
 
     def collect(self, msg_type, topic: str, qos=10) -> list:
         """Subscribe; returns the list that incoming messages are appended to."""
@@ -117,8 +118,17 @@ class Probe:
         def on_msg(msg):
             with self._lock:
                 box.append(msg)
-        self.node.create_subscription(msg_type, topic, on_msg, qos)
+        self._subscriptions.append(self.node.create_subscription(msg_type, topic, on_msg, qos))
         return box
+
+    def sample(self, msg_type, topic: str, count: int, timeout: float, qos=10) -> list:
+        """Subscribe until ``count`` messages arrived, then unsubscribe; returns them."""
+        box = self.collect(msg_type, topic, qos)
+        try:
+            self.wait_for(lambda: len(box) >= count, timeout, f"{count} messages on {topic}")
+        finally:
+            self.node.destroy_subscription(self._subscriptions.pop())
+        return list(box)
 
     @staticmethod
     def wait_for(predicate: Callable[[], bool], timeout: float, what: str = "condition") -> float:

@@ -172,6 +172,7 @@ class Monitor(Node):
         self._latency_ms = float("nan")
         self._compute_ms = float("nan")
         self._estimate = None
+        self._lambda1 = float("nan")
         self._status = (DiagnosticStatus.STALE, "waiting for joint states")
 
         self._pub_spec = self.create_publisher(Float64MultiArray, "~/spectrum", 10)
@@ -357,11 +358,15 @@ class Monitor(Node):
             self._latency_ms = (time.perf_counter() - received) * 1e3
 
     def _publish(self, est: lyapunov.WindowEstimate) -> None:
+        # The core keeps Lyapunov index order (a short window may be out of order);
+        # the topics carry the values sorted descending, so λ1 is the largest.
+        window_desc = np.sort(est.exponents)[::-1]
         self._estimate = est
-        self._pub_spec.publish(spectrum_message(est.exponents))
-        self._pub_cum.publish(spectrum_message(est.cumulative))
+        self._lambda1 = float(window_desc[0])
+        self._pub_spec.publish(spectrum_message(window_desc))
+        self._pub_cum.publish(spectrum_message(np.sort(est.cumulative)[::-1]))
         self._pub_rob.publish(Float64(data=float(est.sum)))
-        self._status = diagnostic_level(float(est.sum), float(est.exponents[0]), self.thresholds)
+        self._status = diagnostic_level(float(est.sum), self._lambda1, self.thresholds)
         self._publish_diagnostics()
 
     def _diagnostics(self) -> DiagnosticStatus:
@@ -369,7 +374,7 @@ class Monitor(Node):
         level, message = self._status
         values = {
             "robustness": f"{est.sum:.6g}" if est else "nan",
-            "lambda1": f"{est.exponents[0]:.6g}" if est else "nan",
+            "lambda1": f"{self._lambda1:.6g}" if est else "nan",
             "cumulative_robustness": f"{est.cumulative_sum:.6g}" if est else "nan",
             "windows_computed": str(self._windows),
             "samples_received": str(self.received),

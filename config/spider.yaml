@@ -1,0 +1,31 @@
+# lyap_monitor settings for the spider (floating torso, 16 hinges, plane contact).
+# Load with --ros-args --params-file config/spider.yaml.  θ (kp, kd) defaults to the model's
+# nominal values; override them under simulator.ros__parameters (doubles).
+simulator:
+  ros__parameters:
+    robot: spider
+    backend: mujoco       # MuJoCo C is several times faster than MJX for one contact step on a CPU
+    realtime: true
+    perturb_scale: 0.2
+monitor:
+  ros__parameters:
+    robot: spider
+    window: 1000
+    hop: 100
+    transient: 200
+    backend: fd           # MuJoCo C finite differences: ~1 ms per 44x44 Jacobian vs ~7 ms MJX on a CPU
+    method: qr
+    param_source: simulator
+    simulator_node: simulator
+    warn_robustness: -1.0
+    error_robustness: 0.0
+    warn_lambda1: 0.5
+    error_lambda1: 5.0
+optimizer:
+  ros__parameters:
+    iterations: 10
+    horizon_s: 0.5
+    learning_rate: 0.05
+    simulator_node: simulator
+    timeout_s: 10.0
+    warm_up_robot: ""     # compile on the first call instead

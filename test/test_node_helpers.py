@@ -1,0 +1,225 @@
+"""Fast tests of the node layer's pure parts: conversions, parameters, estimator, diagnostics."""
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from rclpy.parameter import Parameter
+
+import lyap_monitor  # noqa: F401  (float64, XLA flag)
+from lyap_monitor import lyapunov, systems
+from lyap_monitor.nodes import conversions, params, window
+from lyap_monitor.nodes.monitor import diagnostic_level, spectrum_message
+
+# A free-floating torso with two hinges, so the layout has a free joint first.
+FLOATING_XML = """
+<mujoco>
+  <worldbody>
+    <body name="torso" pos="0 0 1">
+      <freejoint name="root"/>
+      <geom type="box" size=".2 .1 .05" mass="2"/>
+      <body name="leg_a" pos=".2 0 0">
+        <joint name="hip_a" type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -.3" size=".02" mass=".3"/>
+      </body>
+      <body name="leg_b" pos="-.2 0 0">
+        <joint name="hip_b" type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -.3" size=".02" mass=".3"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="hip_b" gear="2"/>
+    <motor joint="hip_a" gear="1"/>
+  </actuator>
+</mujoco>
+"""
+
+
+@pytest.fixture(scope="module")
+def floating():
+    model = mujoco.MjModel.from_xml_string(FLOATING_XML)
+    layout = conversions.layout_from_model(model, ("hip_a", "hip_b"), base_body="torso",
+                                           state_dim=model.nq + model.nv + 1)
+    return model, layout
+
+
+def random_state(rng, layout):
+    x = rng.normal(size=layout.state_dim)
+    q = rng.normal(size=4)
+    x[layout.base_qpos + 3:layout.base_qpos + 7] = q / np.linalg.norm(q)
+    return x
+
+
+def test_layout_of_floating_model(floating):
+    model, layout = floating
+    assert (layout.nq, layout.nv) == (9, 8)
+    assert layout.base_qpos == 0 and layout.base_qvel == 0
+    assert layout.qpos_index.tolist() == [7, 8] and layout.qvel_index.tolist() == [6, 7]
+    assert layout.has_clock and layout.floating_base
+    # effort = gear * ctrl of the actuator on that joint (actuators listed b, a)
+    np.testing.assert_array_equal(conversions.joint_efforts([3.0, 5.0], layout), [5.0, 6.0])
+
+
+def test_joint_state_round_trip_with_reordered_names(floating):
+    _, layout = floating
+    rng = np.random.default_rng(1)
+    x = random_state(rng, layout)
+    pos, vel = conversions.joint_fields(x, layout)
+    decoder = conversions.JointStateDecoder(layout)
+    out = np.zeros_like(x)
+    assert decoder.decode(["hip_b", "hip_a"], pos[::-1].tolist(), vel[::-1].tolist(), out) is None
+    np.testing.assert_array_equal(out[layout.qpos_index], x[layout.qpos_index])
+    np.testing.assert_array_equal(out[layout.nq + layout.qvel_index], x[layout.nq + layout.qvel_index])
+
+
+@pytest.mark.parametrize("names, pos, vel, reason", [
+    (["hip_a", "hip_c"], [0.0, 0.0], [0.0, 0.0], "names"),
+    (["hip_a"], [0.0], [0.0], "names"),
+    (["hip_a", "hip_a"], [0.0, 0.0], [0.0, 0.0], "names"),
+    (["hip_a", "hip_b"], [0.0], [0.0, 0.0], "length"),
+    (["hip_a", "hip_b"], [0.0, 0.0], [], "no_velocity"),
+    (["hip_a", "hip_b"], [0.0, math.nan], [0.0, 0.0], "non_finite"),
+    (["hip_a", "hip_b"], [0.0, 0.0], [math.inf, 0.0], "non_finite"),
+])
+def test_invalid_joint_states_are_rejected_with_reason(floating, names, pos, vel, reason):
+    _, layout = floating
+    out = np.zeros(layout.state_dim)
+    assert conversions.JointStateDecoder(layout).decode(names, pos, vel, out) == reason
+
+
+def test_odometry_round_trip_and_twist_frame(floating):
+    model, layout = floating
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x = random_state(rng, layout)
+        p, q_xyzw, lin, ang = conversions.odometry_fields(x, layout)
+        out = np.zeros_like(x)
+        assert conversions.write_base(p, q_xyzw, lin, ang, layout, out) is None
+        np.testing.assert_allclose(out[0:7], x[0:7], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(out[9:15], x[9:15], rtol=0, atol=1e-13)
+    # The convention against MuJoCo itself: integrating qvel for h moves the base by
+    # h * (world linear velocity), and rotates it by h * (body angular velocity).
+    x = random_state(rng, layout)
+    qpos, qvel, h = x[:9].copy(), x[9:17], 1e-7
+    mujoco.mj_integratePos(model, qpos, qvel, h)
+    _, _, lin_base, ang_base = conversions.odometry_fields(x, layout)
+    rot = conversions.quat_to_matrix(x[3:7])
+    np.testing.assert_allclose((qpos[0:3] - x[0:3]) / h, rot @ lin_base, rtol=1e-7, atol=1e-7)
+    omega = np.zeros(3)
+    mujoco.mju_quat2Vel(omega, _rel(x[3:7], qpos[3:7]), h)
+    np.testing.assert_allclose(omega, ang_base, rtol=1e-6, atol=1e-6)
+
+
+def _rel(q_from, q_to):
+    """Body-frame relative rotation q_from⁻¹ ⊗ q_to (MuJoCo order)."""
+    inv = np.zeros(4)
+    mujoco.mju_negQuat(inv, q_from)
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, inv, q_to)
+    return out
+
+
+def test_write_base_rejects_bad_quaternion_and_nan(floating):
+    _, layout = floating
+    out = np.zeros(layout.state_dim)
+    assert conversions.write_base([0, 0, 0], [0, 0, 0, 2.0], [0, 0, 0], [0, 0, 0], layout, out) == "quaternion"
+    assert conversions.write_base([0, 0, math.nan], [0, 0, 0, 1], [0, 0, 0], [0, 0, 0], layout, out) == "non_finite"
+
+
+def test_stamp_conversion_round_trip():
+    for t in (0.0, 0.001, 1.2345678919, 12345.000000001):
+        sec, ns = conversions.seconds_to_stamp(t)
+        assert 0 <= ns < 1_000_000_000
+        assert abs(conversions.stamp_to_seconds(sec, ns) - t) <= 0.5e-9 + 1e-12 * t
+
+
+def test_manipulator_layout():
+    system = systems.get("manipulator")
+    layout = conversions.layout_for(system)
+    assert layout.joint_names == system.robot.joint_names
+    assert not layout.floating_base and not layout.has_clock
+    x = np.array([0.1, 0.2, 0.3, 0.4])
+    pos, vel = conversions.joint_fields(x, layout)
+    np.testing.assert_array_equal(np.concatenate([pos, vel]), x)
+
+
+# --- parameters ------------------------------------------------------------
+
+def test_descriptors_carry_ranges_and_types():
+    spec_vec = systems.ParamSpec((2,), 0.0, 10.0, "N·m/rad", "stiffness", "gain")
+    spec_sc = systems.ParamSpec((), 0.5, 2.0, "Hz", "frequency", "gain")
+    d_vec, d_sc = params.robot_descriptor("Kp", spec_vec), params.robot_descriptor("F0", spec_sc)
+    assert d_vec.type == Parameter.Type.DOUBLE_ARRAY.value and not d_vec.floating_point_range
+    assert "[0.0, 10.0]" in d_vec.description and "N·m/rad" in d_vec.description
+    assert d_sc.type == Parameter.Type.DOUBLE.value
+    assert (d_sc.floating_point_range[0].from_value, d_sc.floating_point_range[0].to_value) == (0.5, 2.0)
+
+
+@pytest.mark.parametrize("param, fragment", [
+    (Parameter("Kp", value=[math.nan, 1.0]), "non-finite"),
+    (Parameter("Kd", value=[-1.0, 5.0]), "outside"),
+    (Parameter("Kp", value="high"), "expected double"),
+    (Parameter("Kp", value=[1.0, 2.0, 3.0]), "expected 2 values"),
+])
+def test_robot_updates_reject_with_reason(param, fragment):
+    system = systems.get("manipulator")
+    current = {k: np.asarray(v) for k, v in system.params.items()}
+    with pytest.raises(systems.ParameterError, match=fragment):
+        params.robot_updates(system, [Parameter("Kc", value=[2.0, 2.0]), param], current)
+
+
+def test_robot_updates_merge_into_current_values():
+    system = systems.get("manipulator")
+    current = {**{k: np.asarray(v) for k, v in system.params.items()}, "Kd": np.array([7.0, 8.0])}
+    new = params.robot_updates(system, [Parameter("Kp", value=[30.0, 31.0]),
+                                        Parameter("rate_hz", value=5.0)], current)
+    np.testing.assert_array_equal(new["Kp"], [30.0, 31.0])
+    np.testing.assert_array_equal(new["Kd"], [7.0, 8.0])  # untouched entries keep current values
+    assert "rate_hz" not in new
+
+
+# --- estimator and messages --------------------------------------------------
+
+def test_svd_window_matches_batch_estimator():
+    rng = np.random.default_rng(3)
+    jacs = np.eye(3) + 0.2 * rng.normal(size=(50, 3, 3))
+    dt, w = 0.01, 20
+    state = window.init("svd", 3, w)
+    for chunk in np.split(jacs, 5):
+        state, est = window.update(state, chunk, dt)
+    last = lyapunov.spectrum_from_jacobians(jacs[-w:], dt, method="svd")
+    full = lyapunov.spectrum_from_jacobians(jacs, dt, method="svd")
+    np.testing.assert_allclose(est.exponents, last.exponents, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(est.cumulative, full.exponents, rtol=1e-12, atol=1e-12)
+    # Σ log σ = log|det|: the sum is exact
+    np.testing.assert_allclose(est.cumulative_sum, lyapunov.log_det_sum(jacs, dt)[0], rtol=1e-10)
+
+
+def test_qr_window_of_linear_map_gives_log_moduli():
+    a = np.array([[0.9, 0.2], [0.0, 0.5]])
+    state = window.init("qr", 2, 100)
+    for _ in range(3):
+        state, est = window.update(state, np.repeat(a[None], 100, axis=0), 0.1)
+    np.testing.assert_allclose(est.exponents, np.log([0.9, 0.5]) / 0.1, rtol=1e-9)
+
+
+def test_spectrum_message_layout():
+    msg = spectrum_message(np.array([-1.0, -2.0, -3.0, -4.0]))
+    assert len(msg.layout.dim) == 1
+    dim = msg.layout.dim[0]
+    assert (dim.label, dim.size, dim.stride) == ("exponent_per_second", 4, 4)
+    assert list(msg.data) == [-1.0, -2.0, -3.0, -4.0]
+
+
+def test_diagnostic_levels_follow_thresholds():
+    th = {"warn_robustness": -1.0, "error_robustness": 0.0, "warn_lambda1": 0.0, "error_lambda1": 1.0}
+    assert diagnostic_level(-5.0, -0.5, th)[0] == DiagnosticStatus.OK
+    assert diagnostic_level(-0.5, -0.5, th)[0] == DiagnosticStatus.WARN
+    assert diagnostic_level(0.5, -0.5, th)[0] == DiagnosticStatus.ERROR
+    assert diagnostic_level(-5.0, 0.5, th)[0] == DiagnosticStatus.WARN
+    assert diagnostic_level(-5.0, 1.5, th)[0] == DiagnosticStatus.ERROR
+    assert diagnostic_level(math.nan, -0.5, th) == (DiagnosticStatus.ERROR, "estimate not finite")

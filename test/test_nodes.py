@@ -1,0 +1,179 @@
+"""End-to-end tests of the three nodes as separate processes over real DDS.
+
+One simulator + monitor + optimizer set (manipulator) is shared by the module
+on a private ROS domain.  Process start + JIT compile dominates the cost; the
+fixture prints the measured start-up times.
+"""
+from __future__ import annotations
+
+import json
+import os
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from ros_harness import NodeProcess, Probe, private_domain
+
+pytestmark = pytest.mark.ros
+
+STARTUP_TIMEOUT = 300.0  # s; three JIT compiles share two cores with other test runs
+MONITOR = dict(window=500, hop=100, transient=100)
+OPTIMIZER = dict(horizon_s=0.3, iterations=4, learning_rate=0.2, timeout_s=10.0)
+GAINS = ("Kp", "Kd", "Kc")
+JOINTS = ("q1", "q2")
+
+
+@pytest.fixture(scope="module")
+def ros():
+    private_domain()
+    procs = {
+        "simulator": NodeProcess("simulator"),
+        "monitor": NodeProcess("monitor", params=MONITOR),
+        "optimizer": NodeProcess("optimizer", params=OPTIMIZER),
+    }
+    probe = Probe()
+    box = {
+        "spectrum": probe.collect(Float64MultiArray, "/monitor/spectrum"),
+        "cumulative": probe.collect(Float64MultiArray, "/monitor/spectrum_cumulative"),
+        "robustness": probe.collect(Float64, "/monitor/robustness"),
+        "diagnostics": probe.collect(DiagnosticArray, "/diagnostics"),
+        "progress": probe.collect(String, "/optimizer/progress"),
+    }
+    try:
+        startup = {name: p.wait_for_log("ready", STARTUP_TIMEOUT) for name, p in procs.items()}
+        print(f"\nstart-up incl. JIT compile [s]: {startup}")
+        yield probe, procs, box
+    finally:
+        probe.close()
+        for p in procs.values():
+            p.stop()
+
+
+def monitor_status(box) -> DiagnosticStatus | None:
+    statuses = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "lyap_monitor: manipulator"]
+    return statuses[-1] if statuses else None
+
+
+def values_of(status: DiagnosticStatus) -> dict:
+    return {kv.key: kv.value for kv in status.values}
+
+
+def test_spectrum_robustness_and_diagnostics(ros):
+    probe, _, box = ros
+    waited = probe.wait_for(lambda: len(box["spectrum"]) >= 3 and len(box["robustness"]) >= 3, 60.0,
+                            "spectrum")
+    print(f"first spectra after {waited:.1f} s")
+    msg = box["spectrum"][-1]
+    dim = msg.layout.dim
+    assert len(dim) == 1 and (dim[0].label, dim[0].size, dim[0].stride) == ("exponent_per_second", 4, 4)
+    values = np.asarray(msg.data)
+    assert values.shape == (4,) and np.all(np.isfinite(values))
+    assert np.all(np.diff(values) <= 0), "exponents must be descending"
+    robustness = box["robustness"][-1].data
+    assert robustness < 0
+    # the published sum is the sum of the published window exponents
+    matched = [r.data for r in box["robustness"] if math.isclose(r.data, float(values.sum()), rel_tol=1e-9)]
+    assert matched
+    cum = box["cumulative"][-1]
+    assert cum.layout.dim[0].label == "exponent_per_second" and len(cum.data) == 4
+    probe.wait_for(lambda: monitor_status(box) is not None and monitor_status(box).level == DiagnosticStatus.OK,
+                   10.0, "OK diagnostics")
+    vals = values_of(monitor_status(box))
+    assert int(vals["windows_computed"]) >= 3
+    assert int(vals["samples_received"]) > 0
+    assert vals["backend"] == "mjx"
+    assert int(vals["rejected_non_finite"]) == 0 and int(vals["dropped_jacobians"]) == 0
+
+
+def test_joint_states_are_consecutive_steps(ros):
+    probe, _, box = ros
+    msgs = probe.sample(JointState, "/joint_states", 200, 20.0, qos_profile_sensor_data)
+    stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs])
+    steps = np.diff(stamps)
+    # best effort may lose a message now and then; most gaps are exactly one step of 1 ms
+    assert np.median(steps) == pytest.approx(1e-3, abs=1e-9)
+    assert tuple(msgs[-1].name) == JOINTS
+    assert len(msgs[-1].effort) == 2 and np.all(np.isfinite(msgs[-1].effort))
+
+
+BAD_SETS = [
+    ({"Kp": [math.nan, 20.0]}, "non-finite"),
+    ({"Kd": [-1.0, 5.0]}, "outside"),
+    ({"Kp": "stiff"}, "type"),
+    ({"Kc": [1.0, 1.0, 1.0]}, "expected 2 values"),
+]
+
+
+def test_invalid_parameters_are_rejected(ros):
+    probe, _, box = ros
+    before = probe.get_parameters("simulator", GAINS)
+    for values, fragment in BAD_SETS:
+        results = probe.set_parameters("simulator", values)
+        assert len(results) == 1 and not results[0].successful, values
+        assert fragment in results[0].reason, (values, results[0].reason)
+    # unknown name: undeclared parameters are refused
+    results = probe.set_parameters("simulator", {"bogus_gain": 1.0})
+    assert not results[0].successful
+    # a mixed batch (one valid, one invalid) is rejected whole
+    mixed = [Parameter("Kp", value=[30.0, 30.0]).to_parameter_msg(),
+             Parameter("Kd", value=[math.inf, 5.0]).to_parameter_msg()]
+    response = probe.call(SetParametersAtomically, "/simulator/set_parameters_atomically",
+                          SetParametersAtomically.Request(parameters=mixed))
+    assert not response.result.successful and "non-finite" in response.result.reason
+    # integer where a double array is declared
+    wrong = ParameterMsg(name="Kd", value=ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=3))
+    assert not probe.set_raw_parameters("simulator", [wrong])[0].successful
+    after = probe.get_parameters("simulator", GAINS)
+    for k in GAINS:
+        np.testing.assert_array_equal(np.asarray(after[k]), np.asarray(before[k]))
+    # and it keeps stepping
+    probe.sample(JointState, "/joint_states", 100, 10.0, qos_profile_sensor_data)
+
+
+def test_optimize_applies_better_gains(ros):
+    probe, _, box = ros
+    probe.wait_for(lambda: len(box["robustness"]) >= 5, 60.0, "robustness")
+    before_gains = probe.get_parameters("simulator", GAINS)
+    before = float(np.median([r.data for r in list(box["robustness"])[-5:]]))
+    start = time.monotonic()
+    response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=240.0)
+    elapsed = time.monotonic() - start
+    report = json.loads(response.message)
+    print(f"optimize took {elapsed:.1f} s: {report}")
+    assert response.success, report
+    assert report["status"] == "applied"
+    assert report["after"]["loss"] < report["before"]["loss"]
+    assert len(box["progress"]) >= 1 and "loss" in json.loads(box["progress"][-1].data)
+    applied = probe.get_parameters("simulator", GAINS)
+    for k in GAINS:
+        np.testing.assert_allclose(np.asarray(applied[k]), report["params"][k], rtol=0, atol=0)
+    assert any(np.any(np.asarray(applied[k]) != np.asarray(before_gains[k])) for k in GAINS)
+    # the monitor follows: after a full window under the new gains, robustness is more negative
+    n = len(box["robustness"])
+    probe.wait_for(lambda: len(box["robustness"]) >= n + 12, 30.0, "robustness after optimisation")
+    after = float(np.median([r.data for r in list(box["robustness"])[-5:]]))
+    print(f"monitor robustness before {before:.4f} 1/s, after {after:.4f} 1/s")
+    assert after < before
+
+
+def test_zz_clean_shutdown(ros):
+    """SIGTERM and a doubled SIGINT both end the nodes with status 0 (GUIDE §4)."""
+    _, procs, _ = ros
+    assert procs["optimizer"].stop(signal.SIGTERM) == 0, procs["optimizer"].log()
+    mon = procs["monitor"]
+    os.killpg(mon.proc.pid, signal.SIGINT)
+    os.killpg(mon.proc.pid, signal.SIGINT)
+    assert mon.stop(signal.SIGINT) == 0, mon.log()
+    assert procs["simulator"].stop(signal.SIGINT) == 0, procs["simulator"].log()
