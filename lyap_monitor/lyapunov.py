@@ -287,6 +287,22 @@ def _qr_fused(step_fn, params, x0, basis, n_steps, retract, difference):
     return x_final, basis, rows, valid
 
 
+def exponents_per_step(step_fn: Callable, x0, n_steps: int, *, params=None, retract=None,
+                       difference=None) -> tuple[jax.Array, jax.Array]:
+    """Traceable QR spectrum from ``x0``, for use inside ``vmap``/``shard_map``.
+
+    Returns:
+      ``(exponents_per_step (d,), n_valid ())``: per-step exponents in
+      Lyapunov index order (descending once converged; sort for display) and
+      the number of valid Jacobians.  Divide by dt for per second.
+    """
+    x0 = jnp.asarray(x0, dtype=jnp.float64)
+    d = x0.shape[0] if retract is None else difference(x0, x0).shape[0]
+    _, _, rows, valid = _qr_fused(step_fn, params, x0, jnp.eye(d), n_steps, retract, difference)
+    n_valid = valid.sum()
+    return rows.sum(axis=0) / jnp.maximum(n_valid, 1), n_valid
+
+
 @functools.partial(jax.jit, static_argnames=("step_fn", "n_steps", "retract", "difference"))
 def _jacobians_parallel(step_fn, params, x0, n_steps, retract, difference):
     """Algorithm 1, lines 2–6: rollout first, then every Jacobian at once (vmap)."""
