@@ -1,0 +1,129 @@
+"""Quadruped crawling along +y under the paper's sinusoidal gait (joint PD).
+
+Model (``assets/quadruped.xml``)
+--------------------------------
+Box torso (6 kg) on a free joint; legs FL, FR, RL, RR with a hip (HFE) and a
+knee (KFE) hinge about +x, positive swinging the distal segment forward (+y).
+8 actuated joints, nq = 15, nv = 14, tangent_dim = 28.  Only the 4 foot
+spheres and the torso touch the floor plane (pyramidal cone, μ = 1); Newton
+solver with 4 iterations and 4 line-search iterations.  Euler, timestep
+2 ms, 5 substeps per control period: dt = 10 ms per step of Φ; default
+horizon 1000 steps = 10 s.
+
+Gait and controller (the paper's)
+---------------------------------
+For each leg, with φ = δ for FL and RR and φ = 0 for FR and RL,
+
+    HFE_ref(t) = HFE_nom + A0 sin(2π F0 t + P0 + φ)
+    KFE_ref(t) = KFE_nom + A1 sin(2π F1 t + P1 + φ)
+    u = kp (q_ref(t) − q) + kd (q̇_ref(t) − q̇)        [N·m]
+
+with (HFE_nom, KFE_nom) = (0.7, −1.4) rad.  The control is held over the 5
+substeps of a period and evaluated at the period's start time t.
+
+The gait clock ``t`` [s] is the last entry of x = (qpos, qvel, t); step
+advances it by dt.  The map is autonomous on (x, t); t's trivial direction
+(exponent 0) is excluded from the tangent space (retract leaves it,
+difference ignores it).
+
+Baseline gait (``DEFAULT_PARAMS``): a trot (δ = π) at 1.5 Hz that crawls
+forward along +y; its measured speed and base height are in
+test/test_robots.py.  Initial state: base at 0.36 m, joints at the nominal
+posture, at rest, t = 0.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from lyap_monitor.systems import mjx_robot
+from lyap_monitor.systems.base import ParamSpec, System
+
+ASSET = "quadruped.xml"
+LEGS = ("FL", "FR", "RL", "RR")
+JOINT_NAMES = tuple(f"{leg}_{j}" for leg in LEGS for j in ("HFE", "KFE"))
+HFE_NOM, KFE_NOM = 0.7, -1.4  # [rad]
+Q_NOM = np.tile([HFE_NOM, KFE_NOM], 4)
+# 1 for the legs that get the extra phase δ (FL, RR), 0 for FR, RL; per joint.
+DELTA_MASK = np.repeat([1.0, 0.0, 0.0, 1.0], 2)
+HFE_MASK = np.tile([1.0, 0.0], 4)
+BASE_HEIGHT0 = 0.36  # [m]
+
+DEFAULT_PARAMS = {
+    "A0": np.asarray(0.3), "A1": np.asarray(0.3),
+    "F0": np.asarray(1.5), "F1": np.asarray(1.5),
+    "P0": np.asarray(0.0), "P1": np.asarray(-np.pi / 2),
+    "delta": np.asarray(np.pi),
+    "kp": np.asarray(60.0), "kd": np.asarray(1.5),
+}
+PARAM_SPECS = {
+    "A0": ParamSpec((), 0.0, 1.0, "rad", "HFE amplitude", "gain"),
+    "A1": ParamSpec((), 0.0, 1.0, "rad", "KFE amplitude", "gain"),
+    "F0": ParamSpec((), 0.0, 5.0, "Hz", "HFE frequency", "gain"),
+    "F1": ParamSpec((), 0.0, 5.0, "Hz", "KFE frequency", "gain"),
+    "P0": ParamSpec((), -2 * np.pi, 2 * np.pi, "rad", "HFE phase", "gain"),
+    "P1": ParamSpec((), -2 * np.pi, 2 * np.pi, "rad", "KFE phase", "gain"),
+    "delta": ParamSpec((), -2 * np.pi, 2 * np.pi, "rad", "extra phase of FL and RR", "gain"),
+    "kp": ParamSpec((), 0.0, 500.0, "N·m/rad", "joint stiffness, all 8 joints", "gain"),
+    "kd": ParamSpec((), 0.0, 15.0, "N·m·s/rad", "joint damping, all 8 joints", "gain"),
+}
+
+
+def reference(t, params):
+    """Joint reference (8,) [rad] and its time derivative (8,) [rad/s] at time t [s]."""
+    hfe = jnp.asarray(HFE_MASK)
+    phase_shift = jnp.asarray(DELTA_MASK) * params["delta"]
+    amp = hfe * params["A0"] + (1 - hfe) * params["A1"]
+    omega = 2 * jnp.pi * (hfe * params["F0"] + (1 - hfe) * params["F1"])
+    phase = hfe * params["P0"] + (1 - hfe) * params["P1"] + phase_shift
+    arg = omega * t + phase
+    return jnp.asarray(Q_NOM) + amp * jnp.sin(arg), amp * omega * jnp.cos(arg)
+
+
+def controller(x, params):
+    """Joint torques (8,) [N·m]: PD tracking of `reference` at the clock x[-1]."""
+    q, v, t = x[7:15], x[15 + 6:15 + 14], x[-1]
+    q_ref, v_ref = reference(t, params)
+    return params["kp"] * (q_ref - q) + params["kd"] * (v_ref - v)
+
+
+@functools.cache
+def _mj_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(mjx_robot.asset_path(ASSET))
+
+
+@functools.cache
+def _mjx_model() -> mjx.Model:
+    with jax.ensure_compile_time_eval():
+        return mjx.put_model(_mj_model())
+
+
+def _mjx_model_for(params) -> mjx.Model:
+    """No hardware parameters: the nominal mjx.Model whatever ``params``."""
+    return _mjx_model()
+
+
+def _mj_model_for(params) -> mujoco.MjModel:
+    """No hardware parameters: the nominal MjModel."""
+    return _mj_model()
+
+
+def initial_state() -> np.ndarray:
+    """x0 (30,): base at ``BASE_HEIGHT0``, upright, joints at ``Q_NOM``, at rest, t = 0."""
+    qpos = np.concatenate([[0.0, 0.0, BASE_HEIGHT0, 1.0, 0.0, 0.0, 0.0], Q_NOM])
+    return np.concatenate([qpos, np.zeros(14), [0.0]])
+
+
+def make() -> System:
+    """The quadruped `System` (see the module docstring)."""
+    return mjx_robot.build_robot(
+        name="quadruped",
+        summary="quadruped (8 joints + free base), sinusoidal trot along +y, dt=10 ms (2 ms x 5)",
+        mj_model=_mj_model(), joint_names=JOINT_NAMES, base_body="base", substeps=5, has_clock=True,
+        controller=controller, mj_model_for=_mj_model_for, mjx_model_for=_mjx_model_for,
+        x0=initial_state(), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=1000)

@@ -1,0 +1,97 @@
+"""Eight-legged spider dropped onto a plane under joint PD (the paper's gain study).
+
+Model (``assets/spider.xml``)
+-----------------------------
+Free-floating spherical torso (1 kg, r = 0.1 m) and 8 legs at 45° spacing,
+each with a hip and a knee hinge about the leg's tangential axis (positive =
+foot down); 16 actuated joints, nq = 23, nv = 22, tangent_dim = 44.  Contacts:
+only the 8 foot spheres and the torso sphere touch the floor plane (9
+sphere-plane pairs, pyramidal friction cone, μ = 1).  Solver: Newton with 4
+iterations and 4 line-search iterations — small to keep MJX Jacobians cheap;
+at rest it converges to well below the FD/MJX agreement tolerance.  Euler,
+timestep 4 ms, one timestep per control period: dt = 4 ms per step; default
+horizon 500 steps = 2 s.  Joint armature 0.02 kg·m² keeps the explicit PD
+damping stable for kd < 2·armature/timestep ≈ 10 N·m·s/rad (upper bound of
+``kd``: 8).
+
+Controller
+----------
+    u_j = kp (q_ref_j − q_j) − kd q̇_j      [N·m], all 16 joints,
+
+with the fixed posture q_ref = (hip 0.5 rad, knee 1.0 rad) on every leg and
+scalar gains ``kp`` [N·m/rad] and ``kd`` [N·m·s/rad] shared by all joints.
+
+Initial state x0: torso 1 m above the floor, upright, joints at q_ref, at rest
+(|ω| = 0 exactly — the case GUIDE §2 warns about; see `mjx_robot`).  It falls,
+lands after about 0.4 s and settles as the PD damping and the contacts
+dissipate energy.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from lyap_monitor.systems import mjx_robot
+from lyap_monitor.systems.base import ParamSpec, System
+
+ASSET = "spider.xml"
+N_LEGS = 8
+HIP_REF, KNEE_REF = 0.5, 1.0  # posture [rad]
+DROP_HEIGHT = 1.0  # [m], torso centre at t = 0
+JOINT_NAMES = tuple(f"{j}{k}" for k in range(N_LEGS) for j in ("hip", "knee"))
+Q_REF = np.tile([HIP_REF, KNEE_REF], N_LEGS)
+
+DEFAULT_PARAMS = {"kp": np.asarray(20.0), "kd": np.asarray(1.0)}
+PARAM_SPECS = {
+    "kp": ParamSpec((), 0.0, 200.0, "N·m/rad", "joint stiffness, shared by all 16 joints", "gain"),
+    "kd": ParamSpec((), 0.0, 8.0, "N·m·s/rad", "joint damping, shared by all 16 joints", "gain"),
+}
+
+
+def controller(x, params):
+    """Joint torques (16,) [N·m]: PD to the fixed posture ``Q_REF``."""
+    q = x[7:7 + 16]
+    v = x[23 + 6:23 + 22]
+    return params["kp"] * (jnp.asarray(Q_REF) - q) - params["kd"] * v
+
+
+@functools.cache
+def _mj_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(mjx_robot.asset_path(ASSET))
+
+
+@functools.cache
+def _mjx_model() -> mjx.Model:
+    with jax.ensure_compile_time_eval():
+        return mjx.put_model(_mj_model())
+
+
+def _mjx_model_for(params) -> mjx.Model:
+    """No hardware parameters: the nominal mjx.Model whatever ``params``."""
+    return _mjx_model()
+
+
+def _mj_model_for(params) -> mujoco.MjModel:
+    """No hardware parameters: the nominal MjModel."""
+    return _mj_model()
+
+
+def initial_state() -> np.ndarray:
+    """x0 (45,): torso at ``DROP_HEIGHT``, upright, joints at ``Q_REF``, at rest."""
+    qpos = np.concatenate([[0.0, 0.0, DROP_HEIGHT, 1.0, 0.0, 0.0, 0.0], Q_REF])
+    return np.concatenate([qpos, np.zeros(22)])
+
+
+def make() -> System:
+    """The spider `System` (see the module docstring)."""
+    return mjx_robot.build_robot(
+        name="spider",
+        summary="8-legged spider (16 hinges + free base) dropped from 1 m, joint PD, dt=4 ms",
+        mj_model=_mj_model(), joint_names=JOINT_NAMES, base_body="torso", substeps=1, has_clock=False,
+        controller=controller, mj_model_for=_mj_model_for, mjx_model_for=_mjx_model_for,
+        x0=initial_state(), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=500)
