@@ -111,26 +111,38 @@ def test_arm_nominal_robustness_sum_is_negative(arm):
     assert res.sum == pytest.approx(-21.24, abs=0.05)
 
 
-def test_arm_gradient_of_robustness_sum_is_finite(arm):
-    """Reverse-mode d(Σ log|det dΦ|)/dθ over a 100-step rollout wrt masses and gains."""
+def _log_volume_loss(arm, n_steps):
+    """θ -> Σ_i log|det dΦ(x_i; θ)| over an ``n_steps`` rollout from x0 (per-step units)."""
     def loss(params):
         def body(x, _):
             jac = lyapunov.tangent_jacobian(lambda y: arm.step(y, params), x, arm.retract, arm.difference)
             return arm.step(x, params), jnp.linalg.slogdet(jac)[1]
-        _, logdets = jax.lax.scan(body, jnp.asarray(arm.x0), None, length=100)
+        _, logdets = jax.lax.scan(body, jnp.asarray(arm.x0), None, length=n_steps)
         return logdets.sum()
+    return loss
 
+
+def test_arm_forward_sensitivity_of_robustness_sum_is_finite(arm):
+    """Forward-mode d(Σ log|det dΦ|)/dθ over 100 steps wrt masses, lengths and gains."""
+    grads = jax.jit(jax.jacfwd(_log_volume_loss(arm, 100)))(_jparams(arm.params))
+    for key in ("m", "L", "Kp", "Kd", "Kc"):
+        assert np.all(np.isfinite(np.asarray(grads[key]))), key
+    # More damping contracts more: d/dKd of the log-volume is negative (measured -0.20, -1.01).
+    assert np.all(np.asarray(grads["Kd"]) < 0)
+    np.testing.assert_allclose(grads["Kd"], [-0.2022, -1.0122], rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_arm_reverse_gradient_of_robustness_sum_matches_fd(arm):
+    """Reverse mode through the same loss; one component against a central difference."""
+    loss = _log_volume_loss(arm, 100)
     p = _jparams(arm.params)
     grads = jax.jit(jax.grad(loss))(p)
-    for key in ("m", "Kp", "Kd", "Kc", "L"):
+    for key in ("m", "L", "Kp", "Kd", "Kc"):
         assert np.all(np.isfinite(np.asarray(grads[key]))), key
-    # More damping contracts more: d/dKd of the log-volume is negative.
-    assert np.all(np.asarray(grads["Kd"]) < 0)
-    # Check one component against a central finite difference.
     eps = 1e-4
-    up = {**p, "m": p["m"].at[1].add(eps)}
-    dn = {**p, "m": p["m"].at[1].add(-eps)}
-    fd = (float(jax.jit(loss)(up)) - float(jax.jit(loss)(dn))) / (2 * eps)
+    f = jax.jit(loss)
+    fd = (float(f({**p, "m": p["m"].at[1].add(eps)})) - float(f({**p, "m": p["m"].at[1].add(-eps)}))) / (2 * eps)
     assert float(grads["m"][1]) == pytest.approx(fd, rel=1e-5)
 
 
@@ -146,3 +158,114 @@ def test_arm_new_params_do_not_retrace(arm):
     f(x, _jparams(arm.params))
     f(x, _jparams({**arm.params, **HW, "Kd": np.array([1.0, 2.0])}))
     assert len(traces) == 1
+
+
+# --------------------------------------------------------------------------- contact robots
+
+def _c_rollout(system, n_steps, params=None):
+    """States x_1 … x_n (n, state_dim) of the MuJoCo C twin from x0."""
+    r = system.robot
+    params = system.params if params is None else params
+    model = r.mj_model_for(params)
+    data = mujoco.MjData(model)
+    x, out = system.x0.copy(), []
+    for _ in range(n_steps):
+        x = r.step_c(model, data, x, params)
+        out.append(x)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name, nq, nv, n_joints, clock", [
+    ("spider", 23, 22, 16, False), ("quadruped", 15, 14, 8, True)])
+def test_contact_robot_interface(name, nq, nv, n_joints, clock):
+    s = systems.get(name)
+    r = s.robot
+    assert (r.nq, r.nv, r.na, r.nu) == (nq, nv, 0, n_joints)
+    assert r.floating_base and r.base_body is not None and r.has_clock == clock
+    assert s.tangent_dim == 2 * nv and len(s.state_labels) == 2 * nv
+    assert s.state_dim == nq + nv + clock and len(r.joint_names) == n_joints
+    hinge_qpos = [r.mj_model.jnt_qposadr[r.mj_model.joint(n).id] for n in r.joint_names]
+    assert hinge_qpos == sorted(hinge_qpos)  # names in qpos order
+    assert r.hardware_keys == ()
+
+
+def test_quadruped_params_and_steps():
+    s = systems.get("quadruped")
+    assert set(s.params) == {"A0", "A1", "F0", "F1", "P0", "P1", "delta", "kp", "kd"}
+    assert s.dt == pytest.approx(0.01) and s.robot.substeps == 5 and s.default_steps == 1000
+    assert s.robot.joint_names[:2] == ("FL_HFE", "FL_KFE")
+
+
+def test_tangent_ops_match_mujoco_integrate_and_differentiate():
+    """retract/difference equal mj_integratePos/mj_differentiatePos; the clock is left alone."""
+    s = systems.get("quadruped")
+    r = s.robot
+    rng = np.random.default_rng(0)
+    x = s.x0.copy()
+    x[3:7] = [0.9, 0.1, -0.3, 0.2]
+    x[3:7] /= np.linalg.norm(x[3:7])
+    x[-1] = 1.25
+    delta = rng.normal(size=s.tangent_dim) * 0.3
+    y = np.asarray(jax.jit(s.retract)(jnp.asarray(x), jnp.asarray(delta)))
+    qpos = x[:r.nq].copy()
+    mujoco.mj_integratePos(r.mj_model, qpos, delta[:r.nv], 1.0)
+    np.testing.assert_allclose(y[:r.nq], qpos, atol=1e-14)
+    np.testing.assert_allclose(y[r.nq:r.nq + r.nv], x[r.nq:r.nq + r.nv] + delta[r.nv:], atol=1e-15)
+    assert y[-1] == 1.25
+    back = np.asarray(jax.jit(s.difference)(jnp.asarray(y), jnp.asarray(x)))
+    np.testing.assert_allclose(back, delta, atol=1e-12)
+    dq = np.zeros(r.nv)
+    mujoco.mj_differentiatePos(r.mj_model, dq, 1.0, x[:r.nq], y[:r.nq])
+    np.testing.assert_allclose(back[:r.nv], dq, atol=1e-12)
+    y_t = y.copy()
+    y_t[-1] = 7.0
+    np.testing.assert_allclose(np.asarray(s.difference(jnp.asarray(y_t), jnp.asarray(x))), delta, atol=1e-12)
+
+
+def test_quadruped_baseline_gait_crawls_forward():
+    """Measured on the C twin: 0.177 m/s along +y between 2 s and 10 s, base at 0.344 m."""
+    s = systems.get("quadruped")
+    xs = _c_rollout(s, s.default_steps)
+    speed = (xs[-1, 1] - xs[199, 1]) / 8.0
+    height = xs[200:, 2].mean()
+    assert 0.1 < speed < 0.4
+    assert speed == pytest.approx(0.177, abs=0.01)
+    assert 0.28 < height < 0.4
+    assert abs(xs[-1, 0]) < 0.5 * xs[-1, 1]  # mostly straight
+    assert xs[-1, -1] == pytest.approx(10.0)  # the clock advanced by dt per step
+
+
+def test_spider_drops_and_settles():
+    s = systems.get("spider")
+    xs = _c_rollout(s, s.default_steps)
+    z = xs[:, 2]
+    assert z[0] < 1.0 and z.min() < 0.3  # it fell and landed
+    assert z[-1] == pytest.approx(0.29, abs=0.01)
+    assert np.max(np.abs(xs[-1, s.robot.nq:])) < 0.01  # settled (rad/s, m/s)
+
+
+def test_spider_damping_corner_is_more_robust():
+    """Paper's claim on a 1.2 s horizon: high kd / low kp contracts more than low kd / high kp."""
+    from lyap_monitor import jacobians
+    s = systems.get("spider")
+    fd = jacobians.make_jacobian_fn(s, "fd")
+    sums = {}
+    for kp, kd in [(5.0, 6.0), (150.0, 0.2)]:
+        params = {"kp": np.asarray(kp), "kd": np.asarray(kd)}
+        states = np.concatenate([s.x0[None], _c_rollout(s, 299, params)])
+        res = fd(states, params)
+        sums[kp, kd] = lyapunov.log_det_sum(res.jacobians, s.dt)[0]
+    assert sums[5.0, 6.0] < sums[150.0, 0.2] < 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["spider", "quadruped"])
+def test_contact_robot_mjx_step_equals_c_twin(name):
+    s = systems.get(name)
+    step = jax.jit(s.step)
+    xs_c = _c_rollout(s, 150)
+    x = jnp.asarray(s.x0)
+    p = _jparams(s.params)
+    for i in range(150):
+        x = step(x, p)
+    np.testing.assert_allclose(np.asarray(x), xs_c[-1], atol=1e-6)

@@ -1,0 +1,204 @@
+"""Tangent-space Jacobians dΦ(x) of a system's step, by MJX autodiff or MuJoCo C finite differences.
+
+Every backend returns, for states ``(n, state_dim)``, the square Jacobians
+``(n, d, d)`` with ``d = system.tangent_dim`` in the coordinates of
+`lyap_monitor.systems.mjx_robot` (those of ``mjd_transitionFD``'s A matrix),
+and a boolean mask ``finite (n,)``.  A Jacobian with a NaN or inf entry is
+never dropped or repaired silently: it is returned as computed, flagged
+``False``, and the estimators in `lyap_monitor.lyapunov` exclude it.
+
+Backends
+--------
+``"mjx"``
+    ``jacfwd`` of ``δ ↦ Φ(x ⊕ δ) ⊖ Φ(x)`` (`lyapunov.tangent_jacobian`),
+    jit-compiled once per batch size; ``params`` are traced, so new values never
+    recompile (`JacobianFn.n_traces` counts compilations).  Batching over
+    states (``batch=``):
+
+    * ``"vmap"`` — ``jit(vmap(jacfwd))``: the natural choice on a GPU and for
+      contact-free models on the CPU;
+    * ``"map"`` — ``jit(lax.map(jacfwd))``: sequential inside one XLA call.
+      ``jit(vmap(jacfwd(mjx.step)))`` of contact models was seen to deadlock on
+      this CPU (GUIDE §2), so ``"auto"`` picks ``"map"`` there;
+    * ``"auto"`` (default) — ``"vmap"`` unless the model has contacts and JAX
+      runs on the CPU.
+
+``"fd"`` (robots only)
+    MuJoCo C ``mjd_transitionFD`` per substep (forward or centred differences,
+    ``eps`` in tangent units), composed by the chain rule with the controller
+    held over the period:
+
+        M ← A_k M,  N ← A_k N + B_k   (k = 1 … substeps, from M = I, N = 0)
+        dΦ = M + N · ∂ctrl/∂x
+
+    where ``∂ctrl/∂x`` (nu, d) is the exact forward-mode derivative of the JAX
+    controller in tangent coordinates (``jacfwd`` of ``δ ↦ ctrl(x ⊕ δ)``, jitted
+    once).  The gait clock t is not a tangent direction: it only enters through
+    the controller's value at the period's start.  Each period starts from a
+    zero solver warm start, like ``System.step``.  A sequential Python loop over
+    states, one ``mujoco.MjData`` per call.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from lyap_monitor import lyapunov
+from lyap_monitor.systems.base import System
+
+BACKENDS = ("mjx", "fd")
+BATCH_MODES = ("auto", "vmap", "map")
+
+
+class Jacobians(NamedTuple):
+    """Jacobians ``(n, d, d)`` (numpy float64) and ``finite (n,)`` (False = has NaN/inf)."""
+
+    jacobians: np.ndarray
+    finite: np.ndarray
+
+
+def has_contacts(system: System) -> bool:
+    """Whether the robot's MuJoCo model can generate contacts (False for plain systems)."""
+    if system.robot is None:
+        return False
+    model = system.robot.mj_model
+    if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        return False
+    return bool(np.any(model.geom_contype) and np.any(model.geom_conaffinity))
+
+
+def _as_jax_params(params: Mapping) -> dict:
+    return {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
+
+
+def _finite(jacobians: np.ndarray) -> np.ndarray:
+    return np.all(np.isfinite(jacobians), axis=(1, 2))
+
+
+class JacobianFn:
+    """``fn(states (n, state_dim), params) -> Jacobians``; see the module docstring.
+
+    Attributes:
+      system, backend, batch (resolved), centred, eps.
+      n_traces: how many times the JAX part was traced (compiled); stays
+        constant when only parameter values change.
+    """
+
+    def __init__(self, system: System, backend: str, batch: str, centred: bool, eps: float):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
+        if batch not in BATCH_MODES:
+            raise ValueError(f"batch must be one of {BATCH_MODES}; got {batch!r}")
+        if backend == "fd" and system.robot is None:
+            raise ValueError(f"the fd backend needs a MuJoCo robot; {system.name} is a plain system")
+        if not (np.isfinite(eps) and eps > 0):
+            raise ValueError(f"eps must be a positive number; got {eps!r}")
+        if batch == "auto":
+            batch = "map" if has_contacts(system) and jax.default_backend() == "cpu" else "vmap"
+        self.system, self.backend, self.batch = system, backend, batch
+        self.centred, self.eps = bool(centred), float(eps)
+        self.n_traces = 0
+        self._mjx_batched = jax.jit(self._mjx_batch)
+        self._ctrl_jac = jax.jit(self._controller_tangent_jacobian)
+        self._fd_models: dict[bytes, mujoco.MjModel] = {}
+
+    # -- MJX ------------------------------------------------------------------
+    def _single(self, x, params):
+        s = self.system
+        robot = s.robot is not None
+        return lyapunov.tangent_jacobian(lambda y: s.step(y, params), x,
+                                         s.retract if robot else None, s.difference if robot else None)
+
+    def _mjx_batch(self, states, params):
+        self.n_traces += 1  # Python side effect: runs once per trace only
+        if self.batch == "vmap":
+            return jax.vmap(self._single, in_axes=(0, None))(states, params)
+        return jax.lax.map(lambda x: self._single(x, params), states)
+
+    # -- FD -------------------------------------------------------------------
+    def _controller_tangent_jacobian(self, x, params):
+        self.n_traces += 1
+        s = self.system
+        ctrl = lambda delta: s.robot.controller(s.retract(x, delta), params)  # noqa: E731
+        return jax.jacfwd(ctrl)(jnp.zeros(s.tangent_dim))
+
+    def _fd_model(self, params) -> mujoco.MjModel:
+        robot = self.system.robot
+        key = b"".join(np.asarray(params[k], np.float64).tobytes() for k in robot.hardware_keys)
+        if key not in self._fd_models:
+            self._fd_models = {key: robot.mj_model_for(params)}  # keep the latest only
+        return self._fd_models[key]
+
+    def _fd(self, states: np.ndarray, params) -> np.ndarray:
+        robot = self.system.robot
+        model = self._fd_model(params)
+        data = mujoco.MjData(model)
+        d, nu = self.system.tangent_dim, robot.nu
+        a = np.zeros((d, d))
+        b = np.zeros((d, nu))
+        out = np.empty((states.shape[0], d, d))
+        jparams = _as_jax_params(params)
+        for i, x in enumerate(states):
+            qpos, qvel, _ = robot.unpack_state(x)
+            data.qpos[:], data.qvel[:] = qpos, qvel
+            data.qacc_warmstart[:] = 0.0
+            data.ctrl[:] = robot.ctrl_numpy(x, jparams)
+            m_acc, n_acc = np.eye(d), np.zeros((d, nu))
+            for _ in range(robot.substeps):
+                mujoco.mjd_transitionFD(model, data, self.eps, self.centred, a, b, None, None)
+                m_acc, n_acc = a @ m_acc, a @ n_acc + b
+                mujoco.mj_step(model, data)
+            out[i] = m_acc + n_acc @ np.asarray(self._ctrl_jac(jnp.asarray(x), jparams))
+        return out
+
+    # -- public ---------------------------------------------------------------
+    def __call__(self, states, params) -> Jacobians:
+        states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+        if states.shape[1] != self.system.state_dim:
+            raise ValueError(f"states must be (n, {self.system.state_dim}); got {states.shape}")
+        if self.backend == "mjx":
+            jac = np.asarray(self._mjx_batched(jnp.asarray(states), _as_jax_params(params)))
+        else:
+            jac = self._fd(states, params)
+        return Jacobians(jac, _finite(jac))
+
+
+def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto",
+                     centred: bool = True, eps: float = 1e-6) -> JacobianFn:
+    """Build the Jacobian function of ``system`` once; call it as ``fn(states, params)``.
+
+    Args:
+      system: a registered `System` (``"fd"`` needs an MJX robot).
+      backend: ``"mjx"`` or ``"fd"``.
+      batch: ``"auto"``, ``"vmap"`` or ``"map"`` (``"mjx"`` only).
+      centred: centred (True) or forward (False) differences (``"fd"`` only).
+      eps: finite-difference step in tangent units (``"fd"`` only).
+
+    Returns:
+      A `JacobianFn`; the MJX program is compiled on its first call for each
+      batch size and reused for all parameter values.
+    """
+    return JacobianFn(system, backend, batch, centred, eps)
+
+
+@functools.partial(jax.jit, static_argnames=("step", "n_steps"))
+def _trajectory(step, params, x0, n_steps):
+    def body(x, _):
+        return step(x, params), x
+    x_final, states = jax.lax.scan(body, x0, None, length=n_steps)
+    return states, x_final
+
+
+def trajectory(system: System, params, x0, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """States ``x_0 … x_{n-1}`` (n, state_dim) of ``system.step`` and the final ``x_n`` (MJX, jitted).
+
+    These are the points at which ``dΦ`` enters the Lyapunov estimate.
+    """
+    states, x_final = _trajectory(system.step, _as_jax_params(params),
+                                  jnp.asarray(x0, dtype=jnp.float64), int(n_steps))
+    return np.asarray(states), np.asarray(x_final)

@@ -1,0 +1,148 @@
+"""Tangent-space Jacobians: MJX autodiff vs MuJoCo C finite differences (issue 3).
+
+Compile-heavy checks (MJX Jacobians of the contact models beyond the resting
+spider) are marked slow.
+"""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import lyap_monitor  # noqa: F401  (float64, XLA flag)
+from lyap_monitor import jacobians, lyapunov, systems
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def _settled_state(system, n_steps, params=None):
+    """State after ``n_steps`` MuJoCo C steps from x0, then velocities zeroed (at rest, |ω| = 0)."""
+    r = system.robot
+    params = system.params if params is None else params
+    model = r.mj_model_for(params)
+    data = mujoco.MjData(model)
+    x = system.x0.copy()
+    for _ in range(n_steps):
+        x = r.step_c(model, data, x, params)
+    qpos, _, t = r.unpack_state(x)
+    return r.pack_state(qpos, np.zeros(r.nv), t)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return systems.get("manipulator")
+
+
+@pytest.fixture(scope="module")
+def arm_states(arm):
+    states, _ = jacobians.trajectory(arm, arm.params, arm.x0, 400)
+    return states[::40]
+
+
+@pytest.fixture(scope="module")
+def arm_mjx(arm):
+    """One compiled MJX Jacobian function for the arm, shared (batches of 10 states)."""
+    return jacobians.make_jacobian_fn(arm, "mjx")
+
+
+def test_arm_mjx_equals_centred_fd(arm, arm_states, arm_mjx):
+    fd_fn = jacobians.make_jacobian_fn(arm, "fd", centred=True)
+    a, b = arm_mjx(arm_states, arm.params), fd_fn(arm_states, arm.params)
+    assert a.jacobians.shape == (10, 4, 4) and a.finite.all() and b.finite.all()
+    assert _rel(b.jacobians, a.jacobians) < 1e-6  # measured 7e-9
+    # Forward differences are first-order: still close, but visibly less so.
+    c = jacobians.make_jacobian_fn(arm, "fd", centred=False)(arm_states, arm.params)
+    assert 1e-9 < _rel(c.jacobians, a.jacobians) < 1e-4
+
+
+def test_arm_new_params_do_not_retrace(arm, arm_states, arm_mjx):
+    first = arm_mjx(arm_states, arm.params)
+    n = arm_mjx.n_traces
+    other = arm_mjx(arm_states, {**arm.params, "m": np.array([1.0, 2.0]), "Kd": np.array([9.0, 1.0])})
+    assert arm_mjx.n_traces == n == 1
+    assert not np.allclose(first.jacobians, other.jacobians)
+    fd = jacobians.make_jacobian_fn(arm, "fd")
+    fd(arm_states[:2], arm.params)
+    fd(arm_states[:2], {**arm.params, "Kp": np.array([3.0, 4.0])})
+    assert fd.n_traces == 1
+
+
+def test_vmap_and_map_batches_agree(arm, arm_states, arm_mjx):
+    assert arm_mjx.batch == "vmap"  # contact-free: vmap even on the CPU
+    b = jacobians.make_jacobian_fn(arm, "mjx", batch="map")(arm_states, arm.params)
+    np.testing.assert_allclose(arm_mjx(arm_states, arm.params).jacobians, b.jacobians,
+                               rtol=1e-12, atol=1e-14)
+
+
+def test_non_finite_jacobians_are_flagged(arm, arm_states, arm_mjx):
+    states = arm_states.copy()
+    states[1, 2] = np.nan
+    res = arm_mjx(states, arm.params)
+    assert res.finite.tolist() == [True, False] + [True] * 8
+    assert not np.all(np.isfinite(res.jacobians[1]))
+    assert lyapunov.log_det_sum(res.jacobians, arm.dt)[1] == 1  # dropped, not averaged
+
+
+def test_arm_fd_log_det_sum_reproduces_nominal_robustness(arm):
+    """FD Jacobians along the 2 s nominal rollout give the fused MJX QR value L_λ = -21.24 1/s."""
+    states, _ = jacobians.trajectory(arm, arm.params, arm.x0, arm.default_steps)
+    res = jacobians.make_jacobian_fn(arm, "fd")(states, arm.params)
+    total, dropped = lyapunov.log_det_sum(res.jacobians, arm.dt)
+    assert dropped == 0
+    assert total == pytest.approx(-21.2413, abs=2e-3)
+
+
+def test_guarded_quaternion_integration_derivative_at_rest():
+    """d/dω normalize(q ⊗ exp(ω h)) at ω = 0 is (h/2)·[0; I] for q = 1; MJX's own gives 0 (GUIDE §2)."""
+    from mujoco.mjx._src import math as mjx_math
+    from lyap_monitor.systems import mjx_robot
+    q, h = jnp.array([1.0, 0.0, 0.0, 0.0]), 0.004
+    ours = jax.jacfwd(lambda w: mjx_robot.quat_integrate(q, w, h))(jnp.zeros(3))
+    np.testing.assert_allclose(ours, np.vstack([np.zeros(3), 0.5 * h * np.eye(3)]), atol=1e-15)
+    theirs = jax.jacfwd(lambda w: mjx_math.quat_integrate(q, w, h))(jnp.zeros(3))
+    assert np.allclose(theirs, 0.0)  # the upstream behaviour the guard exists for
+    w = jnp.array([0.3, -0.2, 0.5])
+    np.testing.assert_allclose(mjx_robot.quat_integrate(q, w, h), mjx_math.quat_integrate(q, w, h),
+                               atol=1e-15)
+
+
+def test_fd_backend_rejects_plain_systems():
+    with pytest.raises(ValueError, match="plain system"):
+        jacobians.make_jacobian_fn(systems.get("vanderpol"), "fd")
+
+
+@pytest.mark.parametrize("name, nv", [("spider", 22), ("quadruped", 14)])
+def test_contact_model_fd_jacobian_is_square(name, nv):
+    system = systems.get(name)
+    assert system.tangent_dim == 2 * nv + system.robot.na
+    res = jacobians.make_jacobian_fn(system, "fd")(system.x0[None], system.params)
+    assert res.jacobians.shape == (1, 2 * nv, 2 * nv) and res.finite.all()
+    _, logdet = np.linalg.slogdet(res.jacobians[0])
+    assert np.isfinite(logdet)  # no spurious zero singular value from the quaternion
+
+
+def test_resting_spider_mjx_equals_fd():
+    """GUIDE §2: at |ω| = 0 exactly MJX's own quaternion autodiff is wrong; our step guards it."""
+    spider = systems.get("spider")
+    x = _settled_state(spider, 400)
+    assert np.all(x[spider.robot.nq:] == 0.0)
+    a = jacobians.make_jacobian_fn(spider, "mjx")(x[None], spider.params)
+    b = jacobians.make_jacobian_fn(spider, "fd", centred=True)(x[None], spider.params)
+    assert a.jacobians.shape == (1, 44, 44) and a.finite.all()
+    assert _rel(b.jacobians, a.jacobians) < 1e-5
+    # d(rotation)/d(ω) is far from the zero block an unguarded MJX step gives (about 0.6 h here,
+    # contact damping included).
+    assert np.all(np.diag(a.jacobians[0][3:6, 22 + 3:22 + 6]) > 0.5 * spider.robot.timestep)
+
+
+@pytest.mark.slow
+def test_quadruped_mjx_equals_fd_while_walking():
+    quad = systems.get("quadruped")
+    states, _ = jacobians.trajectory(quad, quad.params, quad.x0, 150)
+    states = states[100::25]
+    a = jacobians.make_jacobian_fn(quad, "mjx")(states, quad.params)
+    b = jacobians.make_jacobian_fn(quad, "fd", centred=True)(states, quad.params)
+    assert a.jacobians.shape == (2, 28, 28) and a.finite.all()
+    assert _rel(b.jacobians, a.jacobians) < 1e-3
