@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-SUBCOMMANDS = ("spectrum", "optimize")
+SUBCOMMANDS = ("spectrum", "optimize", "analyze")
 
 
 class UsageError(Exception):

@@ -1,0 +1,67 @@
+"""``lyap analyze`` and ``lyap figure``: outputs and one-line exit-2 errors (issue 3)."""
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from lyap_monitor.cli import main
+
+LYAP = [sys.executable, "-m", "lyap_monitor.cli"]
+
+
+def _run_main(capsys, argv):
+    code = main(argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_analyze_manipulator_fd_json_subprocess():
+    """The real entry point; the nominal arm's L_λ over 2 s is -21.24 1/s (same as the MJX QR test)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+    proc = subprocess.run(LYAP + ["analyze", "manipulator", "--backend", "fd", "--json"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["steps"] == 2000 and out["dt"] == pytest.approx(1e-3) and out["tangent_dim"] == 4
+    assert out["sum"] == pytest.approx(-21.241, abs=2e-3)
+    assert sum(out["exponents"]) == pytest.approx(out["sum"], rel=1e-12)
+    assert out["exponents"] == sorted(out["exponents"], reverse=True)
+    assert 0 < out["sum_stderr"] < 10 and out["n_dropped"] == 0
+    assert set(out["wall_s"]) == {"rollout", "jacobians", "total"}
+
+
+def test_analyze_vanderpol_mjx_text(capsys):
+    """Plain systems use the MJX (jacfwd) backend; Van der Pol μ=2 over 20 s: λ ≈ (0, −2.4) 1/s."""
+    code, out, err = _run_main(capsys, ["analyze", "vanderpol", "--steps", "20000", "--transient", "2000"])
+    assert code == 0, err
+    assert "robustness L_lambda" in out and "1/s" in out
+    line = [ln for ln in out.splitlines() if ln.strip().startswith("1 ")][0]
+    assert abs(float(line.split()[1])) < 0.1
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["analyze", "nosuchrobot"], "unknown system"),
+    (["analyze", "vanderpol", "--backend", "fd"], "needs a MuJoCo robot"),
+    (["analyze", "manipulator", "--steps", "0"], "--steps"),
+])
+def test_analyze_usage_errors_exit_2_with_one_line(capsys, argv, needle):
+    code, out, err = _run_main(capsys, argv)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("content, needle", [
+    ("Kp: [1, 2]\nbogus: 3\n", "unknown parameter 'bogus'"),
+    ("m: [-1.0, 0.5]\n", "outside"),
+    ('{"L": [.nan, 1.0]}', "non-finite"),
+    ("- just\n- a list\n", "mapping"),
+])
+def test_analyze_bad_parameter_files_exit_2(capsys, tmp_path: pathlib.Path, content, needle):
+    path = tmp_path / "params.yaml"
+    path.write_text(content)
+    code, out, err = _run_main(capsys, ["analyze", "manipulator", "--params", str(path)])
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and needle in err
