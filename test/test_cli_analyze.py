@@ -5,6 +5,7 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from lyap_monitor.cli import main
@@ -65,3 +66,32 @@ def test_analyze_bad_parameter_files_exit_2(capsys, tmp_path: pathlib.Path, cont
     code, out, err = _run_main(capsys, ["analyze", "manipulator", "--params", str(path)])
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and needle in err
+
+
+def test_figure_vanderpol_small(capsys, tmp_path):
+    code, out, err = _run_main(capsys, ["figure", "vanderpol", "--out", str(tmp_path), "--ics", "3",
+                                        "--seconds", "5"])
+    assert code == 0, err
+    png = tmp_path / "vanderpol_spectrum.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert "sum" in out
+
+
+def test_figure_spider_gains_small_grid_orders_damping(capsys, tmp_path):
+    """2×2 grid over 60 steps (in the air): the high-kd row is the more negative one."""
+    from lyap_monitor.cli import figure
+    from lyap_monitor import systems
+    spider = systems.get("spider")
+    sums, dropped, heights = figure.gain_grid_robustness(
+        spider, {"kp": np.array([2.0, 150.0, 2.0, 150.0]), "kd": np.array([0.1, 0.1, 6.0, 6.0])}, 60)
+    assert heights.shape == (4, 60) and heights[0, 0] == pytest.approx(1.0) and dropped.sum() == 0
+    assert max(sums[2:]) < min(sums[:2]) < 0
+    code, out, err = _run_main(capsys, ["figure", "spider-gains", "--out", str(tmp_path), "--grid", "2",
+                                        "--steps", "20"])
+    assert code == 0, err
+    assert (tmp_path / "spider_gains.png").stat().st_size > 10_000
+
+
+def test_figure_usage_errors(capsys, tmp_path):
+    code, _, err = _run_main(capsys, ["figure", "spider-gains", "--out", str(tmp_path), "--grid", "1"])
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--grid" in err

@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-SUBCOMMANDS = ("spectrum", "optimize", "analyze")
+SUBCOMMANDS = ("spectrum", "optimize", "analyze", "figure")
 
 
 class UsageError(Exception):

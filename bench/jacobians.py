@@ -1,0 +1,131 @@
+"""Benchmark of the tangent-Jacobian backends per robot: Jacobians per second and compile times.
+
+Usage:
+    XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false \\
+        .venv/bin/python bench/jacobians.py [--robots manipulator spider quadruped]
+        [--batches 64 256] [--repeats 3] [--out docs/bench_jacobians.md]
+
+For each robot, states are taken along a MuJoCo C rollout from x0 (after
+``--warm`` steps, so contact models are in contact).  Rows:
+
+* MJX single: `make_jacobian_fn(system, "mjx")` on one state per call;
+* MJX batched ×B: the same function on B states per call (``batch="auto"``:
+  vmap for contact-free models, lax.map for contact models on the CPU);
+* FD forward / centred: MuJoCo C ``mjd_transitionFD`` with the controller
+  chain rule, one state after another.
+
+Times are wall-clock per Jacobian, min and median over ``--repeats`` calls,
+after one warm-up call (whose duration, minus one warm call, is reported as the
+compile time).  Prints a markdown table and writes it to ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+
+import jax  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402,F401
+
+import lyap_monitor  # noqa: E402
+from lyap_monitor import jacobians, systems  # noqa: E402
+from lyap_monitor.cli.analyze import c_trajectory  # noqa: E402
+
+WARM_STEPS = {"manipulator": 200, "spider": 300, "quadruped": 150}
+
+
+def _time_calls(fn, states, params, repeats: int):
+    """(first-call seconds, [per-call seconds of the warm repeats])."""
+    t0 = time.perf_counter()
+    fn(states, params)
+    first = time.perf_counter() - t0
+    warm = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(states, params)
+        warm.append(time.perf_counter() - t0)
+    return first, warm
+
+
+def bench_robot(name: str, batches: list[int], repeats: int) -> list[dict]:
+    system = systems.get(name)
+    n_states = max(batches + [1])
+    warm = WARM_STEPS.get(name, 100)
+    states = c_trajectory(system, system.params, warm + n_states)[warm:]
+    rows = []
+
+    def record(label, fn, n, compile_s=None):
+        first, warm_times = _time_calls(fn, states[:n], system.params, repeats)
+        per = [t / n for t in warm_times]
+        rows.append({
+            "robot": name, "d": system.tangent_dim, "method": label, "batch": n,
+            "min_ms": 1e3 * min(per), "median_ms": 1e3 * statistics.median(per),
+            "per_s": 1.0 / statistics.median(per),
+            "compile_s": (first - statistics.median(warm_times)) if compile_s is None else compile_s,
+        })
+        print(rows[-1], file=sys.stderr, flush=True)
+
+    single = jacobians.make_jacobian_fn(system, "mjx")
+    record("MJX single", single, 1)
+    for b in batches:
+        fn = jacobians.make_jacobian_fn(system, "mjx")
+        record(f"MJX batched ({fn.batch})", fn, b)
+    n_fd = min(n_states, 64)
+    record("FD forward", jacobians.make_jacobian_fn(system, "fd", centred=False), n_fd, compile_s=float("nan"))
+    record("FD centred", jacobians.make_jacobian_fn(system, "fd", centred=True), n_fd, compile_s=float("nan"))
+    return rows
+
+
+def markdown(rows: list[dict], argv: list[str]) -> str:
+    lines = [
+        "# Tangent-Jacobian backends: throughput",
+        "",
+        f"Command: `XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false "
+        f".venv/bin/python bench/jacobians.py {' '.join(argv)}`",
+        "",
+        f"Versions: python {platform.python_version()}, jax {jax.__version__} ({jax.default_backend()}), "
+        f"mujoco {mujoco.__version__}, float64; machine: {platform.machine()}, {os.cpu_count()} CPU cores "
+        "(shared with other jobs while measured: treat as upper bounds on time).",
+        "",
+        "Per-Jacobian wall time over the warm repeats; compile = first call minus a warm call "
+        "(FD needs no compilation; its controller derivative is a small jit, included in the first call).",
+        "",
+        "| robot | d | method | batch | min [ms] | median [ms] | Jacobians/s | compile [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        comp = "—" if np.isnan(r["compile_s"]) else f"{r['compile_s']:.1f}"
+        lines.append(f"| {r['robot']} | {r['d']} | {r['method']} | {r['batch']} | {r['min_ms']:.3f} | "
+                     f"{r['median_ms']:.3f} | {r['per_s']:.0f} | {comp} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", nargs="+", default=["manipulator", "spider", "quadruped"])
+    parser.add_argument("--batches", nargs="+", type=int, default=[64, 256])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default="docs/bench_jacobians.md")
+    args = parser.parse_args(argv)
+    rows = []
+    for name in args.robots:
+        rows += bench_robot(name, args.batches, args.repeats)
+    text = markdown(rows, argv)
+    print(text)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
