@@ -94,6 +94,8 @@ def _ros_literal(value) -> str:
         return "[" + ",".join(_ros_literal(v) for v in value) + "]"
     if isinstance(value, float):
         return repr(value)
+    if value == "":
+        return "''"  # YAML empty string
     return str(value)
 
 
@@ -128,6 +130,13 @@ class Probe:
             self.wait_for(lambda: len(box) >= count, timeout, f"{count} messages on {topic}")
         finally:
             self.node.destroy_subscription(self._subscriptions.pop())
+        return list(box)
+
+    def listen(self, msg_type, topic: str, seconds: float, qos=10) -> list:
+        """Messages on ``topic`` during the next ``seconds`` (subscribes, then unsubscribes)."""
+        box = self.collect(msg_type, topic, qos)
+        time.sleep(seconds)
+        self.node.destroy_subscription(self._subscriptions.pop())
         return list(box)
 
     @staticmethod

@@ -30,7 +30,8 @@ pytestmark = pytest.mark.ros
 
 STARTUP_TIMEOUT = 300.0  # s; three JIT compiles share two cores with other test runs
 MONITOR = dict(window=500, hop=100, transient=100)
-OPTIMIZER = dict(horizon_s=0.3, iterations=4, learning_rate=0.2, timeout_s=10.0)
+# w = 1 s: the loss is dominated by L_lambda, so the gains must become more robust
+OPTIMIZER = dict(horizon_s=0.3, iterations=4, learning_rate=0.2, timeout_s=10.0, robustness_weight=1.0)
 GAINS = ("Kp", "Kd", "Kc")
 JOINTS = ("q1", "q2")
 
@@ -42,6 +43,9 @@ def ros():
         "simulator": NodeProcess("simulator"),
         "monitor": NodeProcess("monitor", params=MONITOR),
         "optimizer": NodeProcess("optimizer", params=OPTIMIZER),
+        # no simulator of that name: must fail cleanly after timeout_s; nothing to compile
+        "orphan": NodeProcess("optimizer", "-r", "__node:=orphan",
+                              params=dict(simulator_node="nobody", timeout_s=1.0, warm_up_robot="")),
     }
     probe = Probe()
     box = {
@@ -148,13 +152,21 @@ def test_optimize_applies_better_gains(ros):
     before_gains = probe.get_parameters("simulator", GAINS)
     before = float(np.median([r.data for r in list(box["robustness"])[-5:]]))
     start = time.monotonic()
-    response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=240.0)
+    client = probe.node.create_client(Trigger, "/optimizer/optimize")
+    assert client.wait_for_service(timeout_sec=10.0)
+    first = client.call_async(Trigger.Request())
+    time.sleep(0.3)
+    second = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=10.0)
+    assert not second.success and json.loads(second.message)["status"] == "busy"
+    probe.wait_for(first.done, 240.0, "optimize answer")
+    response = first.result()
     elapsed = time.monotonic() - start
     report = json.loads(response.message)
     print(f"optimize took {elapsed:.1f} s: {report}")
     assert response.success, report
     assert report["status"] == "applied"
     assert report["after"]["loss"] < report["before"]["loss"]
+    assert report["after"]["robustness"] < report["before"]["robustness"]
     assert len(box["progress"]) >= 1 and "loss" in json.loads(box["progress"][-1].data)
     applied = probe.get_parameters("simulator", GAINS)
     for k in GAINS:
@@ -168,10 +180,51 @@ def test_optimize_applies_better_gains(ros):
     assert after < before
 
 
+def test_optimizer_without_simulator_fails_cleanly(ros):
+    probe, _, _ = ros
+    start = time.monotonic()
+    response = probe.call(Trigger, "/orphan/optimize", Trigger.Request(), timeout=30.0)
+    report = json.loads(response.message)
+    assert not response.success and report["status"] == "failed"
+    assert "/nobody/get_parameters" in report["reason"] and "1 s" in report["reason"]
+    assert time.monotonic() - start < 10.0
+
+
+def test_perturb_blow_up_and_reset(ros):
+    """A push is accepted; a diverging state stops the simulator with ERROR until ~/reset."""
+    probe, _, box = ros
+    response = probe.call(Trigger, "/simulator/perturb", Trigger.Request())
+    assert response.success and "velocity push" in response.message
+    # Explicit Euler with Kd/m·dt = 200/0.01·1e-3 = 20 per step diverges within a few hundred steps.
+    results = probe.set_parameters("simulator", {"m": [0.01, 0.01], "Kd": [200.0, 200.0]})
+    assert all(r.successful for r in results), [r.reason for r in results]
+
+    def simulator_error():
+        statuses = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
+        return statuses and statuses[-1].level == DiagnosticStatus.ERROR
+    probe.wait_for(simulator_error, 10.0, "simulator ERROR diagnostics")
+    assert "non-finite" in [s for m in list(box["diagnostics"]) for s in m.status
+                            if s.name == "simulator: manipulator"][-1].message
+    n = len(box["robustness"])
+    time.sleep(0.5)
+    stopped = probe.listen(JointState, "/joint_states", 1.0, qos_profile_sensor_data)
+    assert stopped == [] and len(box["robustness"]) <= n + 1, "no stepping while in error"
+    assert all(r.successful for r in probe.set_parameters("simulator", {"m": [0.5, 0.5], "Kd": [5.0, 5.0]}))
+    assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
+    msgs = probe.sample(JointState, "/joint_states", 20, 10.0, qos_profile_sensor_data)
+    assert min(m.header.stamp.sec for m in msgs) == 0  # time restarts at 0
+    probe.wait_for(lambda: not simulator_error(), 5.0, "simulator OK after reset")
+    # the monitor restarts its window on the backwards stamp and recovers
+    probe.wait_for(lambda: int(values_of(monitor_status(box))["restart_stamp_backwards"]) >= 1, 10.0,
+                   "monitor restart")
+    probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
+
+
 def test_zz_clean_shutdown(ros):
     """SIGTERM and a doubled SIGINT both end the nodes with status 0 (GUIDE §4)."""
     _, procs, _ = ros
     assert procs["optimizer"].stop(signal.SIGTERM) == 0, procs["optimizer"].log()
+    assert procs["orphan"].stop(signal.SIGTERM) == 0, procs["orphan"].log()
     mon = procs["monitor"]
     os.killpg(mon.proc.pid, signal.SIGINT)
     os.killpg(mon.proc.pid, signal.SIGINT)

@@ -8,7 +8,10 @@ state ``x`` (`lyap_monitor.nodes.conversions`) in a preallocated numpy block.
 Every ``hop`` consecutive valid states the block is queued to a worker
 thread, which computes their tangent-space Jacobians ``dΦ(x_i; θ)`` and
 advances the streaming estimator (`lyap_monitor.nodes.window`); the
-subscription callback never calls JAX.  θ follows the simulator's parameters
+subscription callback never calls JAX.  Jacobians come from
+`lyap_monitor.jacobians` (``mjx``: jitted ``jacfwd`` of the same ``System.step``
+the simulator steps; ``fd``: MuJoCo C ``mjd_transitionFD`` with the
+controller's derivative folded in), which flags non-finite ones.  θ follows the simulator's parameters
 (``param_source: simulator``, through ``/parameter_events`` and an initial
 ``get_parameters``) so the Jacobians match the running controller, or is the
 monitor's own θ parameters (``param_source: own``).
@@ -57,9 +60,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_parameter_event
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
-from lyap_monitor import lyapunov, systems
+from lyap_monitor import jacobians, lyapunov, systems
 from lyap_monitor.nodes import conversions, params, shutdown, window
-from lyap_monitor.nodes.jacobian_source import make_jacobian_fn
 
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "fd")
@@ -164,11 +166,12 @@ class Monitor(Node):
         self.restarts = collections.Counter({r: 0 for r in RESTART_REASONS})
 
         # Worker side.
-        self._jacobians = make_jacobian_fn(self.system, self.backend)
+        self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._windows = 0
         self._dropped = 0
+        self._non_finite = 0
         self._latency_ms = float("nan")
         self._compute_ms = float("nan")
         self._estimate = None
@@ -351,7 +354,8 @@ class Monitor(Node):
             jacs, finite = self._jacobians(states, theta)
             state, est = window.update(state, jacs, self.system.dt)
             done = time.perf_counter()
-            self._dropped += int(np.sum(~finite))
+            self._dropped += est.n_dropped_update
+            self._non_finite += int(np.sum(~finite))
             self._publish(est)
             self._windows += 1
             self._compute_ms = (done - start) * 1e3
@@ -381,6 +385,7 @@ class Monitor(Node):
             **{f"rejected_{r}": str(n) for r, n in self.rejected.items()},
             **{f"restart_{r}": str(n) for r, n in self.restarts.items()},
             "dropped_jacobians": str(self._dropped),
+            "non_finite_jacobians": str(self._non_finite),
             "compute_latency_ms": f"{self._compute_ms:.3f}",
             "publish_latency_ms": f"{self._latency_ms:.3f}",
             "backlog_blocks": str(self._queue.qsize()),

@@ -24,7 +24,8 @@ Topic ``~/progress`` (std_msgs/String): one JSON object per iteration with
 accepted, reason, params``.
 
 Parameters: iterations, horizon_s [s], learning_rate (Adam step on the
-box-mapped gains), simulator_node, timeout_s [s], warm_up_robot (robot whose
+box-mapped gains), robustness_weight (w [s] of ``cost + w·L_λ``; unset = the
+task's default), simulator_node, timeout_s [s], warm_up_robot (robot whose
 optimisation is compiled at start-up, "" for none).
 """
 from __future__ import annotations
@@ -82,6 +83,9 @@ class Optimizer(Node):
             "node whose gains are read and written")).value
         self._timeout = declare("timeout_s", 10.0, params.setting(
             "how long to wait for the simulator's parameter services [s]", lower=0.1, upper=3600.0)).value
+        self._weight = declare("robustness_weight", Parameter.Type.DOUBLE, params.setting(
+            "w [s] in loss = cost + w·L_lambda; unset = the task's default "
+            "(lyap_monitor.optimize.default_weight)")).value
         warm = declare("warm_up_robot", DEFAULT_ROBOT, params.setting(
             "robot whose optimisation is compiled at start-up ('' for none)", read_only=True)).value
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -118,6 +122,8 @@ class Optimizer(Node):
                 self._learning_rate = float(p.value)
             elif p.name == "timeout_s":
                 self._timeout = float(p.value)
+            elif p.name == "robustness_weight":
+                self._weight = None if p.value is None else float(p.value)
             elif p.name == "simulator_node":
                 return SetParametersResult(successful=False, reason="simulator_node is fixed at start-up")
         return SetParametersResult(successful=True)
@@ -185,6 +191,7 @@ class Optimizer(Node):
         result = optimize.optimize(system, theta0, iterations=self._iterations,
                                    learning_rate=self._learning_rate,
                                    horizon_steps=self._horizon_steps(system), keys=keys,
+                                   robustness_weight=self._weight,
                                    callback=progress, should_stop=self._stop.is_set)
         gains = {k: params.ros_value(result.optimized.params[k], system.param_specs[k]) for k in keys}
         report = {"robot": robot, "before": evaluation_summary(result.nominal),

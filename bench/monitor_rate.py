@@ -1,0 +1,255 @@
+"""Highest JointState rate the monitor sustains, and its spectrum latency.
+
+    .venv/bin/python bench/monitor_rate.py [--robots manipulator quadruped] [--backends mjx fd]
+        [--seconds 4] [--out bench/monitor_rate.md]
+
+For each robot and Jacobian backend, a ``monitor`` process is started on a
+private ROS domain.  This script replays a precomputed trajectory of the
+robot (MuJoCo C twin of the step, one state per step, stamps dt apart) as
+``/joint_states`` (+ ``/odom`` for a floating base) at increasing rates for
+``--seconds`` each.  Each replay restarts the monitor's window (the stamps
+jump back to 0).  From the monitor's ``/diagnostics`` counters:
+
+* received: JointState messages the monitor counted, of those sent;
+* gaps: window restarts on a stamp gap (a lost message) or on backlog;
+* windows: estimator updates computed, of ``sent / hop`` expected.
+
+A rate is *sustained* when every message arrived, no window restarted and
+every update was computed.  Latency is measured here, end to end: from
+publishing the last state of a hop to receiving its ``~/spectrum`` (median and
+95th percentile, ms), and the monitor's own receive→publish time.
+
+Prints a markdown table (and writes it to ``--out``).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+import lyap_monitor  # noqa: F401  (float64, XLA flag)
+from lyap_monitor import systems
+from lyap_monitor.nodes import conversions
+
+RATES = {"manipulator": (250, 500, 1000, 2000, 4000), "quadruped": (50, 100, 200, 400),
+         "spider": (50, 100, 200, 400)}
+WINDOW_HOP = {"manipulator": (1000, 100), "quadruped": (500, 50), "spider": (500, 50)}
+
+
+def trajectory(system: systems.System, n: int) -> np.ndarray:
+    """``(n, state_dim)`` states from ``x0`` by the MuJoCo C twin of the step."""
+    robot = system.robot
+    model = robot.mj_model_for(system.params)
+    import mujoco
+    data = mujoco.MjData(model)
+    xs = np.empty((n, system.state_dim))
+    x = np.asarray(system.x0, dtype=np.float64)
+    for i in range(n):
+        xs[i] = x
+        x = robot.step_c(model, data, x, system.params)
+    return xs
+
+
+def build_messages(system, xs):
+    """Prebuilt JointState (and Odometry) messages for the states ``xs``, stamped i·dt."""
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import JointState
+    layout = conversions.layout_for(system)
+    out = []
+    for i, x in enumerate(xs):
+        sec, ns = conversions.seconds_to_stamp(i * system.dt if not layout.has_clock else x[-1])
+        js = JointState(name=list(layout.joint_names))
+        js.header.stamp.sec, js.header.stamp.nanosec = sec, ns
+        pos, vel = conversions.joint_fields(x, layout)
+        js.position, js.velocity = pos.tolist(), vel.tolist()
+        odom = None
+        if layout.floating_base:
+            p, q, lin, ang = conversions.odometry_fields(x, layout)
+            odom = Odometry()
+            odom.header.stamp = js.header.stamp
+            pose, twist = odom.pose.pose, odom.twist.twist
+            pose.position.x, pose.position.y, pose.position.z = p.tolist()
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q.tolist()
+            twist.linear.x, twist.linear.y, twist.linear.z = lin.tolist()
+            twist.angular.x, twist.angular.y, twist.angular.z = ang.tolist()
+        out.append((js, odom))
+    return out
+
+
+class Bench:
+    """A replay publisher plus listeners on an isolated context."""
+
+    def __init__(self, robot: str):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        self.rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+        self.node = Node("rate_bench", context=self.context)
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_js = self.node.create_publisher(JointState, "/joint_states", qos)
+        self.pub_odom = self.node.create_publisher(Odometry, "/odom", qos)
+        self.name = f"lyap_monitor: {robot}"
+        self.status = None
+        self.spectra: list[float] = []
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.node.create_subscription(Float64MultiArray, "/monitor/spectrum",
+                                      lambda m: self.spectra.append(time.perf_counter()), 100)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _on_diag(self, msg):
+        for s in msg.status:
+            if s.name == self.name:
+                self.status = {kv.key: kv.value for kv in s.values}
+
+    def counters(self) -> dict:
+        s = self.status or {}
+        return {k: int(s.get(k, 0)) for k in ("samples_received", "windows_computed", "restart_stamp_gap",
+                                               "restart_backlog")}
+
+    def replay(self, messages, rate: float) -> np.ndarray:
+        """Publish ``messages`` at ``rate`` Hz; returns the publish times (perf_counter)."""
+        times = np.empty(len(messages))
+        period = 1.0 / rate
+        start = time.perf_counter()
+        for i, (js, odom) in enumerate(messages):
+            target = start + i * period
+            while True:
+                lag = target - time.perf_counter()
+                if lag <= 0:
+                    break
+                time.sleep(min(lag, 0.001) if lag > 2e-4 else 0)
+            if odom is not None:
+                self.pub_odom.publish(odom)
+            self.pub_js.publish(js)
+            times[i] = time.perf_counter()
+        return times
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=5.0)
+        self.thread.join(timeout=5.0)
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def start_monitor(robot: str, backend: str, window: int, hop: int, log) -> subprocess.Popen:
+    exe = pathlib.Path(sys.executable).parent / "monitor"
+    args = [str(exe), "--ros-args", "-p", f"robot:={robot}", "-p", f"backend:={backend}",
+            "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
+            "-p", "param_source:=own", "-p", "queue_depth:=5000"]
+    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            env=dict(os.environ))
+
+
+def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
+    system = systems.get(robot)
+    window, hop = WINDOW_HOP[robot]
+    log = tempfile.NamedTemporaryFile("w+", prefix=f"bench-monitor-{robot}-{backend}-", suffix=".log",
+                                      delete=False)
+    proc = start_monitor(robot, backend, window, hop, log)
+    rows = []
+    bench = Bench(robot)
+    try:
+        t0 = time.perf_counter()
+        while "ready" not in pathlib.Path(log.name).read_text():
+            if proc.poll() is not None or time.perf_counter() - t0 > 600:
+                raise RuntimeError(pathlib.Path(log.name).read_text()[-3000:])
+            time.sleep(0.2)
+        startup = time.perf_counter() - t0
+        n = int(max(rates) * seconds)
+        n -= n % hop
+        messages = build_messages(system, trajectory(system, n))
+        time.sleep(2.0)  # discovery
+        for rate in rates:
+            count = int(rate * seconds) - int(rate * seconds) % hop
+            before = bench.counters()
+            first_spectrum = len(bench.spectra)
+            sent_at = bench.replay(messages[:count], rate)
+            time.sleep(3.0 + 2 * hop / rate)
+            after = bench.counters()
+            delta = {k: after[k] - before[k] for k in after}
+            got = bench.spectra[first_spectrum:]
+            ends = sent_at[hop - 1::hop]
+            k = min(len(got), len(ends))
+            latency = (np.asarray(got[:k]) - ends[:k]) * 1e3 if k else np.array([np.nan])
+            sustained = (delta["samples_received"] == count and delta["restart_stamp_gap"] == 0
+                         and delta["restart_backlog"] == 0 and delta["windows_computed"] == count // hop)
+            rows.append(dict(robot=robot, backend=backend, rate=rate, sent=count,
+                             achieved=count / (sent_at[-1] - sent_at[0]) if count > 1 else float("nan"),
+                             received=delta["samples_received"], gaps=delta["restart_stamp_gap"]
+                             + delta["restart_backlog"], windows=delta["windows_computed"],
+                             expected=count // hop, lat_med=float(np.median(latency)),
+                             lat_p95=float(np.percentile(latency, 95)),
+                             internal=float((bench.status or {}).get("publish_latency_ms", "nan")),
+                             sustained=sustained, startup=startup))
+            print(rows[-1], flush=True)
+    finally:
+        bench.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| robot | backend | target Hz | achieved Hz | received / sent | window restarts | "
+             "windows / expected | latency median / p95 [ms] | monitor recv→pub [ms] | sustained |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['robot']} | {r['backend']} | {r['rate']} | {r['achieved']:.0f} | "
+                     f"{r['received']} / {r['sent']} | {r['gaps']} | {r['windows']} / {r['expected']} | "
+                     f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['internal']:.1f} | "
+                     f"{'yes' if r['sustained'] else 'no'} |")
+    starts = sorted({(r['robot'], r['backend'], round(r['startup'], 1)) for r in rows})
+    lines.append("")
+    lines.append("Monitor start-up incl. JIT compile [s]: " + ", ".join(f"{a}/{b}: {c}" for a, b, c in starts))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", nargs="+", default=["manipulator"])
+    parser.add_argument("--backends", nargs="+", default=["mjx", "fd"])
+    parser.add_argument("--seconds", type=float, default=4.0, help="replay length per rate [s]")
+    parser.add_argument("--rates", nargs="+", type=float, default=None, help="override the rate ladder [Hz]")
+    parser.add_argument("--out", default=None, help="also write the markdown table here")
+    args = parser.parse_args(argv)
+    os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 101))
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    rows = []
+    for robot in args.robots:
+        for backend in args.backends:
+            rows += run(robot, backend, args.seconds, args.rates or RATES[robot])
+    text = table(rows)
+    print(text)
+    if args.out:
+        pathlib.Path(args.out).write_text(
+            f"# Monitor rate benchmark\n\n`{' '.join(['bench/monitor_rate.py', *(argv or sys.argv[1:])])}`\n\n"
+            f"{text}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
