@@ -64,13 +64,14 @@ class NodeProcess:
     def wait_for_log(self, text: str, timeout: float) -> float:
         """Seconds since start until ``text`` appears in the log; raises on timeout or exit."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while True:
             if text in self.log():
                 return time.monotonic() - self.started
             if self.proc.poll() is not None:
                 raise RuntimeError(f"{self.name} exited with {self.proc.returncode}:\n{self.log()}")
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"{self.name}: no {text!r} within {timeout} s:\n{self.log()}")
             time.sleep(0.1)
-        raise TimeoutError(f"{self.name}: no {text!r} within {timeout} s:\n{self.log()}")
 
     def stop(self, sig=signal.SIGINT, timeout: float = 15.0) -> int:
         """Signal the process group, wait, and return the exit status (kill on timeout)."""

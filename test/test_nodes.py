@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParametersAtomically
@@ -56,13 +57,26 @@ def ros():
         "progress": probe.collect(String, "/optimizer/progress"),
     }
     try:
-        startup = {name: p.wait_for_log("ready", STARTUP_TIMEOUT) for name, p in procs.items()}
+        startup = wait_all_ready(procs, STARTUP_TIMEOUT)
         print(f"\nstart-up incl. JIT compile [s]: {startup}")
         yield probe, procs, box
     finally:
         probe.close()
         for p in procs.values():
             p.stop()
+
+
+def wait_all_ready(procs: dict, timeout: float) -> dict:
+    """Seconds from start to "ready" for each process, polled together."""
+    ready: dict = {}
+    deadline = time.monotonic() + timeout
+    while len(ready) < len(procs):
+        for name, p in procs.items():
+            if name not in ready and ("ready" in p.log() or p.proc.poll() is not None
+                                      or time.monotonic() > deadline):
+                ready[name] = round(p.wait_for_log("ready", 0.0), 1)
+        time.sleep(0.2)
+    return ready
 
 
 def monitor_status(box) -> DiagnosticStatus | None:
@@ -230,3 +244,31 @@ def test_zz_clean_shutdown(ros):
     os.killpg(mon.proc.pid, signal.SIGINT)
     assert mon.stop(signal.SIGINT) == 0, mon.log()
     assert procs["simulator"].stop(signal.SIGINT) == 0, procs["simulator"].log()
+
+
+@pytest.mark.slow
+def test_quadruped_floating_base_over_dds():
+    """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor."""
+    private_domain()
+    procs = [NodeProcess("simulator", params=dict(robot="quadruped", backend="mujoco")),
+             NodeProcess("monitor", params=dict(robot="quadruped", backend="fd", window=200, hop=50,
+                                                transient=50))]
+    probe = Probe()
+    spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
+    try:
+        print(f"\nquadruped start-up [s]: {wait_all_ready(dict(zip(('sim', 'mon'), procs)), STARTUP_TIMEOUT)}")
+        probe.wait_for(lambda: len(spectra) >= 3, 60.0, "quadruped spectrum")
+        assert spectra[-1].layout.dim[0].size == 28 and len(spectra[-1].data) == 28
+        assert np.all(np.isfinite(spectra[-1].data))
+        odom = probe.sample(Odometry, "/odom", 5, 10.0, qos_profile_sensor_data)
+        assert odom[-1].child_frame_id == "base" and odom[-1].header.frame_id == "odom"
+        status = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: quadruped"][-1]
+        vals = values_of(status)
+        assert int(vals["windows_computed"]) >= 3
+        for reason in ("names", "length", "non_finite", "quaternion"):
+            assert int(vals[f"rejected_{reason}"]) == 0, vals
+        print(f"quadruped window spectrum [1/s]: {np.round(spectra[-1].data, 3).tolist()}; {status.message}")
+    finally:
+        probe.close()
+        assert [p.stop() for p in procs] == [0, 0]
