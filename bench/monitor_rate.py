@@ -14,8 +14,10 @@ jump back to 0).  From the monitor's ``/diagnostics`` counters:
 * gaps: window restarts on a stamp gap (a lost message) or on backlog;
 * windows: estimator updates computed, of ``sent / hop`` expected.
 
-A rate is *sustained* when every message arrived, no window restarted and
-every update was computed.  Latency is measured here, end to end: from
+A rate is *sustained* when every message arrived, no window restarted,
+every update was computed, and the latency did not grow over the replay
+(median of the last quarter of windows minus that of the first < 100 ms;
+otherwise a backlog is building up and would eventually overflow).  Latency is measured here, end to end: from
 publishing the last state of a hop to receiving its ``~/spectrum`` (median and
 95th percentile, ms), and the monitor's own receive→publish time.
 
@@ -40,8 +42,9 @@ import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import systems
 from lyap_monitor.nodes import conversions
 
-RATES = {"manipulator": (250, 500, 1000, 2000, 4000), "quadruped": (50, 100, 200, 400),
+RATES = {"manipulator": (500, 1000, 2000, 4000, 6000), "quadruped": (50, 100, 200, 400),
          "spider": (50, 100, 200, 400)}
+MAX_LATENCY_GROWTH_MS = 100.0  # a backlog that keeps growing is not sustained
 WINDOW_HOP = {"manipulator": (1000, 100), "quadruped": (500, 50), "spider": (500, 50)}
 
 
@@ -191,13 +194,16 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
             ends = sent_at[hop - 1::hop]
             k = min(len(got), len(ends))
             latency = (np.asarray(got[:k]) - ends[:k]) * 1e3 if k else np.array([np.nan])
+            q = max(1, k // 4)
+            growth = float(np.median(latency[-q:]) - np.median(latency[:q])) if k else float("nan")
             sustained = (delta["samples_received"] == count and delta["restart_stamp_gap"] == 0
-                         and delta["restart_backlog"] == 0 and delta["windows_computed"] == count // hop)
+                         and delta["restart_backlog"] == 0 and delta["windows_computed"] == count // hop
+                         and growth < MAX_LATENCY_GROWTH_MS)
             rows.append(dict(robot=robot, backend=backend, rate=rate, sent=count,
                              achieved=count / (sent_at[-1] - sent_at[0]) if count > 1 else float("nan"),
                              received=delta["samples_received"], gaps=delta["restart_stamp_gap"]
                              + delta["restart_backlog"], windows=delta["windows_computed"],
-                             expected=count // hop, lat_med=float(np.median(latency)),
+                             expected=count // hop, growth=growth, lat_med=float(np.median(latency)),
                              lat_p95=float(np.percentile(latency, 95)),
                              internal=float((bench.status or {}).get("publish_latency_ms", "nan")),
                              sustained=sustained, startup=startup))
@@ -215,12 +221,13 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     lines = ["| robot | backend | target Hz | achieved Hz | received / sent | window restarts | "
-             "windows / expected | latency median / p95 [ms] | monitor recv→pub [ms] | sustained |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "windows / expected | latency median / p95 [ms] | latency growth [ms] | monitor recv→pub [ms] | "
+             "sustained |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['robot']} | {r['backend']} | {r['rate']} | {r['achieved']:.0f} | "
                      f"{r['received']} / {r['sent']} | {r['gaps']} | {r['windows']} / {r['expected']} | "
-                     f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['internal']:.1f} | "
+                     f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['growth']:.0f} | {r['internal']:.1f} | "
                      f"{'yes' if r['sustained'] else 'no'} |")
     starts = sorted({(r['robot'], r['backend'], round(r['startup'], 1)) for r in rows})
     lines.append("")

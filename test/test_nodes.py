@@ -57,7 +57,8 @@ def ros():
         "progress": probe.collect(String, "/optimizer/progress"),
     }
     try:
-        startup = wait_all_ready(procs, STARTUP_TIMEOUT)
+        # The optimizer's compile is the longest; tests that do not need it run meanwhile.
+        startup = wait_all_ready({k: p for k, p in procs.items() if k != "optimizer"}, STARTUP_TIMEOUT)
         print(f"\nstart-up incl. JIT compile [s]: {startup}")
         yield probe, procs, box
     finally:
@@ -161,7 +162,8 @@ def test_invalid_parameters_are_rejected(ros):
 
 
 def test_optimize_applies_better_gains(ros):
-    probe, _, box = ros
+    probe, procs, box = ros
+    print(f"\noptimizer start-up incl. JIT compile: {procs['optimizer'].wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
     probe.wait_for(lambda: len(box["robustness"]) >= 5, 60.0, "robustness")
     before_gains = probe.get_parameters("simulator", GAINS)
     before = float(np.median([r.data for r in list(box["robustness"])[-5:]]))
