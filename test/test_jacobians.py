@@ -11,6 +11,7 @@ import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, lyapunov, systems
+from lyap_monitor.cli.analyze import c_trajectory
 
 
 def _rel(a, b):
@@ -37,8 +38,8 @@ def arm():
 
 @pytest.fixture(scope="module")
 def arm_states(arm):
-    states, _ = jacobians.trajectory(arm, arm.params, arm.x0, 400)
-    return states[::40]
+    """10 states along the nominal rollout (MuJoCo C twin, no compilation)."""
+    return c_trajectory(arm, arm.params, 400)[::40]
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +70,7 @@ def test_arm_new_params_do_not_retrace(arm, arm_states, arm_mjx):
     assert fd.n_traces == 1
 
 
+@pytest.mark.slow
 def test_vmap_and_map_batches_agree(arm, arm_states, arm_mjx):
     assert arm_mjx.batch == "vmap"  # contact-free: vmap even on the CPU
     b = jacobians.make_jacobian_fn(arm, "mjx", batch="map")(arm_states, arm.params)
@@ -85,9 +87,9 @@ def test_non_finite_jacobians_are_flagged(arm, arm_states, arm_mjx):
     assert lyapunov.log_det_sum(res.jacobians, arm.dt)[1] == 1  # dropped, not averaged
 
 
-def test_arm_fd_log_det_sum_reproduces_nominal_robustness(arm):
-    """FD Jacobians along the 2 s nominal rollout give the fused MJX QR value L_λ = -21.24 1/s."""
-    states, _ = jacobians.trajectory(arm, arm.params, arm.x0, arm.default_steps)
+def test_arm_nominal_robustness_sum_is_negative(arm):
+    """FD Jacobians along the 2 s nominal rollout: L_λ = -21.24 1/s, the fused MJX QR value."""
+    states = c_trajectory(arm, arm.params, arm.default_steps)
     res = jacobians.make_jacobian_fn(arm, "fd")(states, arm.params)
     total, dropped = lyapunov.log_det_sum(res.jacobians, arm.dt)
     assert dropped == 0
@@ -99,13 +101,13 @@ def test_guarded_quaternion_integration_derivative_at_rest():
     from mujoco.mjx._src import math as mjx_math
     from lyap_monitor.systems import mjx_robot
     q, h = jnp.array([1.0, 0.0, 0.0, 0.0]), 0.004
-    ours = jax.jacfwd(lambda w: mjx_robot.quat_integrate(q, w, h))(jnp.zeros(3))
+    ours = jax.jit(jax.jacfwd(lambda w: mjx_robot.quat_integrate(q, w, h)))(jnp.zeros(3))
     np.testing.assert_allclose(ours, np.vstack([np.zeros(3), 0.5 * h * np.eye(3)]), atol=1e-15)
-    theirs = jax.jacfwd(lambda w: mjx_math.quat_integrate(q, w, h))(jnp.zeros(3))
+    theirs = jax.jit(jax.jacfwd(lambda w: mjx_math.quat_integrate(q, w, h)))(jnp.zeros(3))
     assert np.allclose(theirs, 0.0)  # the upstream behaviour the guard exists for
     w = jnp.array([0.3, -0.2, 0.5])
-    np.testing.assert_allclose(mjx_robot.quat_integrate(q, w, h), mjx_math.quat_integrate(q, w, h),
-                               atol=1e-15)
+    np.testing.assert_allclose(jax.jit(mjx_robot.quat_integrate, static_argnums=2)(q, w, h),
+                               jax.jit(mjx_math.quat_integrate, static_argnums=2)(q, w, h), atol=1e-15)
 
 
 def test_fd_backend_rejects_plain_systems():

@@ -101,8 +101,9 @@ def test_arm_step_with_mapped_model_equals_compiled_c_model(arm, arm_rollout):
     np.testing.assert_allclose(np.asarray(x_mjx), x_c, rtol=0, atol=1e-11)
 
 
+@pytest.mark.slow
 def test_arm_nominal_robustness_sum_is_negative(arm):
-    """L_λ over the nominal 2 s; the value measured when this test was written is -21.24 1/s."""
+    """Fused MJX QR over the nominal 2 s: L_λ = -21.24 1/s (the FD backend's value, test_jacobians.py)."""
     res = lyapunov.lyapunov_spectrum(arm.step, arm.x0, arm.default_steps, dt=arm.dt,
                                      params=_jparams(arm.params), retract=arm.retract,
                                      difference=arm.difference)
@@ -123,13 +124,31 @@ def _log_volume_loss(arm, n_steps):
 
 
 def test_arm_forward_sensitivity_of_robustness_sum_is_finite(arm):
-    """Forward-mode d(Σ log|det dΦ|)/dθ over 100 steps wrt masses, lengths and gains."""
-    grads = jax.jit(jax.jacfwd(_log_volume_loss(arm, 100)))(_jparams(arm.params))
-    for key in ("m", "L", "Kp", "Kd", "Kc"):
-        assert np.all(np.isfinite(np.asarray(grads[key]))), key
-    # More damping contracts more: d/dKd of the log-volume is negative (measured -0.20, -1.01).
-    assert np.all(np.asarray(grads["Kd"]) < 0)
-    np.testing.assert_allclose(grads["Kd"], [-0.2022, -1.0122], rtol=1e-3)
+    """d(Σ log|det dΦ|)/dθ over 100 steps by forward mode (jvp), wrt masses, lengths and gains.
+
+    One compiled jvp serves every direction; its primal output at θ ± ε gives a
+    central difference to check against, without a second compilation.
+    """
+    loss = _log_volume_loss(arm, 100)
+    sens = jax.jit(lambda p, t: jax.jvp(loss, (p,), (t,)))
+    p = _jparams(arm.params)
+
+    def direction(key, i):
+        t = {k: jnp.zeros_like(v) for k, v in p.items()}
+        t[key] = t[key].at[i].set(1.0)
+        return t
+
+    values = {}
+    for key, i in [("m", 0), ("m", 1), ("L", 0), ("Kp", 1), ("Kd", 0), ("Kd", 1), ("Kc", 0)]:
+        value, deriv = sens(p, direction(key, i))
+        values[key, i] = float(deriv)
+        assert np.isfinite(float(value)) and np.isfinite(float(deriv)), (key, i)
+    # More damping contracts more (measured d/dKd = -0.2022, -1.0122 per unit gain).
+    np.testing.assert_allclose([values["Kd", 0], values["Kd", 1]], [-0.2022, -1.0122], rtol=1e-3)
+    eps = 1e-4
+    up = float(sens({**p, "m": p["m"].at[1].add(eps)}, direction("m", 1))[0])
+    dn = float(sens({**p, "m": p["m"].at[1].add(-eps)}, direction("m", 1))[0])
+    assert values["m", 1] == pytest.approx((up - dn) / (2 * eps), rel=1e-5)
 
 
 @pytest.mark.slow

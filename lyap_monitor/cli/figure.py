@@ -170,25 +170,30 @@ def plot_spider_gains(kp, kd, sums, heights, dt, path: pathlib.Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
-    grid = sums.reshape(len(kd), len(kp))
-    mesh = ax.pcolormesh(kp, kd, grid, shading="nearest", cmap="viridis")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    for i, d in enumerate(kd):
-        for j, p in enumerate(kp):
-            ax.text(p, d, f"{grid[i, j]:.0f}", ha="center", va="center", fontsize=7, color="w")
-    fig.colorbar(mesh, ax=ax, label="L_λ [1/s]")
-    ax.set_xlabel("kp [N·m/rad]")
-    ax.set_ylabel("kd [N·m·s/rad]")
+    grid = sums.reshape(len(kd), len(kp))  # rows: kd, columns: kp
+    image = ax.imshow(grid, origin="lower", cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(kp)), [f"{v:.3g}" for v in kp])
+    ax.set_yticks(range(len(kd)), [f"{v:.3g}" for v in kd])
+    threshold = 0.5 * (grid.min() + grid.max())
+    for i in range(len(kd)):
+        for j in range(len(kp)):
+            ax.text(j, i, f"{grid[i, j]:.0f}", ha="center", va="center", fontsize=7,
+                    color="w" if grid[i, j] < threshold else "k")
+    fig.colorbar(image, ax=ax, label="L_λ [1/s]")
+    ax.set_xlabel("kp [N·m/rad] (log-spaced)")
+    ax.set_ylabel("kd [N·m·s/rad] (log-spaced)")
     ax.set_title("spider: robustness L_λ over the gains")
     t = dt * np.arange(heights.shape[1])
-    cmap = plt.get_cmap("coolwarm")
-    order = np.argsort(sums)
-    for rank, b in enumerate(order):
-        ax2.plot(t, heights[b], color=cmap(rank / max(1, len(order) - 1)), lw=0.8)
+    for b in range(len(sums)):
+        ax2.plot(t, heights[b], color="0.7", lw=0.6)
+    kp_b, kd_b = np.meshgrid(kp, kd)
+    for b, color, what in [(np.argmin(sums), "tab:blue", "most negative"), (np.argmax(sums), "tab:red", "least negative")]:
+        ax2.plot(t, heights[b], color=color, lw=1.2,
+                 label=f"{what} L_λ: kp={kp_b.ravel()[b]:.3g}, kd={kd_b.ravel()[b]:.3g}")
     ax2.set_xlabel("t [s]")
     ax2.set_ylabel("torso height [m]")
-    ax2.set_title("base height (blue: most negative L_λ, red: least)")
+    ax2.set_title(f"torso height, all {len(sums)} gain pairs (grey)")
+    ax2.legend(loc="upper right", fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
