@@ -54,12 +54,17 @@ Parameters and initial states are traced inputs: one compilation per
 
 The Adam loop (`descend`)
 -------------------------
-Each iteration proposes ``u + s · adam_update(g)``.  A proposal whose loss or
-gradient is not finite, or whose rollout has a step with ``det dΦ ≤ 0``, is
-rejected.  (The flow of an ODE has ``det = exp(∫ tr A) > 0`` (Liouville); a
-step map that reverses orientation means the time step no longer resolves
-the dynamics, and its ``log|det|`` → −∞ near the sign change would reward
-exactly that.)  On rejection nothing is applied, Adam's state is kept,
+Each iteration proposes ``u + s · adam_update(g)``.  A proposal is rejected
+when its loss or gradient is not finite, or (for tasks with
+``check_resolution``: the arm and the plain systems) when its rollout has an
+*unresolved* step: an eigenvalue μ of ``dΦ`` with ``|μ| < e^{-1}``
+(``MIN_LOG_MODULUS``) or ``Re μ ≤ 0``.  Reason: for a flow map ``e^{A dt}``,
+``μ = e^{λ dt}``, so these say that every mode's time constant is at least
+one step (``Re λ ≥ −1/dt``) and every oscillation period at least four
+steps (``|Im λ| dt < π/2``) — the time step resolves the dynamics.  Beyond
+that, the explicit integrator's ``log|det dΦ|`` → −∞ at its dead-beat point
+(``h·rate = 1``), which would reward unresolved dynamics without bound.
+On rejection nothing is applied, Adam's state is kept,
 and the step scale ``s`` is halved for the next proposal (it returns to 1 after
 an accepted step).  The best accepted point is returned.  Everything is
 deterministic given ``seed``, which only picks the random extra initial
@@ -81,6 +86,7 @@ from lyap_monitor.lyapunov import tangent_jacobian
 from lyap_monitor.systems.base import System, validate_params
 
 GRADIENT_MODES = ("reverse", "forward")
+MIN_LOG_MODULUS = -1.0  # smallest admissible log|eigenvalue| of dΦ per step (resolution check)
 
 
 # ---------------------------------------------------------------------------
@@ -103,6 +109,9 @@ class Task:
       horizon_steps: default rollout length (``None``: ``system.default_steps``).
       batch: ``"vmap"`` or ``"map"`` (`jax.lax.map`) over the starts; ``map``
         for contact models, whose vmapped Jacobians stall on the CPU.
+      check_resolution: reject proposals with unresolved steps (module
+        docstring); off for contact models, whose impacts are legitimately
+        near-singular.
     """
 
     cost: Callable
@@ -112,6 +121,7 @@ class Task:
     start_spread: Callable[[System], np.ndarray]
     horizon_steps: int | None = None
     batch: str = "vmap"
+    check_resolution: bool = True
 
 
 def _regulation_cost(x0, states, params, dt):
@@ -164,7 +174,7 @@ def _task_for(system: System) -> Task:
         return Task(
             cost=_quadruped_cost,
             description="(mean forward velocity - 0.4 m/s)^2 + mean (base height - 0.3 m)^2",
-            robustness_weight=1.0, gradient="forward", batch="map",
+            robustness_weight=1.0, gradient="forward", batch="map", check_resolution=False,
             start_spread=_quadruped_spread)
     if name in ("oscillator", "vanderpol"):
         return Task(
@@ -212,6 +222,8 @@ class Evaluation:
       robustness: L_λ per second over the rollout(s).
       robustness_per_step: ``robustness · dt``.
       metrics: task diagnostics averaged over the starts (e.g. ``mean_velocity``).
+      n_unresolved: steps (all starts) that fail the resolution check (module
+        docstring); always 0 for tasks without it.
     """
 
     params: dict[str, np.ndarray]
@@ -220,6 +232,7 @@ class Evaluation:
     robustness: float
     robustness_per_step: float
     metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    n_unresolved: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,8 +301,13 @@ def from_unconstrained(system: System, u: Mapping[str, jax.Array]):
 # The differentiable rollout loss
 # ---------------------------------------------------------------------------
 
-def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint: bool = True):
-    """States ``x_1..x_N`` ``(N, n)``, ``log|det dΦ(x_i)|`` and ``sign det dΦ(x_i)``, i=0..N-1 ``(N,)``.
+def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint: bool = True,
+                  check_resolution: bool = False):
+    """States ``x_1..x_N`` ``(N, n)``, ``log|det dΦ(x_i)|`` and whether step i is resolved.
+
+    Resolved (``(N,)`` bool, not differentiated; all True unless
+    ``check_resolution``): every eigenvalue μ of ``dΦ(x_i)`` has
+    ``log|μ| ≥ MIN_LOG_MODULUS`` and ``Re μ > 0`` (module docstring).
 
     Each step is wrapped in `jax.checkpoint` (when ``checkpoint``) so that a
     reverse-mode gradient stores only the states.
@@ -297,33 +315,39 @@ def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint:
     def body(x, _):
         step = lambda y: system.step(y, params)  # noqa: E731
         jac = tangent_jacobian(step, x, system.retract, system.difference)
-        sign, logdet = jnp.linalg.slogdet(jac)
+        _, logdet = jnp.linalg.slogdet(jac)
+        if check_resolution:
+            mu = jnp.linalg.eigvals(jax.lax.stop_gradient(jac))
+            resolved = jnp.all((jnp.log(jnp.abs(mu)) >= MIN_LOG_MODULUS) & (mu.real > 0))
+        else:
+            resolved = jnp.array(True)
         x_next = step(x)
-        return x_next, (x_next, logdet, sign)
+        return x_next, (x_next, logdet, resolved)
 
     if checkpoint:
         body = jax.checkpoint(body)
-    _, (states, logdets, signs) = jax.lax.scan(body, x0, None, length=horizon_steps)
-    return states, logdets, signs
+    _, (states, logdets, resolved) = jax.lax.scan(body, x0, None, length=horizon_steps)
+    return states, logdets, resolved
 
 
 def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, weight):
     """``(loss, aux)`` averaged over the starts ``x0s (S, n)``.
 
-    ``aux``: ``cost``, ``robustness`` (L_λ [1/s]), ``n_flipped`` (steps with
-    ``det dΦ ≤ 0``, all starts) and the task's ``metrics``.
+    ``aux``: ``cost``, ``robustness`` (L_λ [1/s]), ``n_unresolved`` (unresolved
+    steps over all starts; 0 when the task does not check) and the task's ``metrics``.
     """
     def one(x0):
-        states, logdets, signs = rollout_terms(system, params, x0, horizon_steps)
+        states, logdets, resolved = rollout_terms(system, params, x0, horizon_steps,
+                                                  check_resolution=task.check_resolution)
         cost, metrics = task.cost(x0, states, params, system.dt)
-        return cost, jnp.mean(logdets) / system.dt, jnp.sum(signs <= 0), metrics
+        return cost, jnp.mean(logdets) / system.dt, jnp.sum(~resolved), metrics
 
     if task.batch == "vmap":
-        costs, lams, flipped, metrics = jax.vmap(one)(x0s)
+        costs, lams, unresolved, metrics = jax.vmap(one)(x0s)
     else:
-        costs, lams, flipped, metrics = jax.lax.map(one, x0s)
+        costs, lams, unresolved, metrics = jax.lax.map(one, x0s)
     cost, lam = jnp.mean(costs), jnp.mean(lams)
-    aux = {"cost": cost, "robustness": lam, "n_flipped": jnp.sum(flipped),
+    aux = {"cost": cost, "robustness": lam, "n_unresolved": jnp.sum(unresolved),
            "metrics": jax.tree_util.tree_map(jnp.mean, metrics)}
     return cost + weight * lam, aux
 
@@ -422,6 +446,11 @@ def simulate(system: System, params, x0s, n_steps: int) -> np.ndarray:
     return np.asarray(_simulate(system.step, params, jnp.asarray(x0s), int(n_steps), batch))
 
 
+def default_horizon(system: System, horizon_steps: int | None = None) -> int:
+    """``horizon_steps`` if given, else the task's default, else ``system.default_steps``."""
+    return _horizon(system, _task_for(system), horizon_steps)
+
+
 def _horizon(system: System, task: Task, horizon_steps: int | None) -> int:
     n = horizon_steps or task.horizon_steps or system.default_steps
     if int(n) < 1:
@@ -435,7 +464,8 @@ def _evaluation(system, params, loss, aux) -> Evaluation:
         params={k: np.asarray(v, dtype=np.float64) for k, v in params.items()},
         loss=float(loss), cost=float(aux["cost"]), robustness=lam,
         robustness_per_step=lam * system.dt,
-        metrics={k: float(v) for k, v in aux["metrics"].items()})
+        metrics={k: float(v) for k, v in aux["metrics"].items()},
+        n_unresolved=int(aux.get("n_unresolved", 0)))
 
 
 def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x0s=None,
@@ -494,8 +524,8 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
             should_stop: Callable[[], bool] | None = None, describe: Callable | None = None):
     """Adam on ``objective(u) -> (loss, aux, grad)`` with rejection of invalid steps.
 
-    ``aux`` holds ``cost``, ``robustness`` and optionally ``n_flipped`` (see
-    `_loss_terms`); invalid means a non-finite loss or gradient or ``n_flipped > 0``.
+    ``aux`` holds ``cost``, ``robustness`` and optionally ``n_unresolved`` (see
+    `_loss_terms`); invalid means a non-finite loss or gradient or ``n_unresolved > 0``.
 
     Args:
       objective: any function of the unconstrained pytree ``u``; tests can wrap
@@ -517,7 +547,7 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
 
     def record(iteration, u, loss, aux, grad, accepted, reason):
         entry = {"iteration": iteration, "loss": float(loss), "cost": float(aux["cost"]),
-                 "robustness": float(aux["robustness"]), "n_flipped": int(aux.get("n_flipped", 0)),
+                 "robustness": float(aux["robustness"]), "n_unresolved": int(aux.get("n_unresolved", 0)),
                  "grad_norm": _grad_norm(grad),
                  "accepted": bool(accepted), "reason": reason, **describe(u, loss, aux)}
         history.append(entry)
@@ -531,8 +561,8 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
     if not _finite_tree(grad):
         record(0, u0, loss, aux, grad, False, "nominal gradient not finite")
         return Descent(history, u0, float(loss), aux, float(loss), aux, "nominal gradient not finite")
-    if int(aux.get("n_flipped", 0)) > 0:
-        reason = f"nominal rollout has det dPhi <= 0 at {int(aux['n_flipped'])} steps"
+    if int(aux.get("n_unresolved", 0)) > 0:
+        reason = f"nominal rollout has {int(aux['n_unresolved'])} unresolved steps"
         record(0, u0, loss, aux, grad, False, reason)
         return Descent(history, u0, float(loss), aux, float(loss), aux, reason)
     record(0, u0, loss, aux, grad, True, "nominal")
@@ -549,8 +579,8 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
             reason = "rejected: loss not finite"
         elif not _finite_tree(p_grad):
             reason = "rejected: gradient not finite"
-        elif int(p_aux.get("n_flipped", 0)) > 0:
-            reason = f"rejected: det dPhi <= 0 at {int(p_aux['n_flipped'])} steps"
+        elif int(p_aux.get("n_unresolved", 0)) > 0:
+            reason = f"rejected: {int(p_aux['n_unresolved'])} unresolved steps"
         else:
             reason = "accepted"
         accepted = reason == "accepted"

@@ -61,6 +61,19 @@ def test_oscillator_robustness_is_exact(osc):
     assert ev.cost == pytest.approx(np.mean(np.sum(states[1:] ** 2, axis=1)), rel=1e-12)
 
 
+def test_resolution_check(osc):
+    """Modes faster than one step (|μ| < 1/e) or with fewer than 4 steps per period are flagged."""
+    assert opt.evaluate(osc, horizon_steps=OSC_HORIZON).n_unresolved == 0
+    # ω dt = 2 > π/2: the flow map's eigenvalues have Re μ < 0 at every step.
+    assert opt.evaluate(osc, {"omega": 200.0}, horizon_steps=OSC_HORIZON).n_unresolved == OSC_HORIZON
+    # ζω dt = 1.35 > 1 (overdamped part of the spectrum too fast), |μ| < 1/e.
+    assert opt.evaluate(osc, {"omega": 150.0, "zeta": 0.9},
+                        horizon_steps=OSC_HORIZON).n_unresolved == OSC_HORIZON
+    result = opt.optimize(osc, {"omega": 200.0}, iterations=2, learning_rate=0.1,
+                          horizon_steps=OSC_HORIZON, n_starts=3, seed=1)
+    assert result.status == f"failed: nominal rollout has {3 * OSC_HORIZON} unresolved steps"
+
+
 def test_initial_states_seeded(osc):
     a = opt.initial_states(osc, 4, seed=3)
     b = opt.initial_states(osc, 4, seed=3)

@@ -74,8 +74,15 @@ def _evaluation_json(e: opt.Evaluation) -> dict:
             "robustness_per_step": e.robustness_per_step, "metrics": e.metrics}
 
 
-def results_json(system, result: opt.OptimizationResult, settings: dict) -> dict:
-    """The JSON document written to results.json (numpy converted to lists)."""
+def results_json(system, result: opt.OptimizationResult, settings: dict, full=None) -> dict:
+    """The JSON document written to results.json (numpy converted to lists).
+
+    ``full``: optional ``(nominal, optimized)`` Evaluations on the system's full
+    default horizon, when the optimisation used a shorter one.
+    """
+    extra = {} if full is None else {"full_horizon": {
+        "horizon_steps": system.default_steps,
+        "nominal": _evaluation_json(full[0]), "optimized": _evaluation_json(full[1])}}
     return to_jsonable({
         "system": system.name, "dt": system.dt, "status": result.status,
         "cost_definition": opt.task_description(system),
@@ -83,19 +90,17 @@ def results_json(system, result: opt.OptimizationResult, settings: dict) -> dict
         "optimized": _evaluation_json(result.optimized),
         "robustness_per_step": {"nominal": result.nominal.robustness_per_step,
                                 "optimized": result.optimized.robustness_per_step},
-        "history": result.history, "settings": settings,
+        "history": result.history, "settings": settings, **extra,
     })
 
 
-def table(system, result: opt.OptimizationResult) -> str:
+def table(system, n: opt.Evaluation, o: opt.Evaluation) -> str:
     """The paper's Table layout: parameters, cost and L_λ (both units), nominal vs optimised."""
     rows = [f"| Parameter | Nominal | Optimized |", "|---|---|---|"]
     for key in system.params:
         spec = system.param_specs[key]
         fmt = lambda v: "(" + ", ".join(f"{x:.3g}" for x in np.atleast_1d(v)) + ")"  # noqa: E731
-        rows.append(f"| {key} [{spec.unit}] | {fmt(result.nominal.params[key])} | "
-                    f"{fmt(result.optimized.params[key])} |")
-    n, o = result.nominal, result.optimized
+        rows.append(f"| {key} [{spec.unit}] | {fmt(n.params[key])} | {fmt(o.params[key])} |")
     rows.append(f"| **Cost** | {n.cost:.4g} | {o.cost:.4g} |")
     rows.append(f"| **L_λ [1/s]** | {n.robustness:.4g} | {o.robustness:.4g} |")
     rows.append(f"| **L_λ [1/step]** | {n.robustness_per_step:.3e} | {o.robustness_per_step:.3e} |")
@@ -127,11 +132,19 @@ def run(args) -> int:
                           horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
                           n_starts=n_starts, robustness_weight=args.robustness_weight,
                           callback=ProgressBar(iterations))
+    horizon = opt.default_horizon(system, args.horizon_steps)
+    full = None
+    if horizon != system.default_steps and not result.status.startswith("failed"):
+        print(f"evaluating nominal and optimized on the full {system.default_steps} steps", file=sys.stderr)
+        x0s = opt.initial_states(system, n_starts, args.seed)
+        full = tuple(opt.evaluate(system, ev.params, horizon_steps=system.default_steps, x0s=x0s,
+                                  robustness_weight=args.robustness_weight)
+                     for ev in (result.nominal, result.optimized))
     settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
-                "horizon_steps": args.horizon_steps or system.default_steps, "keys": keys,
+                "horizon_steps": horizon, "keys": keys,
                 "robustness_weight": args.robustness_weight or opt.default_weight(system),
                 "wall_s": time.monotonic() - started}
-    doc = results_json(system, result, settings)
+    doc = results_json(system, result, settings, full)
     (out / "results.json").write_text(json.dumps(doc, indent=1))
     if not args.no_figures:
         from lyap_monitor.cli import optimize_figures
@@ -140,6 +153,9 @@ def run(args) -> int:
         print_json(doc)
     else:
         print(f"{system.name}: {result.status}; cost = {opt.task_description(system)}")
-        print(table(system, result))
+        print(table(system, result.nominal, result.optimized))
+        if full is not None:
+            print(f"on the full horizon of {system.default_steps} steps:")
+            print(table(system, *full))
         print(f"results in {out}/results.json")
     return 0 if not result.status.startswith("failed") else 1
