@@ -127,6 +127,34 @@ def test_joint_states_are_consecutive_steps(ros):
     assert len(msgs[-1].effort) == 2 and np.all(np.isfinite(msgs[-1].effort))
 
 
+def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
+    probe, _, box = ros
+    probe.wait_for(lambda: monitor_status(box) is not None, 10.0, "monitor diagnostics")
+    before = values_of(monitor_status(box))
+    pub = probe.node.create_publisher(JointState, "/joint_states", 10)
+    bad = {
+        "names": JointState(name=["q1", "elbow"], position=[0.0, 0.0], velocity=[0.0, 0.0]),
+        "length": JointState(name=list(JOINTS), position=[0.0], velocity=[0.0, 0.0]),
+        "no_velocity": JointState(name=list(JOINTS), position=[0.0, 0.0]),
+        "non_finite": JointState(name=list(JOINTS), position=[math.nan, 0.0], velocity=[0.0, 0.0]),
+    }
+    probe.wait_for(lambda: pub.get_subscription_count() >= 1, 10.0, "monitor subscription")
+    for _ in range(3):
+        for msg in bad.values():
+            pub.publish(msg)
+        time.sleep(0.05)
+
+    def counted():
+        now = values_of(monitor_status(box))
+        return all(int(now[f"rejected_{r}"]) - int(before[f"rejected_{r}"]) == 3 for r in bad)
+    probe.wait_for(counted, 10.0, "rejections counted")
+    probe.node.destroy_publisher(pub)
+    # the window is unaffected: still OK and still publishing
+    n = len(box["spectrum"])
+    probe.wait_for(lambda: len(box["spectrum"]) > n + 2, 10.0, "spectra after rejections")
+    assert monitor_status(box).level == DiagnosticStatus.OK
+
+
 BAD_SETS = [
     ({"Kp": [math.nan, 20.0]}, "non-finite"),
     ({"Kd": [-1.0, 5.0]}, "outside"),
@@ -248,7 +276,6 @@ def test_zz_clean_shutdown(ros):
     assert procs["simulator"].stop(signal.SIGINT) == 0, procs["simulator"].log()
 
 
-@pytest.mark.slow
 def test_quadruped_floating_base_over_dds():
     """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor."""
     private_domain()
@@ -265,12 +292,15 @@ def test_quadruped_floating_base_over_dds():
         assert np.all(np.isfinite(spectra[-1].data))
         odom = probe.sample(Odometry, "/odom", 5, 10.0, qos_profile_sensor_data)
         assert odom[-1].child_frame_id == "base" and odom[-1].header.frame_id == "odom"
-        status = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: quadruped"][-1]
-        vals = values_of(status)
-        assert int(vals["windows_computed"]) >= 3
+        def status():
+            found = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: quadruped"]
+            return found[-1] if found else None
+        probe.wait_for(lambda: status() is not None and int(values_of(status())["windows_computed"]) >= 3,
+                       10.0, "quadruped diagnostics")
+        vals = values_of(status())
         for reason in ("names", "length", "non_finite", "quaternion"):
             assert int(vals[f"rejected_{reason}"]) == 0, vals
-        print(f"quadruped window spectrum [1/s]: {np.round(spectra[-1].data, 3).tolist()}; {status.message}")
+        print(f"quadruped window spectrum [1/s]: {np.round(spectra[-1].data, 3).tolist()}; {status().message}")
     finally:
         probe.close()
         assert [p.stop() for p in procs] == [0, 0]
