@@ -4,9 +4,10 @@
 
 Starts the ``simulator`` and ``monitor`` executables of this environment as
 separate process groups on a private ``ROS_DOMAIN_ID`` (localhost discovery
-only), subscribes to ``/monitor/spectrum``, ``/monitor/robustness`` and
-``/diagnostics``, and prints one line per window: the window exponents
-[1/s], L_λ [1/s] and the monitor's diagnostic level.  It stops on Ctrl-C (or
+only), subscribes to ``/monitor/spectrum`` and ``/diagnostics``, and prints
+one line per window: the window exponents [1/s], their sum L_λ [1/s] (the
+value ``/monitor/robustness`` carries) and the monitor's latest diagnostic
+level and message.  It stops on Ctrl-C (or
 after ``--duration`` seconds of output) and then stops both nodes cleanly
 (SIGINT to each process group).  Needs nothing but this Python environment.
 """
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from std_msgs.msg import Float64, Float64MultiArray
+    from std_msgs.msg import Float64MultiArray
 
     stopping = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -82,28 +83,24 @@ def main(argv=None) -> int:
     context = Context()
     rclpy.init(context=context, domain_id=domain)
     node = Node("demo_viewer", context=context)
-    latest = {"robustness": float("nan"), "level": "STALE", "message": ""}
+    latest = {"level": "STALE", "message": "no diagnostics yet"}
     first = threading.Event()
-    lock = threading.Lock()
 
     def on_spectrum(msg):
-        with lock:
-            print(f"spectrum [1/s] {[round(v, 3) for v in msg.data]}  L_lambda {latest['robustness']:+.3f} 1/s  "
-                  f"{latest['level']} {latest['message']}", flush=True)
+        # L_lambda is the sum of the window exponents (what ~/robustness carries); the level
+        # is the one of the latest /diagnostics (topics are not ordered among each other).
+        print(f"spectrum [1/s] {[round(v, 3) for v in msg.data]}  L_lambda {sum(msg.data):+.3f} 1/s  "
+              f"{latest['level']}: {latest['message']}", flush=True)
         first.set()
-
-    def on_robustness(msg):
-        latest["robustness"] = msg.data
 
     def on_diagnostics(msg):
         for status in msg.status:
             if status.name == f"lyap_monitor: {args.robot}":
-                latest["level"] = LEVELS.get(int.from_bytes(status.level, "little")
-                                             if isinstance(status.level, bytes) else int(status.level), "?")
-                latest["message"] = status.message
+                level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
+                    else int(status.level)
+                latest["level"], latest["message"] = LEVELS.get(level, "?"), status.message
 
     node.create_subscription(Float64MultiArray, "/monitor/spectrum", on_spectrum, 10)
-    node.create_subscription(Float64, "/monitor/robustness", on_robustness, 10)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)

@@ -36,7 +36,8 @@ labelled ``exponent_per_second``, size = stride = d), ``~/spectrum_cumulative``
 (same since the start or the last restart), ``~/robustness`` (Float64: window
 L_λ = Σλ), ``/diagnostics`` (one status ``lyap_monitor: <robot>``; level
 ERROR if L_λ > error_robustness or λ1 > error_lambda1 or the estimate is not
-finite, WARN if above the warn thresholds, STALE before the first window;
+finite, WARN if above the warn thresholds, STALE until the window holds W
+valid steps;
 values listed in `Monitor._diagnostics`).
 """
 from __future__ import annotations
@@ -370,7 +371,10 @@ class Monitor(Node):
         self._pub_spec.publish(spectrum_message(window_desc))
         self._pub_cum.publish(spectrum_message(np.sort(est.cumulative)[::-1]))
         self._pub_rob.publish(Float64(data=float(est.sum)))
-        self._status = diagnostic_level(float(est.sum), self._lambda1, self.thresholds)
+        if est.n_window < self.window:  # finite-time values of a partial window are not judged
+            self._status = (DiagnosticStatus.STALE, f"window filling: {est.n_window}/{self.window} steps")
+        else:
+            self._status = diagnostic_level(float(est.sum), self._lambda1, self.thresholds)
         self._publish_diagnostics()
 
     def _diagnostics(self) -> DiagnosticStatus:
