@@ -223,3 +223,19 @@ def test_diagnostic_levels_follow_thresholds():
     assert diagnostic_level(-5.0, 0.5, th)[0] == DiagnosticStatus.WARN
     assert diagnostic_level(-5.0, 1.5, th)[0] == DiagnosticStatus.ERROR
     assert diagnostic_level(math.nan, -0.5, th) == (DiagnosticStatus.ERROR, "estimate not finite")
+
+
+def test_simulator_step_takes_new_params_without_recompiling():
+    """θ is a traced input of the simulator's jitted step: new values, one compilation."""
+    from lyap_monitor.nodes.simulator import make_mjx_stepper
+    import jax.numpy as jnp
+    system = systems.get("manipulator")
+    stepper = make_mjx_stepper(system)
+    x = np.array([0.3, -0.2, 0.5, 0.1])
+    theta = {k: jnp.asarray(v) for k, v in system.params.items()}
+    x1, ctrl1 = stepper(x, theta)
+    x2, ctrl2 = stepper(x, {**theta, "Kd": jnp.array([50.0, 50.0])})
+    assert stepper._cache_size() == 1
+    # u = −Kp(q − q_ref) − Kd q̇ − Jᵀ Kc e: only the damping term changes, by −ΔKd ⊙ q̇
+    np.testing.assert_allclose(np.asarray(ctrl2) - np.asarray(ctrl1), -(50.0 - 5.0) * x[2:], rtol=1e-12)
+    assert not np.allclose(np.asarray(x1), np.asarray(x2))
