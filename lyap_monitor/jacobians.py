@@ -33,8 +33,9 @@ Backends
 
     where ``∂ctrl/∂x`` (nu, d) is the exact forward-mode derivative of the JAX
     controller in tangent coordinates (``jacfwd`` of ``δ ↦ ctrl(x ⊕ δ)``, jitted
-    once).  The gait clock t is not a tangent direction: it only enters through
-    the controller's value at the period's start.  Each period starts from a
+    once per batch size and vmapped over the states of a call).  The gait
+    clock t is not a tangent direction: it only enters through the
+    controller's value at the period's start.  Each period starts from a
     zero solver warm start, like ``System.step``.  A sequential Python loop over
     states, one ``mujoco.MjData`` per call.
 """
@@ -104,7 +105,7 @@ class JacobianFn:
         self.centred, self.eps = bool(centred), float(eps)
         self.n_traces = 0
         self._mjx_batched = jax.jit(self._mjx_batch)
-        self._ctrl_jac = jax.jit(self._controller_tangent_jacobian)
+        self._ctrl_terms = jax.jit(self._controller_terms)
         self._fd_models: dict[bytes, mujoco.MjModel] = {}
 
     # -- MJX ------------------------------------------------------------------
@@ -121,11 +122,16 @@ class JacobianFn:
         return jax.lax.map(lambda x: self._single(x, params), states)
 
     # -- FD -------------------------------------------------------------------
-    def _controller_tangent_jacobian(self, x, params):
+    def _controller_terms(self, states, params):
+        """ctrl (n, nu) and ∂ctrl/∂x in tangent coordinates (n, nu, d), for all states in one call."""
         self.n_traces += 1
         s = self.system
-        ctrl = lambda delta: s.robot.controller(s.retract(x, delta), params)  # noqa: E731
-        return jax.jacfwd(ctrl)(jnp.zeros(s.tangent_dim))
+
+        def one(x):
+            ctrl = lambda delta: s.robot.controller(s.retract(x, delta), params)  # noqa: E731
+            zero = jnp.zeros(s.tangent_dim)
+            return ctrl(zero), jax.jacfwd(ctrl)(zero)
+        return jax.vmap(one)(states)
 
     def _fd_model(self, params) -> mujoco.MjModel:
         robot = self.system.robot
@@ -142,18 +148,19 @@ class JacobianFn:
         a = np.zeros((d, d))
         b = np.zeros((d, nu))
         out = np.empty((states.shape[0], d, d))
-        jparams = _as_jax_params(params)
+        ctrls, dctrl = (np.asarray(arr) for arr in
+                        self._ctrl_terms(jnp.asarray(states), _as_jax_params(params)))
         for i, x in enumerate(states):
             qpos, qvel, _ = robot.unpack_state(x)
             data.qpos[:], data.qvel[:] = qpos, qvel
             data.qacc_warmstart[:] = 0.0
-            data.ctrl[:] = robot.ctrl_numpy(x, jparams)
+            data.ctrl[:] = ctrls[i]
             m_acc, n_acc = np.eye(d), np.zeros((d, nu))
             for _ in range(robot.substeps):
                 mujoco.mjd_transitionFD(model, data, self.eps, self.centred, a, b, None, None)
                 m_acc, n_acc = a @ m_acc, a @ n_acc + b
                 mujoco.mj_step(model, data)
-            out[i] = m_acc + n_acc @ np.asarray(self._ctrl_jac(jnp.asarray(x), jparams))
+            out[i] = m_acc + n_acc @ dctrl[i]
         return out
 
     # -- public ---------------------------------------------------------------
