@@ -133,7 +133,6 @@ class Simulator(Node):
         self._pending_push = None
         self._rng = np.random.default_rng(0)
         self._stop = threading.Event()
-        self._x = self._x_init.copy()
         self._steps = 0
         self._error = ""
 
@@ -148,7 +147,7 @@ class Simulator(Node):
         self.create_timer(1.0, self._publish_diagnostics)
 
         start = time.perf_counter()
-        self._step(self._x, self._theta_for_backend(self.theta))  # compile once, before "ready"
+        self._step(self._x_init, self._theta_for_backend(self.theta))  # compile once, before "ready"
         self.get_logger().info(
             f"ready: robot={robot} backend={backend} dt={dt:g} s d={self.system.tangent_dim} "
             f"(compile {time.perf_counter() - start:.1f} s)")
@@ -212,7 +211,7 @@ class Simulator(Node):
 
     def _run(self) -> None:
         theta = self._theta_for_backend(self.theta)
-        x = self._x
+        x = self._x_init.copy()
         deadline = time.perf_counter()
         nq = self.layout.nq
         while not self._stop.is_set():
@@ -240,7 +239,6 @@ class Simulator(Node):
                 continue
             x = x_next
             self._steps += 1
-            self._x = x
             if self._realtime:
                 deadline += 1.0 / self._rate
                 lag = deadline - time.perf_counter()
