@@ -23,10 +23,12 @@ each task documents its default.  ``cost`` is task-specific (see `TASKS`):
   ``p`` is the end-effector position of the two-link arm with the current
   link lengths.  Default ``w = dt = 1e-3`` s: the loss adds L_λ per step,
   the unit of the paper's Table.
-* ``quadruped``: ``(v̄_y − 0.4)² + mean_i (z_i − 0.3)²`` with ``v̄_y`` the mean
-  forward velocity over the rollout (base displacement along +y / duration,
-  m/s) and ``z_i`` the base height [m]; default ``w = 1`` s (the issue's
-  unit-weight sum).
+* ``quadruped``: ``100 · [(v̄_y − 0.4)² + mean_i (z_i − 0.3)²]`` with ``v̄_y``
+  the mean forward velocity over the rollout (base displacement along +y /
+  duration, m/s) and ``z_i`` the base height [m] — the squared errors in
+  units of 0.1 m/s and 0.1 m (dimensionless).  Default ``w = dt = 0.01`` s:
+  L_λ per step, as for the arm.  (With the issue's unit weights and L_λ per
+  second, −700 s⁻¹ at the baseline, the task terms, ~0.08, would not count.)
 * ``oscillator``, ``vanderpol``: time-averaged squared state norm
   ``mean_i |x_i|²`` (regulation to the origin).  Default ``w = 0.1`` s.
 
@@ -47,7 +49,14 @@ Gradients
   is O(states) not O(states × XLA temporaries); for smooth robots (the arm).
 * ``"forward"`` (`jax.jacfwd` over the optimised parameters), which works
   through MJX's iterative constraint solver (a ``while_loop``, which reverse
-  mode cannot differentiate); for contact-rich robots with few parameters.
+  mode cannot differentiate).
+* ``"fd"``: central differences of the loss in ``u`` with a deliberately large
+  step ``Task.fd_step`` — the gradient of the loss averaged over that
+  interval, i.e. a smoothed gradient.  Used for the quadruped: over contact
+  the exact (forward-mode) gradient of a 1-s rollout disagreed with finite
+  differences in sign and size (d loss/d u_kp: 68.6 by AD, −182 by FD with
+  step 1e-4; measured on an H100), as GUIDE §2 warns.  The 2K+1 rollouts of
+  one iteration run as one batch.
 
 Parameters and initial states are traced inputs: one compilation per
 (system, horizon, optimised keys, number of starts, gradient mode).
@@ -78,6 +87,7 @@ import math
 from typing import Callable, Mapping, NamedTuple, Sequence
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -85,7 +95,7 @@ import optax
 from lyap_monitor.lyapunov import tangent_jacobian
 from lyap_monitor.systems.base import System, validate_params
 
-GRADIENT_MODES = ("reverse", "forward")
+GRADIENT_MODES = ("reverse", "forward", "fd")
 MIN_LOG_MODULUS = -1.0  # smallest admissible log|eigenvalue| of dΦ per step (resolution check)
 
 
@@ -107,11 +117,14 @@ class Task:
       start_spread: ``(tangent_dim,)`` half-widths of the uniform tangent
         perturbation of ``system.x0`` that gives random initial states.
       horizon_steps: default rollout length (``None``: ``system.default_steps``).
-      batch: ``"vmap"`` or ``"map"`` (`jax.lax.map`) over the starts; ``map``
-        for contact models, whose vmapped Jacobians stall on the CPU.
+      batch: ``"vmap"``, ``"map"`` (`jax.lax.map`) or ``"auto"`` (``map`` on the
+        CPU, ``vmap`` elsewhere) over starts and FD perturbations; contact
+        models' vmapped Jacobians stall on the CPU (GUIDE §2).
       check_resolution: reject proposals with unresolved steps (module
         docstring); off for contact models, whose impacts are legitimately
         near-singular.
+      fd_step: central-difference step in ``u`` for ``gradient="fd"`` (about a
+        relative change of the parameter near its lower bound).
     """
 
     cost: Callable
@@ -122,6 +135,7 @@ class Task:
     horizon_steps: int | None = None
     batch: str = "vmap"
     check_resolution: bool = True
+    fd_step: float = 0.05
 
 
 def _regulation_cost(x0, states, params, dt):
@@ -145,6 +159,7 @@ def arm_end_effector(x, params) -> jax.Array:
 MANIPULATOR_TARGET = np.array([0.7, 0.7])
 QUADRUPED_SPEED = 0.4   # m/s along +y
 QUADRUPED_HEIGHT = 0.3  # m
+QUADRUPED_COST_SCALE = 100.0  # 1 / (0.1 m/s)², 1 / (0.1 m)²
 
 
 def _manipulator_cost(x0, states, params, dt):
@@ -156,7 +171,8 @@ def _quadruped_cost(x0, states, params, dt):
     duration = states.shape[0] * dt
     speed = (states[-1, 1] - x0[1]) / duration
     height = states[:, 2]
-    cost = (speed - QUADRUPED_SPEED) ** 2 + jnp.mean((height - QUADRUPED_HEIGHT) ** 2)
+    cost = QUADRUPED_COST_SCALE * ((speed - QUADRUPED_SPEED) ** 2
+                                   + jnp.mean((height - QUADRUPED_HEIGHT) ** 2))
     return cost, {"mean_velocity": speed, "mean_height": jnp.mean(height),
                   "min_height": jnp.min(height)}
 
@@ -173,8 +189,9 @@ def _task_for(system: System) -> Task:
     if name == "quadruped":
         return Task(
             cost=_quadruped_cost,
-            description="(mean forward velocity - 0.4 m/s)^2 + mean (base height - 0.3 m)^2",
-            robustness_weight=1.0, gradient="forward", batch="map", check_resolution=False,
+            description="100 * [(mean forward velocity - 0.4 m/s)^2 + mean (base height - 0.3 m)^2]"
+                        " (errors in units of 0.1 m/s and 0.1 m)",
+            robustness_weight=system.dt, gradient="fd", batch="auto", check_resolution=False,
             start_spread=_quadruped_spread)
     if name in ("oscillator", "vanderpol"):
         return Task(
@@ -342,14 +359,19 @@ def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, wei
         cost, metrics = task.cost(x0, states, params, system.dt)
         return cost, jnp.mean(logdets) / system.dt, jnp.sum(~resolved), metrics
 
-    if task.batch == "vmap":
-        costs, lams, unresolved, metrics = jax.vmap(one)(x0s)
-    else:
-        costs, lams, unresolved, metrics = jax.lax.map(one, x0s)
+    costs, lams, unresolved, metrics = _batched(task, one, x0s)
     cost, lam = jnp.mean(costs), jnp.mean(lams)
     aux = {"cost": cost, "robustness": lam, "n_unresolved": jnp.sum(unresolved),
            "metrics": jax.tree_util.tree_map(jnp.mean, metrics)}
     return cost + weight * lam, aux
+
+
+def _batched(task: Task, fn, xs):
+    """``fn`` over the leading axis of ``xs`` with the task's batching (vmap or lax.map)."""
+    batch = task.batch
+    if batch == "auto":
+        batch = "map" if jax.default_backend() == "cpu" else "vmap"
+    return jax.vmap(fn)(xs) if batch == "vmap" else jax.lax.map(fn, xs)
 
 
 def _merge(fixed, theta):
@@ -383,6 +405,15 @@ def _compiled(system_key, horizon_steps: int, keys: tuple[str, ...], gradient: s
                 return loss, (loss, aux)
             grad, (loss, aux) = jax.jacfwd(with_aux, has_aux=True)(u)
             return loss, aux, grad
+    elif gradient == "fd":
+        def value_and_grad(u, fixed, x0s, weight):
+            flat, unravel = jax.flatten_util.ravel_pytree(u)
+            k = flat.shape[0]
+            shifts = task.fd_step * jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), -jnp.eye(k)])
+            one = lambda d: loss_u(unravel(flat + d), fixed, x0s, weight)  # noqa: E731
+            losses, auxs = _batched(task, one, shifts)
+            grad = unravel((losses[1:k + 1] - losses[k + 1:]) / (2 * task.fd_step))
+            return losses[0], jax.tree_util.tree_map(lambda a: a[0], auxs), grad
     else:
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}; got {gradient!r}")
     return jax.jit(value), jax.jit(value_and_grad)
@@ -443,6 +474,8 @@ def simulate(system: System, params, x0s, n_steps: int) -> np.ndarray:
     """Trajectories ``(S, n_steps + 1, state_dim)`` from ``x0s (S, state_dim)`` (for figures)."""
     params = validate_params(system, params or {})
     batch = _task_for(system).batch if system.name in TASKS else "vmap"
+    if batch == "auto":
+        batch = "map" if jax.default_backend() == "cpu" else "vmap"
     return np.asarray(_simulate(system.step, params, jnp.asarray(x0s), int(n_steps), batch))
 
 

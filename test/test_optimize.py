@@ -109,6 +109,15 @@ def test_short_optimisation_lowers_loss_and_stays_feasible(osc):
     assert fresh.loss == pytest.approx(result.optimized.loss, rel=1e-9)
 
 
+def test_smoothed_fd_gradient_close_to_exact(osc):
+    """gradient="fd" (central differences, step 0.05 in u) vs reverse mode: O(h²) apart."""
+    fd = _run_osc(osc, iterations=2, gradient="fd").history
+    exact = _run_osc(osc, iterations=2).history
+    for a, b in zip(fd, exact):
+        assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-2)
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-3)
+
+
 def test_only_selected_keys_move(osc):
     result = _run_osc(osc, keys=["zeta"], iterations=3)
     assert float(result.optimized.params["omega"]) == 2.0
@@ -256,3 +265,15 @@ def test_arm_reverse_mode_matches_forward_mode(arm):
         u0, {}, x0s, opt.default_weight(arm))[2] for mode in ("forward", "reverse")]
     for key in keys:
         np.testing.assert_allclose(grads[1][key], grads[0][key], rtol=1e-8)
+
+
+@pytest.mark.slow
+def test_quadruped_tiny_fd_descent():
+    """Two FD-gradient iterations on a 20-step quadruped rollout: finite, within bounds."""
+    quad = systems.get("quadruped")
+    result = opt.optimize(quad, iterations=2, learning_rate=0.05, horizon_steps=20)
+    assert not result.status.startswith("failed")
+    assert all(np.isfinite(h["loss"]) for h in result.history)
+    for h in result.history:
+        assert _within_bounds(quad, h["params"])
+    assert result.nominal.metrics["min_height"] > 0.2
