@@ -7,6 +7,11 @@ and the nominal -> optimised cost and L_λ.  Writes a markdown table to
 docs/bench_optimize.md (or --out) and prints it.
 
     .venv/bin/python bench/optimize.py [--systems manipulator quadruped] [--iterations 10]
+        [--quadruped-horizon 1000] [--quadruped-iterations 10]
+
+On this 2-core CPU the full 10-s quadruped loss (19 batched rollouts of 1000
+contact steps with 28x28 tangent Jacobians per iteration) takes far too
+long; pass a short --quadruped-horizon there (the table states the horizon).
 
 Compile time = wall time of iteration 0 (compilation + one evaluation) minus
 the median iteration time.
@@ -25,17 +30,19 @@ import time
 # Per system: settings of the timed run (the CLI defaults unless stated).
 SETTINGS = {
     "manipulator": {"learning_rate": 0.2, "horizon_steps": 2000, "n_starts": 1},
-    "quadruped": {"learning_rate": 0.05, "horizon_steps": None, "n_starts": 1},
+    "quadruped": {"learning_rate": 0.05, "horizon_steps": None, "n_starts": 1},  # fd gradient
 }
 
 
-def measure(name: str, iterations: int) -> dict:
+def measure(name: str, iterations: int, horizon_steps: int | None = None) -> dict:
     """Run `optimize` once for ``name`` and time it (called in a subprocess)."""
     import lyap_monitor  # noqa: F401
     from lyap_monitor import optimize, systems
 
     system = systems.get(name)
-    settings = SETTINGS[name]
+    settings = dict(SETTINGS[name])
+    if horizon_steps:
+        settings["horizon_steps"] = horizon_steps
     stamps = [time.perf_counter()]
     result = optimize.optimize(system, iterations=iterations, learning_rate=settings["learning_rate"],
                                horizon_steps=settings["horizon_steps"], n_starts=settings["n_starts"],
@@ -50,6 +57,7 @@ def measure(name: str, iterations: int) -> dict:
         "iter_min_s": per_iter[0], "iter_median_s": median,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "gradient": optimize._task_for(system).gradient, "status": result.status,
+        "device": __import__("jax").devices()[0].device_kind,
         "cost": [result.nominal.cost, result.optimized.cost],
         "robustness": [result.nominal.robustness, result.optimized.robustness],
     }
@@ -70,19 +78,20 @@ def markdown(rows: list[dict], command: str) -> str:
         "# Co-optimisation benchmark", "",
         f"Command: `{command}`", "",
         f"Versions: {versions()}", "",
-        "| system | horizon [steps] | dt [s] | starts | gradient | compile [s] | s/iteration min | "
-        "s/iteration median | peak RSS [MB] | cost nominal -> optimised | L_λ [1/s] nominal -> optimised |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| system | device | horizon [steps] | dt [s] | starts | gradient | iterations | compile [s] | "
+        "s/iteration min | s/iteration median | peak RSS [MB] | cost nominal -> optimised | "
+        "L_λ [1/s] nominal -> optimised |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['system']} | {r['horizon_steps']} | {r['dt']:g} | {r['n_starts']} | {r['gradient']} | "
-            f"{r['compile_s']:.1f} | {r['iter_min_s']:.2f} | {r['iter_median_s']:.2f} | "
+            f"| {r['system']} | {r['device']} | {r['horizon_steps']} | {r['dt']:g} | {r['n_starts']} | "
+            f"{r['gradient']} | {r['iterations']} | {r['compile_s']:.1f} | {r['iter_min_s']:.2f} | {r['iter_median_s']:.2f} | "
             f"{r['peak_rss_mb']:.0f} | {r['cost'][0]:.4g} -> {r['cost'][1]:.4g} | "
             f"{r['robustness'][0]:.4g} -> {r['robustness'][1]:.4g} |")
     lines += ["", "One iteration = one loss + gradient evaluation of an Adam proposal over the whole "
-              "rollout. Compile = iteration 0 minus the median iteration. Timings on a shared 2-core "
-              "CPU with other jobs running; treat them as indicative.", ""]
+              "rollout. Compile = iteration 0 minus the median iteration. On a shared CPU with other "
+              "jobs running, min and median differ by the contention; treat them as indicative.", ""]
     return "\n".join(lines)
 
 
@@ -90,16 +99,25 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--systems", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--quadruped-horizon", type=int, default=None,
+                        help="quadruped rollout length (default: the full 1000 steps)")
+    parser.add_argument("--quadruped-iterations", type=int, default=None)
     parser.add_argument("--out", default="docs/bench_optimize.md")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one system, print JSON
+    parser.add_argument("--horizon", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one:
-        print(json.dumps(measure(args.one, args.iterations)))
+        print(json.dumps(measure(args.one, args.iterations, args.horizon)))
         return 0
     rows = []
     for name in args.systems:
-        proc = subprocess.run([sys.executable, __file__, "--one", name, "--iterations", str(args.iterations)],
-                              capture_output=True, text=True, check=True)
+        iterations = args.iterations
+        extra = []
+        if name == "quadruped":
+            iterations = args.quadruped_iterations or iterations
+            extra = ["--horizon", str(args.quadruped_horizon)] if args.quadruped_horizon else []
+        proc = subprocess.run([sys.executable, __file__, "--one", name, "--iterations", str(iterations),
+                               *extra], capture_output=True, text=True, check=True)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), file=sys.stderr)
     command = "python bench/optimize.py " + " ".join(argv if argv is not None else sys.argv[1:])

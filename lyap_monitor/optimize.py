@@ -113,9 +113,11 @@ class Task:
         rollout; the loss averages both over the starts.
       description: one line stating the cost and its unit.
       robustness_weight: default ``w`` in seconds (loss = cost + w · L_λ[1/s]).
-      gradient: ``"reverse"`` or ``"forward"`` (see the module docstring).
-      start_spread: ``(tangent_dim,)`` half-widths of the uniform tangent
-        perturbation of ``system.x0`` that gives random initial states.
+      gradient: ``"reverse"``, ``"forward"`` or ``"fd"`` (module docstring).
+      start_spread: ``system -> (tangent_dim,)`` half-widths of the uniform
+        tangent perturbation of ``system.x0`` that gives random initial states
+        (arm: ±1 rad, ±1 rad/s; quadruped: ±0.05 rad, ±0.1 rad/s on the
+        joints, base untouched; plain systems: ±0.5).
       horizon_steps: default rollout length (``None``: ``system.default_steps``).
       batch: ``"vmap"``, ``"map"`` (`jax.lax.map`) or ``"auto"`` (``map`` on the
         CPU, ``vmap`` elsewhere) over starts and FD perturbations; contact
