@@ -242,6 +242,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=4.0, help="replay length per rate [s]")
     parser.add_argument("--rates", nargs="+", type=float, default=None, help="override the rate ladder [Hz]")
     parser.add_argument("--out", default=None, help="also write the markdown table here")
+    parser.add_argument("--append", action="store_true", help="append to --out instead of overwriting")
     args = parser.parse_args(argv)
     os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 101))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -252,9 +253,14 @@ def main(argv=None) -> int:
     text = table(rows)
     print(text)
     if args.out:
-        pathlib.Path(args.out).write_text(
-            f"# Monitor rate benchmark\n\n`{' '.join(['bench/monitor_rate.py', *(argv or sys.argv[1:])])}`\n\n"
-            f"{text}\n")
+        load = os.getloadavg()[0]
+        section = (f"`{' '.join(['bench/monitor_rate.py', *(argv or sys.argv[1:])])}` "
+                   f"(load average at the end: {load:.1f} on {os.cpu_count()} cores)\n\n{text}\n")
+        out = pathlib.Path(args.out)
+        if args.append and out.exists():
+            out.write_text(out.read_text() + "\n" + section)
+        else:
+            out.write_text("# Monitor rate benchmark\n\n" + section)
     return 0
 
 
