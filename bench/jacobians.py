@@ -37,7 +37,6 @@ from mujoco import mjx  # noqa: E402,F401
 
 import lyap_monitor  # noqa: E402
 from lyap_monitor import jacobians, systems  # noqa: E402
-from lyap_monitor.cli.analyze import c_trajectory  # noqa: E402
 
 WARM_STEPS = {"manipulator": 200, "spider": 300, "quadruped": 150}
 
@@ -59,7 +58,7 @@ def bench_robot(name: str, batches: list[int], repeats: int) -> list[dict]:
     system = systems.get(name)
     n_states = max(batches + [1])
     warm = WARM_STEPS.get(name, 100)
-    states = c_trajectory(system, system.params, warm + n_states)[warm:]
+    states = jacobians.c_trajectory(system, system.params, warm + n_states)[warm:]
     rows = []
 
     def record(label, fn, n, compile_s=None):
@@ -115,15 +114,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batches", nargs="+", type=int, default=[64, 256])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default="docs/bench_jacobians.md")
+    parser.add_argument("--append", action="store_true",
+                        help="add this run's command and rows to an existing --out file")
     args = parser.parse_args(argv)
-    rows = []
-    for name in args.robots:
-        rows += bench_robot(name, args.batches, args.repeats)
-    text = markdown(rows, argv)
-    print(text)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
+    previous = out.read_text() if args.append and out.exists() else ""
+    rows = []
+    for name in args.robots:  # the file is rewritten after each robot, so a cut-short run keeps its rows
+        rows += bench_robot(name, args.batches, args.repeats)
+        text = markdown(rows, argv)
+        out.write_text(previous + ("\n" if previous else "") + text)
+    print(text)
     return 0
 
 

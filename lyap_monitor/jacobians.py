@@ -164,6 +164,15 @@ class JacobianFn:
         return out
 
     # -- public ---------------------------------------------------------------
+    def device_jacobians(self, states: jax.Array, params) -> jax.Array:
+        """MJX Jacobians ``(n, d, d)`` left on the device (no host copy, no finite mask).
+
+        For batch work and device benchmarks; ``states`` is ``(n, state_dim)``.
+        """
+        if self.backend != "mjx":
+            raise ValueError("device_jacobians needs the mjx backend")
+        return self._mjx_batched(jnp.asarray(states, dtype=jnp.float64), _as_jax_params(params))
+
     def __call__(self, states, params) -> Jacobians:
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
         if states.shape[1] != self.system.state_dim:
@@ -209,3 +218,17 @@ def trajectory(system: System, params, x0, n_steps: int) -> tuple[np.ndarray, np
     states, x_final = _trajectory(system.step, _as_jax_params(params),
                                   jnp.asarray(x0, dtype=jnp.float64), int(n_steps))
     return np.asarray(states), np.asarray(x_final)
+
+
+def c_trajectory(system, params, n_steps: int) -> np.ndarray:
+    """States x_0 … x_{n-1} (n, state_dim) of a robot's MuJoCo C twin from ``system.x0``."""
+    robot = system.robot
+    model = robot.mj_model_for(params)
+    data = mujoco.MjData(model)
+    states = np.empty((n_steps, system.state_dim))
+    x = np.asarray(system.x0, np.float64)
+    jparams = {k: jnp.asarray(v) for k, v in params.items()}
+    for i in range(n_steps):
+        states[i] = x
+        x = robot.step_c(model, data, x, jparams)
+    return states

@@ -11,7 +11,6 @@ import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, lyapunov, systems
-from lyap_monitor.cli.analyze import c_trajectory
 
 
 def _rel(a, b):
@@ -39,7 +38,7 @@ def arm():
 @pytest.fixture(scope="module")
 def arm_states(arm):
     """10 states along the nominal rollout (MuJoCo C twin, no compilation)."""
-    return c_trajectory(arm, arm.params, 400)[::40]
+    return jacobians.c_trajectory(arm, arm.params, 400)[::40]
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +88,7 @@ def test_non_finite_jacobians_are_flagged(arm, arm_states, arm_mjx):
 
 def test_arm_nominal_robustness_sum_is_negative(arm):
     """FD Jacobians along the 2 s nominal rollout: L_λ = -21.24 1/s, the fused MJX QR value."""
-    states = c_trajectory(arm, arm.params, arm.default_steps)
+    states = jacobians.c_trajectory(arm, arm.params, arm.default_steps)
     res = jacobians.make_jacobian_fn(arm, "fd")(states, arm.params)
     total, dropped = lyapunov.log_det_sum(res.jacobians, arm.dt)
     assert dropped == 0

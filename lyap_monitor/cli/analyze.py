@@ -13,7 +13,6 @@ import argparse
 import time
 
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from lyap_monitor import jacobians, lyapunov
@@ -37,20 +36,6 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def c_trajectory(system, params, n_steps: int) -> np.ndarray:
-    """States x_0 … x_{n-1} (n, state_dim) of a robot's MuJoCo C twin from ``system.x0``."""
-    robot = system.robot
-    model: mujoco.MjModel = robot.mj_model_for(params)
-    data = mujoco.MjData(model)
-    states = np.empty((n_steps, system.state_dim))
-    x = np.asarray(system.x0, np.float64)
-    jparams = {k: jnp.asarray(v) for k, v in params.items()}
-    for i in range(n_steps):
-        states[i] = x
-        x = robot.step_c(model, data, x, jparams)
-    return states
-
-
 def batch_means(rows: np.ndarray, valid: np.ndarray, n_blocks: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-step mean of the valid rows (d,) and its batch-means standard error (d+1,), last = the sum.
 
@@ -72,7 +57,7 @@ def analyze(system, params, *, steps: int, transient: int, backend: str, method:
     t0 = time.perf_counter()
     total = transient + steps
     if backend == "fd":
-        states = c_trajectory(system, params, total)
+        states = jacobians.c_trajectory(system, params, total)
     else:
         states, _ = jacobians.trajectory(system, params, system.x0, total)
     t_rollout = time.perf_counter() - t0

@@ -29,7 +29,6 @@ import numpy as np
 
 from lyap_monitor import jacobians, lyapunov, systems
 from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.analyze import c_trajectory
 
 BLOCK = 100  # steps per sample of the running estimate (vanderpol)
 
@@ -130,7 +129,7 @@ def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str =
     sums, dropped, heights = np.empty(size), np.empty(size, int), np.empty((size, n_steps))
     for i in range(size):
         params = {k: v[i] for k, v in full.items()}
-        states = c_trajectory(system, params, n_steps)
+        states = jacobians.c_trajectory(system, params, n_steps)
         res = fd(states, params)
         sums[i], dropped[i] = lyapunov.log_det_sum(res.jacobians, system.dt)
         heights[i] = states[:, 2]
