@@ -139,15 +139,34 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
         "non_finite": JointState(name=list(JOINTS), position=[math.nan, 0.0], velocity=[0.0, 0.0]),
     }
     probe.wait_for(lambda: pub.get_subscription_count() >= 1, 10.0, "monitor subscription")
-    for _ in range(3):
+
+    def publish_all():
         for msg in bad.values():
             pub.publish(msg)
-        time.sleep(0.05)
 
-    def counted():
+    def increased_by(base, n):
         now = values_of(monitor_status(box))
-        return all(int(now[f"rejected_{r}"]) - int(before[f"rejected_{r}"]) == 3 for r in bad)
-    probe.wait_for(counted, 10.0, "rejections counted")
+        return all(int(now[f"rejected_{r}"]) - int(base[f"rejected_{r}"]) == n for r in bad)
+
+    def all_increased(base):
+        now = values_of(monitor_status(box))
+        return all(int(now[f"rejected_{r}"]) > int(base[f"rejected_{r}"]) for r in bad)
+    # The first samples after matching may be lost (best effort); warm up until all four arrive,
+    # then count three more of each exactly.
+    deadline = time.monotonic() + 10.0
+    while not all_increased(before):
+        assert time.monotonic() < deadline, "no rejection counted"
+        publish_all()
+        time.sleep(0.2)
+    time.sleep(1.2)  # > one 1 Hz diagnostics period, so the snapshot is settled
+    base = values_of(monitor_status(box))
+    for _ in range(3):
+        publish_all()
+        time.sleep(0.05)
+    try:
+        probe.wait_for(lambda: increased_by(base, 3), 10.0, "rejections counted")
+    except TimeoutError:
+        pytest.fail(f"rejection counters {base} -> {values_of(monitor_status(box))}")
     probe.node.destroy_publisher(pub)
     # the window is unaffected: still OK and still publishing
     n = len(box["spectrum"])
