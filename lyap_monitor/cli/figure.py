@@ -87,8 +87,14 @@ def vanderpol_convergence(n_ics: int, seconds: float, seed: int = 0):
     return steps, exps, np.asarray(states)
 
 
-def _mjx_log_det_program(system, n_steps: int, batch: str):
-    """jit(batch over params of: rollout from x0 + Σ log|det dΦ|), heights; one compile per batch size."""
+@functools.lru_cache(maxsize=8)
+def _mjx_log_det_program(system_name: str, n_steps: int, batch: str):
+    """jit(batch over params of: rollout from x0 + Σ log|det dΦ|), heights; one compile per batch size.
+
+    Cached per (system, steps, batch mode), so repeated sweeps reuse the compilation.
+    """
+    system = systems.get(system_name)
+
     def one(params):
         def body(x, _):
             jac = lyapunov.tangent_jacobian(lambda y: system.step(y, params), x,
@@ -122,7 +128,7 @@ def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str =
                                (size,) + np.shape(v)) for k, v in system.params.items()}
     if backend == "mjx":
         batch = "map" if jacobians.has_contacts(system) and jax.default_backend() == "cpu" else "vmap"
-        program = _mjx_log_det_program(system, n_steps, batch)
+        program = _mjx_log_det_program(system.name, n_steps, batch)
         means, dropped, heights = program({k: jnp.asarray(v) for k, v in full.items()})
         return np.asarray(means) / system.dt, np.asarray(dropped), np.asarray(heights)
     fd = jacobians.make_jacobian_fn(system, "fd")
