@@ -110,12 +110,17 @@ def test_short_optimisation_lowers_loss_and_stays_feasible(osc):
 
 
 def test_smoothed_fd_gradient_close_to_exact(osc):
-    """gradient="fd" (central differences, step 0.05 in u) vs reverse mode: O(h²) apart."""
-    fd = _run_osc(osc, iterations=2, gradient="fd").history
-    exact = _run_osc(osc, iterations=2).history
-    for a, b in zip(fd, exact):
-        assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-2)
-        assert a["loss"] == pytest.approx(b["loss"], rel=1e-3)
+    """gradient="fd" (central differences, step 0.05 in u) vs reverse mode at the same point: within 3 % (O(h²) truncation)."""
+    keys = ("omega", "zeta")
+    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(osc, osc.params, keys).items()}
+    x0s = jnp.asarray(opt.initial_states(osc, 3, seed=1))
+    out = {mode: opt._compiled(opt._system_key(osc), OSC_HORIZON, keys, mode)[1](u0, {}, x0s, 0.1)
+           for mode in ("fd", "reverse")}
+    assert float(out["fd"][0]) == pytest.approx(float(out["reverse"][0]), rel=1e-12)
+    for key in keys:
+        assert float(out["fd"][2][key]) == pytest.approx(float(out["reverse"][2][key]), rel=3e-2)
+    result = _run_osc(osc, iterations=3, gradient="fd")
+    assert result.optimized.loss < result.nominal.loss
 
 
 def test_only_selected_keys_move(osc):

@@ -8,7 +8,6 @@ plain-text progress bar goes to stderr.  The loss and its units are defined in
 """
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
@@ -32,7 +31,9 @@ N_FIGURE_TRAJECTORIES = 100
 
 def add_parser(sub) -> None:
     p = sub.add_parser("optimize", help="co-optimise gains and hardware for task cost + robustness",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       description="Adam on loss = task cost + w * L_lambda over a differentiable "
+                                   "rollout (see lyap_monitor.optimize). The quadruped's full 10-s loss "
+                                   "needs a GPU; on a small CPU pass a short --horizon-steps.")
     p.add_argument("system", help=f"one of: {', '.join(opt.TASKS)}")
     p.add_argument("--iterations", type=int, default=None, help="Adam iterations (default: per system)")
     p.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default: per system)")
@@ -42,8 +43,8 @@ def add_parser(sub) -> None:
                    help="w [s] in loss = cost + w * L_lambda[1/s] (default: the task's)")
     p.add_argument("--keys", default=None, help="comma-separated parameters to optimise (default: all)")
     p.add_argument("--params", default=None, help="YAML/JSON file of starting parameter overrides")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random initial states")
-    p.add_argument("--out", default="optimize_out", help="output directory (results.json, PNGs)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random initial states (default 0)")
+    p.add_argument("--out", default="optimize_out", help="output directory for results.json and PNGs (default optimize_out)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--json", action="store_true", help="print the results JSON on stdout")
     p.set_defaults(func=run)
@@ -142,7 +143,8 @@ def run(args) -> int:
                      for ev in (result.nominal, result.optimized))
     settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
                 "horizon_steps": horizon, "keys": keys,
-                "robustness_weight": args.robustness_weight or opt.default_weight(system),
+                "robustness_weight": (opt.default_weight(system) if args.robustness_weight is None
+                                      else args.robustness_weight),
                 "wall_s": time.monotonic() - started}
     doc = results_json(system, result, settings, full)
     (out / "results.json").write_text(json.dumps(doc, indent=1))
