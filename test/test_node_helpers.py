@@ -239,3 +239,29 @@ def test_simulator_step_takes_new_params_without_recompiling():
     # u = −Kp(q − q_ref) − Kd q̇ − Jᵀ Kc e: only the damping term changes, by −ΔKd ⊙ q̇
     np.testing.assert_allclose(np.asarray(ctrl2) - np.asarray(ctrl1), -(50.0 - 5.0) * x[2:], rtol=1e-12)
     assert not np.allclose(np.asarray(x1), np.asarray(x2))
+
+
+@pytest.mark.parametrize("robot", systems.robot_names())
+def test_config_files_parse_as_ros_params_files(robot):
+    """config/<robot>.yaml is accepted by rcl's --params-file parser for all three nodes."""
+    import pathlib
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from ros_harness import private_domain
+    path = pathlib.Path(__file__).resolve().parents[1] / "config" / f"{robot}.yaml"
+    context = Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(path)], context=context, domain_id=private_domain())
+    try:
+        values = {}
+        for name in ("simulator", "monitor", "optimizer"):
+            node = Node(name, context=context, automatically_declare_parameters_from_overrides=True,
+                        start_parameter_services=False, enable_rosout=False)
+            values[name] = {k: p.value for k, p in node.get_parameters_by_prefix("").items()}
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert values["simulator"]["robot"] == robot and values["monitor"]["robot"] == robot
+    assert values["monitor"]["backend"] in ("mjx", "fd") and values["monitor"]["hop"] <= values["monitor"]["window"]
+    assert values["optimizer"]["simulator_node"] == "simulator"
