@@ -13,8 +13,9 @@ On this 2-core CPU the full 10-s quadruped loss (19 batched rollouts of 1000
 contact steps with 28x28 tangent Jacobians per iteration) takes far too
 long; pass a short --quadruped-horizon there (the table states the horizon).
 
-Compile time = wall time of iteration 0 (compilation + one evaluation) minus
-the median iteration time.
+Iteration 0 = compilation + one evaluation (wall time); on a loaded CPU
+subtracting an iteration time from it is not a reliable compile time, so it
+is reported as is.
 """
 from __future__ import annotations
 
@@ -53,7 +54,7 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None) -> dic
     horizon = settings["horizon_steps"] or system.default_steps
     return {
         "system": name, "horizon_steps": horizon, "dt": system.dt, "n_starts": settings["n_starts"],
-        "iterations": len(durations) - 1, "compile_s": durations[0] - median,
+        "iterations": len(durations) - 1, "first_s": durations[0],
         "iter_min_s": per_iter[0], "iter_median_s": median,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "gradient": optimize._task_for(system).gradient, "status": result.status,
@@ -78,7 +79,8 @@ def markdown(rows: list[dict], command: str) -> str:
         "# Co-optimisation benchmark", "",
         f"Command: `{command}`", "",
         f"Versions: {versions()}", "",
-        "| system | device | horizon [steps] | dt [s] | starts | gradient | iterations | compile [s] | "
+        "| system | device | horizon [steps] | dt [s] | starts | gradient | iterations | "
+        "iteration 0 = compile + 1 evaluation [s] | "
         "s/iteration min | s/iteration median | peak RSS [MB] | cost nominal -> optimised | "
         "L_λ [1/s] nominal -> optimised |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -86,11 +88,11 @@ def markdown(rows: list[dict], command: str) -> str:
     for r in rows:
         lines.append(
             f"| {r['system']} | {r['device']} | {r['horizon_steps']} | {r['dt']:g} | {r['n_starts']} | "
-            f"{r['gradient']} | {r['iterations']} | {r['compile_s']:.1f} | {r['iter_min_s']:.2f} | {r['iter_median_s']:.2f} | "
+            f"{r['gradient']} | {r['iterations']} | {r['first_s']:.1f} | {r['iter_min_s']:.2f} | {r['iter_median_s']:.2f} | "
             f"{r['peak_rss_mb']:.0f} | {r['cost'][0]:.4g} -> {r['cost'][1]:.4g} | "
             f"{r['robustness'][0]:.4g} -> {r['robustness'][1]:.4g} |")
     lines += ["", "One iteration = one loss + gradient evaluation of an Adam proposal over the whole "
-              "rollout. Compile = iteration 0 minus the median iteration. On a shared CPU with other "
+              "rollout. On a shared CPU with other "
               "jobs running, min and median differ by the contention; treat them as indicative.", ""]
     return "\n".join(lines)
 
