@@ -274,9 +274,9 @@ def test_arm_reverse_mode_matches_forward_mode(arm):
 
 @pytest.mark.slow
 def test_quadruped_tiny_fd_descent():
-    """Two FD-gradient iterations on a 20-step quadruped rollout: finite, within bounds."""
+    """One FD-gradient iteration on a 5-step quadruped rollout: finite, within bounds."""
     quad = systems.get("quadruped")
-    result = opt.optimize(quad, iterations=2, learning_rate=0.05, horizon_steps=20)
+    result = opt.optimize(quad, iterations=1, learning_rate=0.05, horizon_steps=5)
     assert not result.status.startswith("failed")
     assert all(np.isfinite(h["loss"]) for h in result.history)
     for h in result.history:

@@ -2,7 +2,8 @@
 
 Writes ``DIR/results.json`` (``nominal``, ``optimized``: params, cost,
 robustness [1/s], robustness_per_step [1/step], metrics; ``history``; the
-settings) and PNG figures in ``DIR``; ``--json`` also prints the results.  A
+settings; for a robot optimised over a shorter horizon than its default,
+``full_horizon`` with both re-evaluated over the default) and PNG figures in ``DIR``; ``--json`` also prints the results.  A
 plain-text progress bar goes to stderr.  The loss and its units are defined in
 `lyap_monitor.optimize`.
 """
@@ -135,7 +136,8 @@ def run(args) -> int:
                           callback=ProgressBar(iterations))
     horizon = opt.default_horizon(system, args.horizon_steps)
     full = None
-    if horizon != system.default_steps and not result.status.startswith("failed"):
+    if (system.robot is not None and horizon != system.default_steps
+            and not result.status.startswith("failed")):
         print(f"evaluating nominal and optimized on the full {system.default_steps} steps", file=sys.stderr)
         x0s = opt.initial_states(system, n_starts, args.seed)
         full = tuple(opt.evaluate(system, ev.params, horizon_steps=system.default_steps, x0s=x0s,
