@@ -243,6 +243,23 @@ def test_optimize_applies_better_gains(ros):
     assert after < before
 
 
+def test_optimize_without_improvement_applies_nothing(ros):
+    """With 0 iterations the best point is the start: status no_improvement, gains untouched."""
+    probe, procs, _ = ros
+    procs["optimizer"].wait_for_log("ready", STARTUP_TIMEOUT)
+    assert all(r.successful for r in probe.set_parameters("optimizer", {"iterations": 0}))
+    before = probe.get_parameters("simulator", GAINS)
+    try:
+        response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=120.0)
+    finally:
+        probe.set_parameters("optimizer", {"iterations": OPTIMIZER["iterations"]})
+    report = json.loads(response.message)
+    assert not response.success and report["status"] == "no_improvement", report
+    after = probe.get_parameters("simulator", GAINS)
+    for k in GAINS:
+        np.testing.assert_array_equal(np.asarray(after[k]), np.asarray(before[k]))
+
+
 def test_optimizer_without_simulator_fails_cleanly(ros):
     probe, _, _ = ros
     start = time.monotonic()
