@@ -280,11 +280,21 @@ def test_spider_damping_corner_is_more_robust():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["spider", "quadruped"])
 def test_contact_robot_mjx_step_equals_c_twin(name):
+    """One MJX step equals one C step from the same state, along 3 s of the C trajectory.
+
+    Measured max deviation: spider 4e-15, quadruped 1e-13.  Whole trajectories
+    agree to 1e-14 for the spider, but the walking quadruped's drift from 1e-13
+    at 0.5 s to ~0.02 by 1 s (a contact event amplifies rounding), so the twins
+    are compared step by step.
+    """
     s = systems.get(name)
+    r = s.robot
+    xs = _c_rollout(s, 300)
     step = jax.jit(s.step)
-    xs_c = _c_rollout(s, 150)
-    x = jnp.asarray(s.x0)
     p = _jparams(s.params)
-    for i in range(150):
-        x = step(x, p)
-    np.testing.assert_allclose(np.asarray(x), xs_c[-1], atol=1e-6)
+    model = r.mj_model_for(s.params)
+    data = mujoco.MjData(model)
+    worst = 0.0
+    for x in xs[::10]:
+        worst = max(worst, float(np.max(np.abs(np.asarray(step(jnp.asarray(x), p)) - r.step_c(model, data, x, s.params)))))
+    assert worst < 1e-10

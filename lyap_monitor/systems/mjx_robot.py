@@ -38,6 +38,7 @@ alike), so Φ depends on (qpos, qvel[, t]) only.
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 from typing import Any, Callable, Mapping
 
 import jax
@@ -265,8 +266,11 @@ class RobotInfo:
         ``mj_model`` must be ``mj_model_for(params)`` (build it once per
         parameter set).  ``mj_data`` is scratch space, overwritten.  The same
         zero-order-hold control and zero warm start as the MJX step are used;
-        the two agree to rounding for contact-free models and to solver
-        tolerance with contacts (see test/test_robots.py).
+        from the same state the two agree to rounding (measured: arm 1e-11
+        after 200 steps, spider 4e-15 and quadruped 1e-13 per step; see
+        test/test_robots.py).  Long walking-quadruped trajectories of the two
+        still drift apart (~0.02 after 1 s) because contact events amplify
+        rounding differences.
 
         Returns:
           ``x_next`` (state_dim,) numpy.
@@ -281,20 +285,19 @@ class RobotInfo:
         return self.pack_state(mj_data.qpos, mj_data.qvel, t + self.dt)
 
 
-def make_step(info_fields: dict) -> Callable:
+def make_step(*, mj_model: mujoco.MjModel, layout: JointLayout, controller: Controller,
+              mjx_model_for: Callable, substeps: int, timestep: float) -> Callable:
     """``step(x, params) -> x_next``: one control period with MJX (see module docstring).
 
-    ``info_fields`` holds ``mj_model``, ``layout``, ``controller``,
-    ``mjx_model_for``, ``substeps`` and ``timestep``.
+    The controller is evaluated once at the period's start and held for
+    ``substeps`` MJX steps of ``timestep`` seconds; ``mjx_model_for(params)``
+    applies the hardware parameters (traced).
     """
-    layout: JointLayout = info_fields["layout"]
-    controller = info_fields["controller"]
-    mjx_model_for = info_fields["mjx_model_for"]
-    substeps = int(info_fields["substeps"])
-    h = float(info_fields["timestep"])
+    substeps = int(substeps)
+    h = float(timestep)
     dt = h * substeps
     nq, nv = layout.nq, layout.nv
-    template = mjx.make_data(info_fields["mj_model"])
+    template = mjx.make_data(mj_model)
 
     def fix_quaternions(qpos_old, qpos_new, qvel_new):
         for qa, va in zip(layout.free_qpos, layout.free_dof):
@@ -328,6 +331,8 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
                 mj_model_for, mjx_model_for, x0: np.ndarray, params: dict, param_specs: dict[str, ParamSpec],
                 default_steps: int, default_transient: int = 0) -> System:
     """Assemble the `System` (with a `RobotInfo` in ``robot``) of one MJX robot."""
+    if int(mj_model.na) != 0:
+        raise ValueError("actuator activations are not part of this state layout")
     layout = JointLayout.from_model(mj_model, has_clock)
     timestep = float(mj_model.opt.timestep)
     info = RobotInfo(
@@ -337,10 +342,8 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
         controller=controller, mj_model_for=mj_model_for, mjx_model_for=mjx_model_for,
         hardware_keys=tuple(k for k, s in param_specs.items() if s.kind == "hardware"),
         _controller_jit=jax.jit(controller))
-    if int(mj_model.na) != 0:
-        raise ValueError("actuator activations are not part of this state layout")
-    step = make_step(dict(mj_model=mj_model, layout=layout, controller=controller,
-                          mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep))
+    step = make_step(mj_model=mj_model, layout=layout, controller=controller,
+                     mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep)
     retract, difference = make_tangent_ops(layout)
     labels = tangent_labels(mj_model)
     return System(
@@ -364,5 +367,4 @@ def tangent_labels(model: mujoco.MjModel) -> tuple[str, ...]:
 
 def asset_path(filename: str) -> str:
     """Absolute path of an MJCF file in ``lyap_monitor/systems/assets``."""
-    import pathlib
     return str(pathlib.Path(__file__).with_name("assets") / filename)
