@@ -9,9 +9,10 @@ Rows (one JSON object per line on stdout, and a markdown table with --out):
   min/median over ``--repeats`` warm calls; compile = first call − median.
   On the CPU the contact models use ``lax.map`` instead (``batch="auto"``),
   since ``vmap`` of contact Jacobians deadlocks there.
-* ``spider_sweep``: ``lyap figure spider-gains``' batched MJX program
-  (`gain_grid_robustness(..., backend="mjx")`) on a G×G grid of (kp, kd),
-  ``--sweep-steps`` steps per rollout.
+* ``spider_sweep``: ``lyap figure spider-gains``' computation
+  (`gain_grid_robustness`) on a G×G grid of (kp, kd), ``--sweep-steps`` steps
+  per rollout: the batched MJX program (``--sweep-backend mjx``) or the
+  sequential MuJoCo C finite differences (``fd``, the CPU's fastest).
 * ``codesign_iteration``: `optimize.optimize` on the full manipulator
   co-design (2000 steps), seconds per Adam iteration (loss + gradient).
 
@@ -67,12 +68,12 @@ def bench_jacobians(name: str, batches: list[int], repeats: int) -> list[dict]:
     return rows
 
 
-def bench_sweep(grid: int, n_steps: int, repeats: int) -> dict:
+def bench_sweep(grid: int, n_steps: int, repeats: int, backend: str) -> dict:
     system = systems.get("spider")
     kp, kd = np.meshgrid(np.geomspace(2.0, 150.0, grid), np.geomspace(0.1, 6.0, grid))
     batch = {"kp": kp.ravel(), "kd": kd.ravel()}
-    first, warm = _timed(lambda: gain_grid_robustness(system, batch, n_steps, backend="mjx")[0], repeats)
-    return {"row": "spider_sweep", "grid": f"{grid}x{grid}", "steps": n_steps, "first_s": first,
+    first, warm = _timed(lambda: gain_grid_robustness(system, batch, n_steps, backend=backend)[0], repeats)
+    return {"row": "spider_sweep", "grid": f"{grid}x{grid}", "steps": n_steps, "backend": backend, "first_s": first,
             "warm_min_s": warm[0], "warm_median_s": warm[len(warm) // 2]}
 
 
@@ -96,7 +97,8 @@ def markdown(rows: list[dict], device: str) -> str:
                          f"{r['us_per_jacobian_min']:.2f} µs/Jac ({r['jacobians_per_s']:.0f}/s) | "
                          f"{r['us_per_jacobian_median']:.2f} µs/Jac | {r['compile_s']:.1f} s |")
         elif r["row"] == "spider_sweep":
-            lines.append(f"| spider gain sweep | {r['grid']}, {r['steps']} steps | {r['warm_min_s']:.2f} s | "
+            lines.append(f"| spider gain sweep ({r.get('backend', 'mjx')}) | {r['grid']}, {r['steps']} steps | "
+                         f"{r['warm_min_s']:.2f} s | "
                          f"{r['warm_median_s']:.2f} s | {r['first_s']:.1f} s |")
         else:
             lines.append(f"| manipulator co-design | 1 Adam iteration, {r['horizon_steps']} steps | "
@@ -111,6 +113,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sweep-grid", type=int, default=5)
     parser.add_argument("--sweep-steps", type=int, default=500)
+    parser.add_argument("--sweep-backend", choices=jacobians.BACKENDS, default="mjx",
+                        help="fd = the figure command's CPU default (MuJoCo C, sequential)")
     parser.add_argument("--codesign-iterations", type=int, default=3)
     parser.add_argument("--skip", nargs="*", default=[], choices=["jacobians", "sweep", "codesign"])
     parser.add_argument("--out", default=None)
@@ -133,7 +137,7 @@ def main() -> None:
             for row in bench_jacobians(name, args.batches, args.repeats):
                 emit(row)
     if "sweep" not in args.skip:
-        emit(bench_sweep(args.sweep_grid, args.sweep_steps, args.repeats))
+        emit(bench_sweep(args.sweep_grid, args.sweep_steps, args.repeats, args.sweep_backend))
     if "codesign" not in args.skip:
         emit(bench_codesign(args.codesign_iterations))
     print(markdown(rows, device), file=sys.stderr)
