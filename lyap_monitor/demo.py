@@ -38,11 +38,34 @@ def parse_args(argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def config_file(robot: str) -> pathlib.Path | None:
+    """``config/<robot>.yaml`` of the source tree, or of the installed package share, if any."""
+    candidates = [pathlib.Path(__file__).resolve().parents[1] / "config" / f"{robot}.yaml"]
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            candidates.append(pathlib.Path(get_package_share_directory("lyap_monitor")) / "config"
+                              / f"{robot}.yaml")
+        except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH (pip install)
+            pass
+    except ImportError:
+        pass
+    return next((c for c in candidates if c.is_file()), None)
+
+
 def start(executable: str, robot: str, env: dict, log) -> subprocess.Popen:
-    """A node executable next to this interpreter, as its own process group, logging to ``log``."""
+    """A node executable next to this interpreter, as its own process group, logging to ``log``.
+
+    The robot's ``config/<robot>.yaml`` is loaded as the parameter file when it
+    exists (it picks the fast backends per robot); ``robot`` is set explicitly.
+    """
     exe = pathlib.Path(sys.executable).parent / executable
     args = [str(exe)] if exe.exists() else [sys.executable, "-m", f"lyap_monitor.nodes.{executable}"]
-    return subprocess.Popen([*args, "--ros-args", "-p", f"robot:={robot}"], env=env,
+    ros_args = ["--ros-args"]
+    config = config_file(robot)
+    if config is not None:
+        ros_args += ["--params-file", str(config)]
+    return subprocess.Popen([*args, *ros_args, "-p", f"robot:={robot}"], env=env,
                             start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
 
 
