@@ -11,7 +11,7 @@ from rclpy.parameter import Parameter
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import lyapunov, systems
-from lyap_monitor.nodes import conversions, params, window
+from lyap_monitor.nodes import conversions, params
 from lyap_monitor.nodes.monitor import diagnostic_level, spectrum_message
 
 # A free-floating torso with two hinges, so the layout has a free joint first.
@@ -188,9 +188,9 @@ def test_svd_window_matches_batch_estimator():
     rng = np.random.default_rng(3)
     jacs = np.eye(3) + 0.2 * rng.normal(size=(50, 3, 3))
     dt, w = 0.01, 20
-    state = window.init("svd", 3, w)
+    state = lyapunov.stream_init(3, w)
     for chunk in np.split(jacs, 5):
-        state, est = window.update(state, chunk, dt)
+        state, est = lyapunov.stream_update(state, chunk, dt, method="svd")
     last = lyapunov.spectrum_from_jacobians(jacs[-w:], dt, method="svd")
     full = lyapunov.spectrum_from_jacobians(jacs, dt, method="svd")
     np.testing.assert_allclose(est.exponents, last.exponents, rtol=1e-12, atol=1e-12)
@@ -201,9 +201,9 @@ def test_svd_window_matches_batch_estimator():
 
 def test_qr_window_of_linear_map_gives_log_moduli():
     a = np.array([[0.9, 0.2], [0.0, 0.5]])
-    state = window.init("qr", 2, 100)
+    state = lyapunov.stream_init(2, 100)
     for _ in range(3):
-        state, est = window.update(state, np.repeat(a[None], 100, axis=0), 0.1)
+        state, est = lyapunov.stream_update(state, np.repeat(a[None], 100, axis=0), 0.1, method="qr")
     np.testing.assert_allclose(est.exponents, np.log([0.9, 0.5]) / 0.1, rtol=1e-9)
 
 

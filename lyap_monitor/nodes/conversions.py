@@ -214,8 +214,8 @@ class JointStateDecoder:
 
         Returns:
           ``None`` on success, else the rejection reason: ``"names"``,
-          ``"length"``, ``"no_velocity"`` or ``"non_finite"``.  ``out`` may be
-          partly written when a reason is returned.
+          ``"length"``, ``"no_velocity"`` or ``"non_finite"``.  ``out`` is
+          written only on success.
         """
         perm = self.permutation(names)
         if perm is None:
@@ -227,11 +227,11 @@ class JointStateDecoder:
             return "length"
         pos = np.asarray(positions, dtype=np.float64)
         vel = np.asarray(velocities, dtype=np.float64)
+        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+            return "non_finite"
         layout = self._layout
         out[layout.qpos_index] = pos[perm]
         out[layout.nq + layout.qvel_index] = vel[perm]
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
-            return "non_finite"
         return None
 
 

@@ -3,12 +3,13 @@
 Pipeline
 --------
 ``/joint_states`` (best effort, so it hears reliable publishers too) and, for
-a floating base, ``/odom`` with the identical stamp are decoded into the full
-state ``x`` (`lyap_monitor.nodes.conversions`) in a preallocated numpy block.
-Every ``hop`` consecutive valid states the block is queued to a worker
-thread, which computes their tangent-space Jacobians ``dΦ(x_i; θ)`` and
-advances the streaming estimator (`lyap_monitor.nodes.window`); the
-subscription callback never calls JAX.  Jacobians come from
+a floating base, ``/odom`` with the identical stamp go field by field into a
+`lyap_monitor.samples.SampleStream` (decoding by joint name, rejection of
+invalid messages, stamp checks, transient skip, blocks of ``hop`` states, all
+counters — the same code ``lyap bag`` runs offline).  Every completed block is
+queued to a worker thread, which computes the tangent-space Jacobians
+``dΦ(x_i; θ)`` and advances the streaming estimator
+(`lyap_monitor.nodes.window.feed`); the subscription callback never calls JAX.  Jacobians come from
 `lyap_monitor.jacobians` (``mjx``: jitted ``jacfwd`` of the same ``System.step``
 the simulator steps; ``fd``: MuJoCo C ``mjd_transitionFD`` with the
 controller's derivative folded in), which flags non-finite ones.  θ follows the simulator's parameters
@@ -16,17 +17,25 @@ controller's derivative folded in), which flags non-finite ones.  θ follows the
 ``get_parameters``) so the Jacobians match the running controller, or is the
 monitor's own θ parameters (``param_source: own``).
 
-Consecutive states must be one step apart: a stamp that does not advance by
-``dt`` (± dt/2) — a lost message, a simulator reset, a backwards stamp —
-restarts the window and the cumulative estimate, and ``transient`` states
-are then ignored again.
+Consecutive states must be one step apart: a stamp that goes backwards,
+repeats, advances by more than ``max_gap_periods`` periods or by less than
+half a period restarts the window and the cumulative estimate (counted by
+reason), and ``transient`` states are then ignored again.  When more than
+``max_backlog`` blocks wait for the worker, the newest is dropped and the
+stream restarts with reason ``backlog``.
+
+Joint names: until the first state is accepted, ``names_error_after``
+JointStates whose names are not the robot's joints make the node log an
+ERROR naming the expected and the received joints and report ERROR on
+/diagnostics (the robot parameter does not match the publisher); it keeps
+listening and recovers as soon as matching messages arrive.
 
 Parameters (read-only unless noted)
 -----------------------------------
 robot, window [steps], hop [steps], backend (mjx|fd), method (qr|svd: svd is
 the paper's per-step estimator, only its sum meaningful), transient [steps],
 param_source (simulator|own), simulator_node, queue_depth (subscription depth),
-max_backlog [blocks]; thresholds, settable: warn_robustness, error_robustness,
+max_backlog [blocks], max_gap_periods [periods], names_error_after [messages]; thresholds, settable: warn_robustness, error_robustness,
 warn_lambda1, error_lambda1 [1/s].
 
 Outputs (all exponents per second)
@@ -42,7 +51,6 @@ values listed in `Monitor._diagnostics`).
 """
 from __future__ import annotations
 
-import collections
 import queue
 import sys
 import threading
@@ -61,15 +69,12 @@ from rclpy.qos import QoSProfile, qos_profile_parameter_events, qos_profile_sens
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
-from lyap_monitor import jacobians, lyapunov, systems
+from lyap_monitor import jacobians, lyapunov, samples, systems
 from lyap_monitor.nodes import conversions, params, shutdown, window
 
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "fd")
 PARAM_SOURCES = ("simulator", "own")
-REJECT_REASONS = ("names", "length", "no_velocity", "non_finite", "quaternion", "unmatched")
-RESTART_REASONS = ("stamp_gap", "stamp_backwards", "backlog")
-ODOM_PENDING = 64  # unmatched JointState/Odometry halves kept, each
 
 
 def spectrum_message(values: np.ndarray) -> Float64MultiArray:
@@ -132,6 +137,12 @@ class Monitor(Node):
         self.max_backlog = declare("max_backlog", 50, params.setting(
             "blocks queued for the worker before the oldest data is dropped (restart)", read_only=True,
             lower=1, upper=100_000, integer=True)).value
+        max_gap = declare("max_gap_periods", 1.5, params.setting(
+            "largest stamp advance accepted without a restart [periods dt]", read_only=True,
+            lower=1.01, upper=1e6)).value
+        self.names_error_after = declare("names_error_after", 10, params.setting(
+            "JointStates with foreign joint names, before any valid one, that raise the start-up ERROR",
+            read_only=True, lower=1, upper=1_000_000, integer=True)).value
         self.thresholds = {
             "warn_robustness": declare("warn_robustness", -1.0, params.setting(
                 "WARN when the window L_lambda [1/s] exceeds this")).value,
@@ -154,23 +165,16 @@ class Monitor(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         # Receiving side (executor thread only).
-        self._decoder = conversions.JointStateDecoder(self.layout)
-        self._block = np.zeros((self.hop, self.system.state_dim))
-        self._fill = 0
-        self._skip = self.transient
-        self._generation = 0
-        self._last_t = None
-        self._js_pending: collections.OrderedDict = collections.OrderedDict()
-        self._odom_pending: collections.OrderedDict = collections.OrderedDict()
-        self.received = 0
-        self.rejected = collections.Counter({r: 0 for r in REJECT_REASONS})
-        self.restarts = collections.Counter({r: 0 for r in RESTART_REASONS})
+        self.stream = samples.SampleStream(self.layout, dt=self.system.dt, hop=self.hop,
+                                           transient=self.transient, max_gap_periods=max_gap)
+        self._names_error = False
 
         # Worker side.
         self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._windows = 0
+        self._dropped_blocks = 0
         self._dropped = 0
         self._non_finite = 0
         self._latency_ms = float("nan")
@@ -209,8 +213,8 @@ class Monitor(Node):
     def _warm_up(self) -> None:
         """Compile the Jacobians and the estimator update for ``hop`` states once."""
         states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.hop, axis=0)
-        jacs, _ = self._jacobians(states, self.theta)
-        window.update(window.init(self.method, self.system.tangent_dim, self.window), jacs, self.system.dt)
+        window.feed(window.EMPTY, 0, states, self._jacobians, self.theta, method=self.method,
+                    window=self.window, dt=self.system.dt)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
@@ -268,96 +272,61 @@ class Monitor(Node):
 
     # --- receiving ----------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
-        self.received += 1
-        x = np.empty(self.system.state_dim)
-        reason = self._decoder.decode(msg.name, msg.position, msg.velocity, x)
-        if reason is not None:
-            self.rejected[reason] += 1
-            return
-        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        if not self.layout.floating_base:
-            self._accept(x, stamp)
-            return
-        base = self._odom_pending.pop(stamp, None)
-        if base is None:
-            self._stash(self._js_pending, stamp, x)
-        else:
-            self._merge(x, base, stamp)
+        stamp = msg.header.stamp
+        self._enqueue(self.stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position,
+                                                  msg.velocity))
+        if not self._names_error and self.stream.last_rejected_names is not None:
+            self._check_names()
 
     def _on_odom(self, msg: Odometry) -> None:
-        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        pose, twist = msg.pose.pose, msg.twist.twist
-        base = ((pose.position.x, pose.position.y, pose.position.z),
-                (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
-                (twist.linear.x, twist.linear.y, twist.linear.z),
-                (twist.angular.x, twist.angular.y, twist.angular.z))
-        x = self._js_pending.pop(stamp, None)
-        if x is None:
-            self._stash(self._odom_pending, stamp, base)
-        else:
-            self._merge(x, base, stamp)
+        stamp, pose, twist = msg.header.stamp, msg.pose.pose, msg.twist.twist
+        self._enqueue(self.stream.add_odometry(
+            stamp.sec, stamp.nanosec, (pose.position.x, pose.position.y, pose.position.z),
+            (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
+            (twist.linear.x, twist.linear.y, twist.linear.z),
+            (twist.angular.x, twist.angular.y, twist.angular.z)))
 
-    def _stash(self, pending: collections.OrderedDict, stamp, item) -> None:
-        pending[stamp] = item
-        while len(pending) > ODOM_PENDING:
-            pending.popitem(last=False)
-            self.rejected["unmatched"] += 1
-
-    def _merge(self, x: np.ndarray, base, stamp) -> None:
-        reason = conversions.write_base(*base, self.layout, x)
-        if reason is not None:
-            self.rejected[reason] += 1
+    def _check_names(self) -> None:
+        """Start-up check: foreign joint names before any accepted state mean a wrong robot."""
+        counts = self.stream.counters()
+        if counts["rejected_names"] < self.names_error_after or counts["accepted"] + counts[
+                "skipped_transient"] + counts["pending_joint_states"] > 0:
             return
-        self._accept(x, stamp)
+        self._names_error = True
+        message = (f"joint names do not match robot {self.system.name!r}: expected "
+                   f"{list(self.layout.joint_names)}, received {list(self.stream.last_rejected_names)}")
+        self.get_logger().error(message)
+        self._status = (DiagnosticStatus.ERROR, message)
 
-    def _restart(self, reason: str) -> None:
-        self.restarts[reason] += 1
-        self._generation += 1
-        self._fill = 0
-        self._skip = self.transient
-
-    def _accept(self, x: np.ndarray, stamp) -> None:
-        t = conversions.stamp_to_seconds(*stamp)
-        if self.layout.has_clock:
-            x[-1] = t
-        dt = self.system.dt
-        if self._last_t is not None:
-            step = t - self._last_t
-            if step <= 0.0:
-                self._restart("stamp_backwards")
-            elif abs(step - dt) > 0.5 * dt:
-                self._restart("stamp_gap")
-        self._last_t = t
-        if self._skip > 0:
-            self._skip -= 1
+    def _enqueue(self, block: samples.Block | None) -> None:
+        if block is None:
             return
-        self._block[self._fill] = x
-        self._fill += 1
-        if self._fill == self.hop:
-            self._fill = 0
-            if self._queue.qsize() >= self.max_backlog:
-                self._restart("backlog")
-                return
-            self._queue.put((self._generation, self._block.copy(), self.theta, time.perf_counter()))
+        if self._names_error:  # matching names arrived: the start-up error is over
+            self._names_error = False
+            self._status = (DiagnosticStatus.STALE, "receiving joint states")
+        if self._queue.qsize() >= self.max_backlog:
+            self.stream.restart("backlog")
+            self._dropped_blocks += 1
+            self.get_logger().warning(
+                f"worker backlog of {self._queue.qsize()} blocks: dropped one, window restarted")
+            return
+        self._queue.put((block.generation, block.states, self.theta, time.perf_counter()))
 
     # --- estimating (worker thread) --------------------------------------------
     def _work(self) -> None:
-        d = self.system.tangent_dim
-        generation, state = None, None
+        est = window.EMPTY
         while not self._stop.is_set():
             try:
                 gen, states, theta, received = self._queue.get(timeout=0.2)
             except queue.Empty:
                 continue
             start = time.perf_counter()
-            if gen != generation:
-                generation, state = gen, window.init(self.method, d, self.window)
-            jacs, finite = self._jacobians(states, theta)
-            state, est = window.update(state, jacs, self.system.dt)
+            est, result, non_finite = window.feed(est, gen, states, self._jacobians, theta,
+                                                  method=self.method, window=self.window, dt=self.system.dt)
             done = time.perf_counter()
-            self._dropped += est.n_dropped_update
-            self._non_finite += int(np.sum(~finite))
-            self._publish(est)
+            self._dropped += result.n_dropped_update
+            self._non_finite += non_finite
+            self._publish(result)
             self._windows += 1
             self._compute_ms = (done - start) * 1e3
             self._latency_ms = (time.perf_counter() - received) * 1e3
@@ -385,9 +354,9 @@ class Monitor(Node):
             "lambda1": f"{self._lambda1:.6g}" if est else "nan",
             "cumulative_robustness": f"{est.cumulative_sum:.6g}" if est else "nan",
             "windows_computed": str(self._windows),
-            "samples_received": str(self.received),
-            **{f"rejected_{r}": str(n) for r, n in self.rejected.items()},
-            **{f"restart_{r}": str(n) for r, n in self.restarts.items()},
+            **{("samples_received" if k == "received" else k): str(n)
+               for k, n in self.stream.counters().items()},
+            "dropped_blocks_backlog": str(self._dropped_blocks),
             "dropped_jacobians": str(self._dropped),
             "non_finite_jacobians": str(self._non_finite),
             "compute_latency_ms": f"{self._compute_ms:.3f}",

@@ -1,0 +1,233 @@
+"""The monitor's receiving pipeline, without ROS: message fields -> blocks of states.
+
+`SampleStream` turns the fields of ``sensor_msgs/JointState`` (and, for a
+floating base, ``nav_msgs/Odometry`` with the *identical* stamp) into full
+robot states ``x (state_dim,)`` and hands them out ``hop`` at a time as a
+`Block`.  The live monitor node and the offline ``lyap bag`` tool feed the
+same class, so they accept, reject and restart on exactly the same samples
+and report the same counters.
+
+Rules (each rejection / restart is counted by reason, see `counters`):
+
+* A JointState is **rejected** (its state never enters a block) for
+  ``empty`` (no names, positions or velocities), ``names`` (not exactly the
+  robot's joints: missing, extra or repeated; reordered names are accepted),
+  ``no_velocity``, ``length`` (position/velocity arrays not one per name) or
+  ``non_finite`` (NaN/inf).  An Odometry is rejected for ``non_finite`` or
+  ``quaternion`` (norm off by > 1e-3).  A JointState (or Odometry) that is
+  still unmatched when ``pending`` newer ones are waiting is dropped and
+  counted as ``unmatched`` (``odom_unmatched``); a floating-base state never
+  enters a block without its base.
+* The stamp of each accepted state is checked against the previous one
+  (``dt`` s expected): a stamp that goes **backwards** or **repeats**, or
+  advances by more than ``max_gap_periods · dt`` (``stamp_gap``) or by less
+  than ``dt / 2`` (``stamp_early``), **restarts** the window: the partial
+  block is discarded, the generation number is incremented (the estimator
+  starts afresh) and the next ``transient`` states are skipped.  Gaps of up
+  to ``max_gap_periods`` periods are bridged (the missing steps' Jacobians
+  are simply absent from the product).
+* `restart` may also be called by the consumer (``backlog``).
+
+The per-sample path allocates nothing but the handed-out block (one
+``(hop, state_dim)`` array per hop) and caches the name permutation of every
+distinct name order.
+"""
+from __future__ import annotations
+
+import collections
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from lyap_monitor.nodes import conversions
+
+JOINT_REJECT_REASONS = ("empty", "names", "no_velocity", "length", "non_finite", "unmatched")
+ODOM_REJECT_REASONS = ("non_finite", "quaternion")
+REJECT_REASONS = JOINT_REJECT_REASONS + ("quaternion",)
+RESTART_REASONS = ("stamp_backwards", "stamp_repeat", "stamp_gap", "stamp_early", "backlog")
+DEFAULT_PENDING = 64
+
+
+class Block(NamedTuple):
+    """``hop`` consecutive accepted states.
+
+    Attributes:
+      generation: restarts before this block (blocks of one generation form
+        one continuous run; the estimator restarts when it changes).
+      states: ``(hop, state_dim)`` states, oldest first.
+      stamps: ``(hop,)`` stamps in integer nanoseconds.
+    """
+
+    generation: int
+    states: np.ndarray
+    stamps: np.ndarray
+
+
+def stamp_ns(sec: int, nanosec: int) -> int:
+    """``builtin_interfaces/Time`` fields to integer nanoseconds (exact)."""
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+class SampleStream:
+    """Decode, check and block robot states; see the module docstring.
+
+    Args:
+      layout: the robot's `conversions.JointLayout`.
+      dt: expected seconds between consecutive states (the system step).
+      hop: states per `Block`.
+      transient: states skipped at the start and after every restart.
+      max_gap_periods: largest accepted stamp advance, in periods ``dt``
+        (> 1; the default 1.5 tolerates no lost message).
+      pending: unmatched JointState / Odometry halves kept, each (floating base).
+    """
+
+    def __init__(self, layout: conversions.JointLayout, *, dt: float, hop: int, transient: int = 0,
+                 max_gap_periods: float = 1.5, pending: int = DEFAULT_PENDING):
+        if not (dt > 0 and hop >= 1 and transient >= 0 and max_gap_periods > 1 and pending >= 1):
+            raise ValueError(f"need dt > 0, hop >= 1, transient >= 0, max_gap_periods > 1, pending >= 1; "
+                             f"got dt={dt}, hop={hop}, transient={transient}, "
+                             f"max_gap_periods={max_gap_periods}, pending={pending}")
+        self.layout = layout
+        self.hop, self.transient = int(hop), int(transient)
+        self._dt_ns = dt * 1e9
+        self._max_step_ns = max_gap_periods * dt * 1e9
+        self._pending_max = int(pending)
+        self._decoder = conversions.JointStateDecoder(layout)
+        self._scratch = np.zeros(layout.state_dim)
+        self._block = np.empty((self.hop, layout.state_dim))
+        self._stamps = np.empty(self.hop, dtype=np.int64)
+        self._fill = 0
+        self._skip = self.transient
+        self._generation = 0
+        self._last_ns: int | None = None
+        self._js_pending: collections.OrderedDict = collections.OrderedDict()
+        self._odom_pending: collections.OrderedDict = collections.OrderedDict()
+        self.last_rejected_names: tuple[str, ...] | None = None
+        self._received = 0
+        self._odom_received = 0
+        self._accepted = 0
+        self._skipped = 0
+        self._discarded = 0
+        self._rejected = dict.fromkeys(REJECT_REASONS, 0)
+        self._restarts = dict.fromkeys(RESTART_REASONS, 0)
+        self._odom_unmatched = 0
+
+    # --- inputs -------------------------------------------------------------
+    def add_joint_state(self, sec: int, nanosec: int, names: Sequence[str], positions,
+                        velocities) -> Block | None:
+        """One JointState (positions rad, velocities rad/s); returns a completed `Block` or ``None``."""
+        self._received += 1
+        x = self._scratch
+        reason = ("empty" if len(names) == 0 and len(positions) == 0 and len(velocities) == 0
+                  else self._decoder.decode(names, positions, velocities, x))
+        if reason is not None:
+            self._rejected[reason] += 1
+            if reason == "names":
+                self.last_rejected_names = tuple(names)
+            return None
+        stamp = stamp_ns(sec, nanosec)
+        if not self.layout.floating_base:
+            return self._accept(x, stamp)
+        base = self._odom_pending.pop(stamp, None)
+        if base is None:
+            self._stash(self._js_pending, stamp, x.copy(), "unmatched")
+            return None
+        return self._merge(x, base, stamp)
+
+    def add_odometry(self, sec: int, nanosec: int, position, orientation_xyzw, linear_base,
+                     angular_base) -> Block | None:
+        """One Odometry (m, quaternion x y z w, m/s and rad/s in the base frame); see `add_joint_state`."""
+        self._odom_received += 1
+        if not self.layout.floating_base:
+            return None
+        stamp = stamp_ns(sec, nanosec)
+        base = (position, orientation_xyzw, linear_base, angular_base)
+        x = self._js_pending.pop(stamp, None)
+        if x is None:
+            self._stash(self._odom_pending, stamp, base, "odom_unmatched")
+            return None
+        return self._merge(x, base, stamp)
+
+    def restart(self, reason: str) -> None:
+        """Discard the partial block, start a new generation and skip ``transient`` states again."""
+        self._restarts[reason] += 1
+        self._generation += 1
+        self._discarded += self._fill
+        self._fill = 0
+        self._skip = self.transient
+
+    # --- outputs ------------------------------------------------------------
+    @property
+    def generation(self) -> int:
+        return self._generation
+
+    def counters(self) -> dict[str, int]:
+        """Counts since construction, as ``{name: int}``.
+
+        ``received`` JointStates = ``rejected_*`` (JointState reasons) +
+        ``pending_joint_states`` + states merged; merged states =
+        ``skipped_transient`` + ``accepted``; accepted = states in handed-out
+        blocks + ``discarded_partial`` (partial blocks of restarts) + ``filling``.
+        """
+        return {
+            "received": self._received,
+            "odom_received": self._odom_received,
+            "accepted": self._accepted,
+            "skipped_transient": self._skipped,
+            "discarded_partial": self._discarded,
+            "filling": self._fill,
+            "pending_joint_states": len(self._js_pending),
+            "pending_odometry": len(self._odom_pending),
+            "odom_unmatched": self._odom_unmatched,
+            "generation": self._generation,
+            **{f"rejected_{r}": n for r, n in self._rejected.items()},
+            **{f"restart_{r}": n for r, n in self._restarts.items()},
+        }
+
+    # --- internals ----------------------------------------------------------
+    def _stash(self, pending: collections.OrderedDict, stamp: int, item, reason: str) -> None:
+        pending[stamp] = item
+        while len(pending) > self._pending_max:
+            pending.popitem(last=False)
+            if reason == "unmatched":
+                self._rejected["unmatched"] += 1
+            else:
+                self._odom_unmatched += 1
+
+    def _merge(self, x: np.ndarray, base, stamp: int) -> Block | None:
+        reason = conversions.write_base(*base, self.layout, x)
+        if reason is not None:
+            self._rejected[reason] += 1
+            return None
+        return self._accept(x, stamp)
+
+    def _accept(self, x: np.ndarray, stamp: int) -> Block | None:
+        if self._last_ns is not None:
+            step = stamp - self._last_ns
+            if step < 0:
+                self.restart("stamp_backwards")
+            elif step == 0:
+                self.restart("stamp_repeat")
+            elif step > self._max_step_ns:
+                self.restart("stamp_gap")
+            elif step < 0.5 * self._dt_ns:
+                self.restart("stamp_early")
+        self._last_ns = stamp
+        if self._skip > 0:
+            self._skip -= 1
+            self._skipped += 1
+            return None
+        row = self._block[self._fill]
+        row[:] = x
+        if self.layout.has_clock:
+            row[-1] = stamp * 1e-9
+        self._stamps[self._fill] = stamp
+        self._fill += 1
+        self._accepted += 1
+        if self._fill < self.hop:
+            return None
+        block = Block(self._generation, self._block, self._stamps)
+        self._block = np.empty_like(self._block)
+        self._stamps = np.empty_like(self._stamps)
+        self._fill = 0
+        return block
