@@ -21,6 +21,12 @@ perturb_scale             standard deviation of a ``~/perturb`` push, added to e
 Parameter updates are validated all-or-nothing with
 `lyap_monitor.systems.validate_params`; an accepted update takes effect at the
 next step.  θ is a traced input of the compiled step, so nothing recompiles.
+``~/set_parameters_atomically`` applies a whole batch or nothing; plain
+``~/set_parameters`` applies each parameter of the request on its own (rclpy
+semantics), so a batch mixing valid and invalid entries is partly applied
+there.  Every rejected update (unknown name, wrong type, out of range,
+non-finite, read-only) is logged as a warning with its reason and counted on
+``/diagnostics`` (``rejected_parameter_updates``, ``last_rejection``).
 
 Topics: ``/joint_states`` (sensor_msgs/JointState, RELIABLE depth 10; effort =
 joint torque commanded for the step that follows, N·m), ``/odom``
@@ -45,7 +51,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import ParameterException, ParameterNotDeclaredException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -135,6 +141,8 @@ class Simulator(Node):
         self._stop = threading.Event()
         self._steps = 0
         self._error = ""
+        self._rejected = 0
+        self._last_rejection = ""
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._pub_js = self.create_publisher(JointState, "/joint_states", reliable)
@@ -168,6 +176,28 @@ class Simulator(Node):
         if self._backend == "mjx":
             return {k: jnp.asarray(v) for k, v in theta.items()}
         return theta
+
+    def set_parameters_atomically(self, parameter_list) -> SetParametersResult:
+        """rclpy's batch update, with every rejection logged and counted.
+
+        Both parameter services go through here (``set_parameters`` once per
+        parameter), as do rclpy's own checks (undeclared name, type, range,
+        read-only) and `_on_set_parameters`.
+        """
+        names = [p.name for p in parameter_list]
+        try:
+            result = super().set_parameters_atomically(parameter_list)
+        except ParameterNotDeclaredException as exc:
+            self._note_rejection(names, f"not declared: {exc}")
+            raise
+        if not result.successful:
+            self._note_rejection(names, result.reason)
+        return result
+
+    def _note_rejection(self, names, reason: str) -> None:
+        self._rejected += 1
+        self._last_rejection = f"{names}: {reason}"
+        self.get_logger().warning(f"rejected parameter update {self._last_rejection}; nothing changed")
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
@@ -279,7 +309,9 @@ class Simulator(Node):
         status.message = self._error or "stepping"
         status.values = [KeyValue(key="steps", value=str(self._steps)),
                          KeyValue(key="sim_time_s", value=f"{self._steps * self.system.dt:.6f}"),
-                         KeyValue(key="backend", value=self._backend)]
+                         KeyValue(key="backend", value=self._backend),
+                         KeyValue(key="rejected_parameter_updates", value=str(self._rejected)),
+                         KeyValue(key="last_rejection", value=self._last_rejection)]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._pub_diag.publish(msg)
