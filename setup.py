@@ -26,6 +26,7 @@ setup(
         "optax>=0.2.4,<0.3",
         "matplotlib>=3.8,<4",
         "pyyaml>=6,<7",
+        "rosbags>=0.11,<0.12",
     ],
     extras_require={
         # A real ROS 2 Jazzy install brings rclpy and the messages itself.

@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-SUBCOMMANDS = ("spectrum", "optimize", "analyze", "figure")
+SUBCOMMANDS = ("spectrum", "optimize", "analyze", "figure", "bag")
 
 
 class UsageError(Exception):

@@ -1,0 +1,175 @@
+"""Offline analysis of rosbag2 recordings (MCAP or sqlite3), without ROS.
+
+`analyse` reads ``sensor_msgs/JointState`` (and, for a floating base,
+``nav_msgs/Odometry``) from a recording with the ``rosbags`` library, in the
+order they were logged, feeds their fields into the same
+`lyap_monitor.samples.SampleStream` the live monitor uses (same rejections,
+restarts and counters), and advances every completed block through the same
+estimator step (`lyap_monitor.nodes.window.feed`: the robot's Jacobian
+backend and `lyap_monitor.lyapunov.stream_update`).  The result is one row
+per window, as the monitor publishes it.  All exponents are per second.
+
+`write_bag` is the inverse for tests and the ``recorder`` node: it serialises
+messages with the ROS 2 Jazzy typestore of ``rosbags`` (no rclpy).
+"""
+from __future__ import annotations
+
+import pathlib
+from typing import Iterable, NamedTuple
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from lyap_monitor import jacobians, samples
+from lyap_monitor.nodes import conversions, window
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+JOINT_STATE = "sensor_msgs/msg/JointState"
+ODOMETRY = "nav_msgs/msg/Odometry"
+STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+
+
+class BagError(Exception):
+    """The recording cannot be analysed (missing topic, unreadable file, wrong robot); one line."""
+
+
+class Analysis(NamedTuple):
+    """Windowed spectrum of a recording, one row per window (per hop).
+
+    Attributes:
+      stamps_ns: ``(n,)`` stamp of the last state of each window [ns].
+      generations: ``(n,)`` restarts before the window (a change = fresh estimator).
+      exponents: ``(n, d)`` window spectrum [1/s], sorted descending (as ``~/spectrum``).
+      robustness: ``(n,)`` window L_λ = Σλ [1/s] (as ``~/robustness``).
+      cumulative: ``(n, d)`` spectrum since the start or last restart [1/s], descending.
+      n_window: ``(n,)`` valid steps in each window.
+      counters: the `SampleStream` counters at the end of the recording.
+      non_finite_jacobians: Jacobians dropped as non-finite.
+    """
+
+    stamps_ns: np.ndarray
+    generations: np.ndarray
+    exponents: np.ndarray
+    robustness: np.ndarray
+    cumulative: np.ndarray
+    n_window: np.ndarray
+    counters: dict
+    non_finite_jacobians: int
+
+
+def resolve(path: str | pathlib.Path) -> pathlib.Path:
+    """The rosbag2 directory of ``path`` (a directory, or a ``.mcap``/``.db3`` file inside one)."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise BagError(f"{path}: no such file or directory")
+    if path.is_file():
+        path = path.parent
+    if not (path / "metadata.yaml").is_file():
+        raise BagError(f"{path}: not a rosbag2 recording (no metadata.yaml)")
+    return path
+
+
+def _messages(path: pathlib.Path, topics: dict[str, str]) -> Iterable[tuple[str, object]]:
+    """``(topic, message)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`."""
+    try:
+        with AnyReader([path], default_typestore=TYPESTORE) as reader:
+            present = {c.topic: c.msgtype for c in reader.connections}
+            for topic, msgtype in topics.items():
+                if topic not in present:
+                    raise BagError(f"{path}: no topic {topic} (topics: {sorted(present)})")
+                if present[topic] != msgtype:
+                    raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {msgtype}")
+            connections = [c for c in reader.connections if c.topic in topics]
+            for con, _, raw in reader.messages(connections=connections):
+                yield con.topic, reader.deserialize(raw, con.msgtype)
+    except BagError:
+        raise
+    except Exception as exc:  # rosbags raises many types for damaged files
+        raise BagError(f"{path}: cannot read recording ({type(exc).__name__}: {exc})") from None
+
+
+def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_topic: str = "/odom",
+            window_steps: int = 1000, hop: int = 100, transient: int = 200, max_gap_periods: float = 1.5,
+            backend: str = "fd", method: str = "qr") -> Analysis:
+    """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
+
+    Args:
+      path: rosbag2 directory or a storage file in it.
+      system: the robot `System` whose joints the recording carries.
+      theta: parameter values for the Jacobians.
+      joint_topic, odom_topic: topic names (odometry only for a floating base).
+      window_steps, hop, transient [steps], max_gap_periods [periods], backend, method:
+        as the monitor's parameters.
+
+    Raises:
+      BagError: missing topic, unreadable recording, joint names of another
+        robot, or too few valid states for one window.
+    """
+    if hop > window_steps:
+        raise BagError(f"hop {hop} must not exceed window {window_steps}")
+    layout = conversions.layout_for(system)
+    topics = {joint_topic: JOINT_STATE}
+    if layout.floating_base:
+        topics[odom_topic] = ODOMETRY
+    stream = samples.SampleStream(layout, dt=system.dt, hop=hop, transient=transient,
+                                  max_gap_periods=max_gap_periods)
+    jac_fn = jacobians.make_jacobian_fn(system, backend)
+    est = window.EMPTY
+    rows, non_finite = [], 0
+    for topic, msg in _messages(resolve(path), topics):
+        stamp = msg.header.stamp
+        if topic == joint_topic:
+            block = stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
+        else:
+            pose, twist = msg.pose.pose, msg.twist.twist
+            block = stream.add_odometry(
+                stamp.sec, stamp.nanosec, (pose.position.x, pose.position.y, pose.position.z),
+                (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
+                (twist.linear.x, twist.linear.y, twist.linear.z),
+                (twist.angular.x, twist.angular.y, twist.angular.z))
+        if block is None:
+            continue
+        est, result, bad = window.feed(est, block.generation, block.states, jac_fn, theta,
+                                       method=method, window=window_steps, dt=system.dt)
+        non_finite += bad
+        rows.append((int(block.stamps[-1]), block.generation, np.sort(result.exponents)[::-1],
+                     result.sum, np.sort(result.cumulative)[::-1], result.n_window))
+    counters = stream.counters()
+    if not rows:
+        if counters["rejected_names"] and stream.last_rejected_names is not None and not counters["accepted"]:
+            raise BagError(f"{joint_topic}: joint names do not match robot {system.name!r}: expected "
+                           f"{list(layout.joint_names)}, received {list(stream.last_rejected_names)}")
+        raise BagError(f"{joint_topic}: no complete window: {counters['received']} messages, "
+                       f"{counters['accepted']} states accepted after a transient of {transient}, "
+                       f"need {hop} per window")
+    stamps, gens, exps, sums, cums, nwin = zip(*rows)
+    return Analysis(np.asarray(stamps, np.int64), np.asarray(gens), np.stack(exps), np.asarray(sums),
+                    np.stack(cums), np.asarray(nwin), counters, non_finite)
+
+
+# --- writing ----------------------------------------------------------------
+
+def joint_state_message(stamp_ns: int, names, positions, velocities, efforts=()):
+    """A rosbags ``sensor_msgs/msg/JointState`` (rad, rad/s, N·m) stamped ``stamp_ns``."""
+    types = TYPESTORE.types
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    header = types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
+                                          frame_id="")
+    return types[JOINT_STATE](header=header, name=list(names),
+                              position=np.asarray(positions, np.float64),
+                              velocity=np.asarray(velocities, np.float64),
+                              effort=np.asarray(efforts, np.float64))
+
+
+def write_bag(path, records: Iterable[tuple[str, str, int, object]], storage: str = "mcap") -> None:
+    """Write ``(topic, msgtype, log time ns, rosbags message)`` records to a new rosbag2 at ``path``."""
+    if storage not in STORAGES:
+        raise ValueError(f"storage must be one of {tuple(STORAGES)}; got {storage!r}")
+    with Writer(pathlib.Path(path), version=9, storage_plugin=STORAGES[storage]) as writer:
+        connections: dict[str, object] = {}
+        for topic, msgtype, log_ns, msg in records:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            writer.write(connections[topic], int(log_ns), TYPESTORE.serialize_cdr(msg, msgtype))

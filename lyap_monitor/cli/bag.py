@@ -1,0 +1,119 @@
+"""``lyap bag <recording> --robot NAME``: windowed spectrum of a recorded rosbag2 run.
+
+Reads ``/joint_states`` (and ``/odom`` for a floating base) from an MCAP or
+sqlite3 rosbag2 recording, rebuilds the states exactly as the live monitor
+does (`lyap_monitor.samples.SampleStream`: same rejections, restarts and
+counters) and computes the windowed spectrum with the monitor's estimator
+step (`lyap_monitor.bag.analyse`).  Writes ``spectrum.csv`` (one row per
+window: stamp [s], generation, valid steps, L_λ, λ1…λd [1/s]),
+``spectrum.json`` (the same plus the counters) and ``spectrum.png`` (the
+spectrum and L_λ over time) to ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+from lyap_monitor import bag, jacobians, lyapunov, systems
+from lyap_monitor.cli import UsageError
+from lyap_monitor.cli.common import load_params, load_system, print_json, to_jsonable
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
+    p.add_argument("--robot", required=True, help=f"robot of the recording, one of {systems.robot_names()}")
+    p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
+    p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
+    p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
+    p.add_argument("--window", type=int, default=1000, help="window length [steps]")
+    p.add_argument("--hop", type=int, default=100, help="states per window update [steps]")
+    p.add_argument("--transient", type=int, default=200, help="states skipped at the start and after a restart")
+    p.add_argument("--max-gap-periods", type=float, default=1.5,
+                   help="largest stamp advance without a restart [periods]")
+    p.add_argument("--backend", choices=jacobians.BACKENDS, default="fd", help="Jacobian backend")
+    p.add_argument("--method", choices=lyapunov.METHODS, default="qr",
+                   help="qr: Lyapunov exponents; svd: paper's per-step estimator (only the sum is exact)")
+    p.add_argument("--out", default="bag_out", help="directory for spectrum.csv/.json/.png")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=run)
+
+
+def table(result: bag.Analysis) -> str:
+    """CSV text: stamp_s, generation, n_window, robustness, lambda_1..lambda_d (1/s)."""
+    d = result.exponents.shape[1]
+    lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s",
+                       *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
+    for i in range(result.stamps_ns.shape[0]):
+        lines.append(",".join([f"{result.stamps_ns[i] * 1e-9:.9f}", str(result.generations[i]),
+                               str(result.n_window[i]), repr(float(result.robustness[i])),
+                               *(repr(float(v)) for v in result.exponents[i])]))
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    t = result.stamps_ns * 1e-9
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    ax1.plot(t, result.exponents, lw=1)
+    ax1.set_ylabel("window λ_j [1/s]")
+    ax1.set_title(title)
+    ax2.plot(t, result.robustness, color="k", lw=1.2)
+    ax2.set_ylabel("L_λ [1/s]")
+    ax2.set_xlabel("stamp [s]")
+    for restart in t[1:][np.diff(result.generations) != 0]:
+        for ax in (ax1, ax2):
+            ax.axvline(restart, color="r", ls=":", lw=0.8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    system = load_system(args.robot)
+    if system.robot is None:
+        raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
+    if args.window < 2 or args.hop < 1 or args.transient < 0 or not args.max_gap_periods > 1:
+        raise UsageError("need --window >= 2, --hop >= 1, --transient >= 0, --max-gap-periods > 1")
+    theta = load_params(system, args.params)
+    try:
+        result = bag.analyse(args.recording, system, theta=theta, joint_topic=args.joint_states,
+                             odom_topic=args.odom, window_steps=args.window, hop=args.hop,
+                             transient=args.transient, max_gap_periods=args.max_gap_periods,
+                             backend=args.backend, method=args.method)
+    except bag.BagError as exc:
+        raise UsageError(str(exc)) from None
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "spectrum.csv").write_text(table(result))
+    summary = {
+        "robot": system.name, "backend": args.backend, "method": args.method, "window": args.window,
+        "hop": args.hop, "transient": args.transient, "dt": system.dt, "windows": int(result.stamps_ns.shape[0]),
+        "final_window_exponents": result.exponents[-1], "final_robustness": float(result.robustness[-1]),
+        "final_cumulative": result.cumulative[-1], "counters": result.counters,
+        "non_finite_jacobians": result.non_finite_jacobians,
+    }
+    (out / "spectrum.json").write_text(json.dumps(to_jsonable({
+        **summary, "stamps_ns": result.stamps_ns, "generations": result.generations,
+        "n_window": result.n_window, "exponents": result.exponents, "robustness": result.robustness,
+        "cumulative": result.cumulative}), indent=1))
+    plot(result, out / "spectrum.png", f"{system.name}: {args.recording}")
+    if args.json:
+        print_json(summary)
+        return 0
+    c = result.counters
+    rejected = {k[9:]: v for k, v in c.items() if k.startswith("rejected_") and v}
+    restarts = {k[8:]: v for k, v in c.items() if k.startswith("restart_") and v}
+    print(f"{system.name}: {summary['windows']} windows of {args.window} steps (hop {args.hop}), "
+          f"{c['received']} joint states, {c['accepted']} states used; rejected {rejected or 'none'}; "
+          f"restarts {restarts or 'none'}")
+    print(f"last window: L_lambda = {summary['final_robustness']:.6g} 1/s, lambda = "
+          f"{np.array2string(result.exponents[-1], precision=4)} 1/s")
+    print(f"wrote {out / 'spectrum.csv'}, {out / 'spectrum.json'}, {out / 'spectrum.png'}")
+    return 0
