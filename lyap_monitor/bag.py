@@ -71,7 +71,7 @@ def resolve(path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
-def _messages(path: pathlib.Path, topics: dict[str, str]) -> Iterable[tuple[str, object]]:
+def messages(path: pathlib.Path, topics: dict[str, str]) -> Iterable[tuple[str, object]]:
     """``(topic, message)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`."""
     try:
         with AnyReader([path], default_typestore=TYPESTORE) as reader:
@@ -118,7 +118,7 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
     jac_fn = jacobians.make_jacobian_fn(system, backend)
     est = window.EMPTY
     rows, non_finite = [], 0
-    for topic, msg in _messages(resolve(path), topics):
+    for topic, msg in messages(resolve(path), topics):
         stamp = msg.header.stamp
         if topic == joint_topic:
             block = stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)

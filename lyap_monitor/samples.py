@@ -56,11 +56,14 @@ class Block(NamedTuple):
         one continuous run; the estimator restarts when it changes).
       states: ``(hop, state_dim)`` states, oldest first.
       stamps: ``(hop,)`` stamps in integer nanoseconds.
+      first_ns: stamp of the generation's first state (before its transient) [ns];
+        an offline replay starting there reproduces the run's estimates exactly.
     """
 
     generation: int
     states: np.ndarray
     stamps: np.ndarray
+    first_ns: int
 
 
 def stamp_ns(sec: int, nanosec: int) -> int:
@@ -100,9 +103,13 @@ class SampleStream:
         self._skip = self.transient
         self._generation = 0
         self._last_ns: int | None = None
+        self._first_ns: int | None = None
         self._js_pending: collections.OrderedDict = collections.OrderedDict()
         self._odom_pending: collections.OrderedDict = collections.OrderedDict()
         self.last_rejected_names: tuple[str, ...] | None = None
+        self.last_reject_reason: str | None = None
+        self.last_restart_reason: str | None = None
+        self.n_rejected = 0  # all rejections, for a cheap "did this message get rejected" check
         self._received = 0
         self._odom_received = 0
         self._accepted = 0
@@ -121,7 +128,7 @@ class SampleStream:
         reason = ("empty" if len(names) == 0 and len(positions) == 0 and len(velocities) == 0
                   else self._decoder.decode(names, positions, velocities, x))
         if reason is not None:
-            self._rejected[reason] += 1
+            self._reject(reason)
             if reason == "names":
                 self.last_rejected_names = tuple(names)
             return None
@@ -151,8 +158,10 @@ class SampleStream:
     def restart(self, reason: str) -> None:
         """Discard the partial block, start a new generation and skip ``transient`` states again."""
         self._restarts[reason] += 1
+        self.last_restart_reason = reason
         self._generation += 1
         self._discarded += self._fill
+        self._first_ns = None
         self._fill = 0
         self._skip = self.transient
 
@@ -185,19 +194,24 @@ class SampleStream:
         }
 
     # --- internals ----------------------------------------------------------
+    def _reject(self, reason: str) -> None:
+        self._rejected[reason] += 1
+        self.last_reject_reason = reason
+        self.n_rejected += 1
+
     def _stash(self, pending: collections.OrderedDict, stamp: int, item, reason: str) -> None:
         pending[stamp] = item
         while len(pending) > self._pending_max:
             pending.popitem(last=False)
             if reason == "unmatched":
-                self._rejected["unmatched"] += 1
+                self._reject("unmatched")
             else:
                 self._odom_unmatched += 1
 
     def _merge(self, x: np.ndarray, base, stamp: int) -> Block | None:
         reason = conversions.write_base(*base, self.layout, x)
         if reason is not None:
-            self._rejected[reason] += 1
+            self._reject(reason)
             return None
         return self._accept(x, stamp)
 
@@ -213,6 +227,8 @@ class SampleStream:
             elif step < 0.5 * self._dt_ns:
                 self.restart("stamp_early")
         self._last_ns = stamp
+        if self._first_ns is None:
+            self._first_ns = stamp
         if self._skip > 0:
             self._skip -= 1
             self._skipped += 1
@@ -226,7 +242,7 @@ class SampleStream:
         self._accepted += 1
         if self._fill < self.hop:
             return None
-        block = Block(self._generation, self._block, self._stamps)
+        block = Block(self._generation, self._block, self._stamps, self._first_ns)
         self._block = np.empty_like(self._block)
         self._stamps = np.empty_like(self._stamps)
         self._fill = 0

@@ -6,6 +6,7 @@ import math
 import pathlib
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -119,3 +120,95 @@ def test_truncated_recording_exits_2_without_traceback(tmp_path, run_states, sto
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "cannot read recording" in proc.stderr
+
+
+# --- agreement with the live monitor (over DDS) ---------------------------------
+
+def _float_array(msg):
+    t = bag.TYPESTORE.types
+    layout = t["std_msgs/msg/MultiArrayLayout"](
+        dim=[t["std_msgs/msg/MultiArrayDimension"](label=d.label, size=d.size, stride=d.stride)
+             for d in msg.layout.dim], data_offset=msg.layout.data_offset)
+    return t["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.asarray(msg.data, np.float64))
+
+
+def _header(msg):
+    t = bag.TYPESTORE.types
+    return t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=msg.stamp.sec,
+                                                                            nanosec=msg.stamp.nanosec),
+                                    frame_id=msg.frame_id)
+
+
+@pytest.mark.ros
+def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
+    """simulator + monitor over DDS, recorded by a test subscriber with rosbags; ``lyap bag`` agrees to 1e-9."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, Header
+    from std_srvs.srv import Trigger
+
+    from ros_harness import NodeProcess, Probe, private_domain
+    private_domain()
+    params = dict(robot="manipulator", backend="fd", param_source="own", window=WINDOW, hop=HOP,
+                  transient=TRANSIENT)
+    monitor = NodeProcess("monitor", params=params)
+    probe = Probe()
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    joint_states = probe.collect(JointState, "/joint_states", reliable)
+    spectra = probe.collect(Float64MultiArray, "/monitor/spectrum", reliable)
+    stamps = probe.collect(Header, "/monitor/window_stamp", reliable)
+    simulator = None
+    try:
+        monitor.wait_for_log("ready", 300.0)
+        simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
+        probe.wait_for(lambda: len(spectra) >= 2, 120.0, "live windows")
+        # the simulator's reset sends the stamps back: the monitor starts a new run while this
+        # recorder is certainly matched, so the recording holds that run from its first state
+        assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
+        probe.wait_for(lambda: len(stamps) >= 2 and stamps[-1].frame_id.startswith("generation=1 ")
+                       and sum(h.frame_id == stamps[-1].frame_id for h in list(stamps)) >= 8, 60.0,
+                       "8 live windows after the reset")
+        assert simulator.stop() == 0
+        time.sleep(0.5)
+    finally:
+        probe.close()
+        if simulator is not None:
+            simulator.stop()
+        assert monitor.stop() == 0, monitor.log()
+    n = min(len(spectra), len(stamps))
+    live = [(int(h.stamp.sec) * 10**9 + h.stamp.nanosec, h.frame_id, np.asarray(s.data))
+            for h, s in zip(stamps[:n], spectra[:n])]
+    gen_label = live[-1][1]
+    first_ns = int(gen_label.split("first_stamp_ns=")[1])
+    # the recording: every JointState from where the monitor's run began, plus its outputs of that run
+    js_ns = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in joint_states]
+    reset_at = max(i for i in range(1, len(js_ns)) if js_ns[i] < js_ns[i - 1])
+    recs = [("/joint_states", bag.JOINT_STATE, ns, bag.joint_state_message(ns, m.name, list(m.position),
+                                                                           list(m.velocity), list(m.effort)))
+            for m, ns in zip(joint_states[reset_at:], js_ns[reset_at:]) if ns >= first_ns]
+    for h, s in ((h, s) for h, s in zip(stamps[:n], spectra[:n]) if h.frame_id == gen_label):
+        ns = h.stamp.sec * 10**9 + h.stamp.nanosec
+        recs.append(("/monitor/window_stamp", "std_msgs/msg/Header", ns, _header(h)))
+        recs.append(("/monitor/spectrum", "std_msgs/msg/Float64MultiArray", ns, _float_array(s)))
+    recs.sort(key=lambda r: r[2])  # stable: JointStates before the window they close
+    bag.write_bag(tmp_path / "run", recs, storage="mcap")
+    # the live windows, read back from the recording
+    topics = {"/monitor/window_stamp": "std_msgs/msg/Header", "/monitor/spectrum": "std_msgs/msg/Float64MultiArray"}
+    recorded = list(bag.messages(bag.resolve(tmp_path / "run"), topics))
+    heads = [m for t, m in recorded if t == "/monitor/window_stamp"]
+    values = [m.data for t, m in recorded if t == "/monitor/spectrum"]
+    live = [(int(h.stamp.sec) * 10**9 + h.stamp.nanosec, h.frame_id, np.asarray(v)) for h, v in zip(heads, values)]
+    live = [w for w in live if w[1] == gen_label]
+    offline = bag.analyse(tmp_path / "run", SYSTEM, theta=SYSTEM.params, window_steps=WINDOW, hop=HOP,
+                          transient=TRANSIENT, backend="fd")
+    by_stamp = {int(s): (g, e) for s, g, e in zip(offline.stamps_ns, offline.generations, offline.exponents)}
+    compared = 0
+    for stamp, _, exps in live:
+        gen, offline_exps = by_stamp[stamp]
+        if gen != 0:  # the recorder lost a message the monitor had: the runs differ from there on
+            break
+        np.testing.assert_allclose(offline_exps, exps, rtol=0, atol=1e-9)
+        compared += 1
+    print(f"\nlive vs offline: {compared} windows agree to 1e-9 (max |diff| "
+          f"{max(np.abs(by_stamp[s][1] - e).max() for s, _, e in live[:compared]):.2e} 1/s)")
+    assert compared >= 5

@@ -35,13 +35,18 @@ Parameters (read-only unless noted)
 robot, window [steps], hop [steps], backend (mjx|fd), method (qr|svd: svd is
 the paper's per-step estimator, only its sum meaningful), transient [steps],
 param_source (simulator|own), simulator_node, queue_depth (subscription depth),
-max_backlog [blocks], max_gap_periods [periods], names_error_after [messages]; thresholds, settable: warn_robustness, error_robustness,
+max_backlog [blocks], max_gap_periods [periods], names_error_after [messages];
+thresholds, settable: warn_robustness, error_robustness,
 warn_lambda1, error_lambda1 [1/s].
 
 Outputs (all exponents per second)
 ----------------------------------
 ``~/spectrum`` (Float64MultiArray, window exponents, descending; one dimension
-labelled ``exponent_per_second``, size = stride = d), ``~/spectrum_cumulative``
+labelled ``exponent_per_second``, size = stride = d), ``~/window_stamp``
+(std_msgs/Header published just before each ``~/spectrum``: stamp = the
+window's last state, frame_id = ``generation=<g> first_stamp_ns=<ns>``, the
+stamp where that run of the window began — how ``lyap bag`` results are
+aligned with the live ones), ``~/spectrum_cumulative``
 (same since the start or the last restart), ``~/robustness`` (Float64: window
 L_λ = Σλ), ``/diagnostics`` (one status ``lyap_monitor: <robot>``; level
 ERROR if L_λ > error_robustness or λ1 > error_lambda1 or the estimate is not
@@ -67,7 +72,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, qos_profile_parameter_events, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
 from lyap_monitor import jacobians, lyapunov, samples, systems
 from lyap_monitor.nodes import conversions, params, shutdown, window
@@ -168,6 +173,7 @@ class Monitor(Node):
         self.stream = samples.SampleStream(self.layout, dt=self.system.dt, hop=self.hop,
                                            transient=self.transient, max_gap_periods=max_gap)
         self._names_error = False
+        self._names_checked = False  # the start-up name check has run (or a state was accepted)
 
         # Worker side.
         self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend)
@@ -183,6 +189,7 @@ class Monitor(Node):
         self._lambda1 = float("nan")
         self._status = (DiagnosticStatus.STALE, "waiting for joint states")
 
+        self._pub_stamp = self.create_publisher(Header, "~/window_stamp", 10)
         self._pub_spec = self.create_publisher(Float64MultiArray, "~/spectrum", 10)
         self._pub_cum = self.create_publisher(Float64MultiArray, "~/spectrum_cumulative", 10)
         self._pub_rob = self.create_publisher(Float64, "~/robustness", 10)
@@ -272,27 +279,46 @@ class Monitor(Node):
 
     # --- receiving ----------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
-        stamp = msg.header.stamp
-        self._enqueue(self.stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position,
-                                                  msg.velocity))
-        if not self._names_error and self.stream.last_rejected_names is not None:
-            self._check_names()
+        stream, stamp = self.stream, msg.header.stamp
+        rejected, generation = stream.n_rejected, stream.generation
+        block = stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
+        if stream.n_rejected != rejected or stream.generation != generation:
+            self._report(rejected, generation)
+        self._enqueue(block)
 
     def _on_odom(self, msg: Odometry) -> None:
-        stamp, pose, twist = msg.header.stamp, msg.pose.pose, msg.twist.twist
-        self._enqueue(self.stream.add_odometry(
+        stream, stamp, pose, twist = self.stream, msg.header.stamp, msg.pose.pose, msg.twist.twist
+        rejected, generation = stream.n_rejected, stream.generation
+        block = stream.add_odometry(
             stamp.sec, stamp.nanosec, (pose.position.x, pose.position.y, pose.position.z),
             (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
             (twist.linear.x, twist.linear.y, twist.linear.z),
-            (twist.angular.x, twist.angular.y, twist.angular.z)))
+            (twist.angular.x, twist.angular.y, twist.angular.z))
+        if stream.n_rejected != rejected or stream.generation != generation:
+            self._report(rejected, generation)
+        self._enqueue(block)
+
+    def _report(self, rejected: int, generation: int) -> None:
+        """Log a rejection or restart the last message caused (throttled; /diagnostics counts them all)."""
+        stream, log = self.stream, self.get_logger()
+        if stream.generation != generation:
+            log.warning(f"window restarted: {stream.last_restart_reason} "
+                        f"(restarts by reason on /diagnostics)", throttle_duration_sec=1.0)
+        if stream.n_rejected != rejected:
+            log.warning(f"rejected input: {stream.last_reject_reason} "
+                        f"(rejections by reason on /diagnostics)", throttle_duration_sec=2.0)
+            if not self._names_checked and stream.last_reject_reason == "names":
+                self._check_names()
 
     def _check_names(self) -> None:
         """Start-up check: foreign joint names before any accepted state mean a wrong robot."""
         counts = self.stream.counters()
-        if counts["rejected_names"] < self.names_error_after or counts["accepted"] + counts[
-                "skipped_transient"] + counts["pending_joint_states"] > 0:
+        if counts["accepted"] + counts["skipped_transient"] + counts["pending_joint_states"] > 0:
+            self._names_checked = True  # matching states arrived first: not a start-up mismatch
             return
-        self._names_error = True
+        if counts["rejected_names"] < self.names_error_after:
+            return
+        self._names_error = self._names_checked = True
         message = (f"joint names do not match robot {self.system.name!r}: expected "
                    f"{list(self.layout.joint_names)}, received {list(self.stream.last_rejected_names)}")
         self.get_logger().error(message)
@@ -301,6 +327,7 @@ class Monitor(Node):
     def _enqueue(self, block: samples.Block | None) -> None:
         if block is None:
             return
+        self._names_checked = True
         if self._names_error:  # matching names arrived: the start-up error is over
             self._names_error = False
             self._status = (DiagnosticStatus.STALE, "receiving joint states")
@@ -308,35 +335,39 @@ class Monitor(Node):
             self.stream.restart("backlog")
             self._dropped_blocks += 1
             self.get_logger().warning(
-                f"worker backlog of {self._queue.qsize()} blocks: dropped one, window restarted")
+                f"window restarted: backlog ({self._queue.qsize()} blocks waiting for the worker; "
+                f"dropped the newest)", throttle_duration_sec=1.0)
             return
-        self._queue.put((block.generation, block.states, self.theta, time.perf_counter()))
+        self._queue.put((block, self.theta, time.perf_counter()))
 
     # --- estimating (worker thread) --------------------------------------------
     def _work(self) -> None:
         est = window.EMPTY
         while not self._stop.is_set():
             try:
-                gen, states, theta, received = self._queue.get(timeout=0.2)
+                block, theta, received = self._queue.get(timeout=0.2)
             except queue.Empty:
                 continue
             start = time.perf_counter()
-            est, result, non_finite = window.feed(est, gen, states, self._jacobians, theta,
+            est, result, non_finite = window.feed(est, block.generation, block.states, self._jacobians, theta,
                                                   method=self.method, window=self.window, dt=self.system.dt)
             done = time.perf_counter()
             self._dropped += result.n_dropped_update
             self._non_finite += non_finite
-            self._publish(result)
             self._windows += 1
+            self._publish(result, block)
             self._compute_ms = (done - start) * 1e3
             self._latency_ms = (time.perf_counter() - received) * 1e3
 
-    def _publish(self, est: lyapunov.WindowEstimate) -> None:
+    def _publish(self, est: lyapunov.WindowEstimate, block: samples.Block) -> None:
         # The core keeps Lyapunov index order (a short window may be out of order);
         # the topics carry the values sorted descending, so λ1 is the largest.
         window_desc = np.sort(est.exponents)[::-1]
         self._estimate = est
         self._lambda1 = float(window_desc[0])
+        stamp = Header(frame_id=f"generation={block.generation} first_stamp_ns={block.first_ns}")
+        stamp.stamp.sec, stamp.stamp.nanosec = divmod(int(block.stamps[-1]), 1_000_000_000)
+        self._pub_stamp.publish(stamp)
         self._pub_spec.publish(spectrum_message(window_desc))
         self._pub_cum.publish(spectrum_message(np.sort(est.cumulative)[::-1]))
         self._pub_rob.publish(Float64(data=float(est.sum)))

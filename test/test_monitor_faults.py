@@ -1,0 +1,275 @@
+"""Monitor input faults (issue 7) over real DDS: the monitor runs as a process, a test-side
+publisher injects the faults in sequence, and the counters are read from /diagnostics.
+
+One manipulator monitor (FD backend, quick start-up) serves the module's tests in order;
+the floating-base test starts its own quadruped monitor.  Every test checks that the
+monitor keeps running, reports the fault by reason, and that the accounting identity
+``received = rejected + skipped + accepted + pending`` holds (nothing is lost unseen).
+"""
+from __future__ import annotations
+
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+import lyap_monitor  # noqa: F401
+from lyap_monitor import jacobians, samples, systems
+from lyap_monitor.nodes import conversions
+from ros_harness import NodeProcess, Probe, private_domain
+
+pytestmark = pytest.mark.ros
+
+STARTUP_TIMEOUT = 300.0
+MANIPULATOR = systems.get("manipulator")
+JOINTS = list(MANIPULATOR.robot.joint_names)
+MONITOR = dict(robot="manipulator", backend="fd", param_source="own", window=200, hop=50, transient=50,
+               names_error_after=5, max_gap_periods=1.5)
+REJECT_KEYS = [f"rejected_{r}" for r in samples.JOINT_REJECT_REASONS]
+
+
+def values(status) -> dict:
+    return {kv.key: kv.value for kv in status.values}
+
+
+class Rig:
+    """The monitor process, a JointState publisher with a running stamp, and the collected topics."""
+
+    def __init__(self, robot: str, params: dict):
+        self.system = systems.get(robot)
+        self.layout = conversions.layout_for(self.system)
+        self.proc = NodeProcess("monitor", params=params)
+        self.probe = Probe()
+        self.diagnostics = self.probe.collect(DiagnosticArray, "/diagnostics")
+        self.spectra = self.probe.collect(Float64MultiArray, "/monitor/spectrum")
+        self.pub = self.probe.node.create_publisher(JointState, "/joint_states", 1000)
+        self.odom = self.probe.node.create_publisher(Odometry, "/odom", 1000)
+        self.k = 0  # next stamp, in steps
+        self.dt_ns = int(round(self.system.dt * 1e9))
+
+    def status(self) -> DiagnosticStatus | None:
+        found = [s for m in list(self.diagnostics) for s in m.status
+                 if s.name == f"lyap_monitor: {self.system.name}"]
+        return found[-1] if found else None
+
+    def counters(self) -> dict:
+        return {k: int(v) for k, v in values(self.status()).items() if v.lstrip("-").isdigit()}
+
+    def joint_state(self, k: int, x, names=None, pos=None, vel=None) -> JointState:
+        p, v = conversions.joint_fields(x, self.layout)
+        msg = JointState(name=list(names if names is not None else self.layout.joint_names),
+                         position=list(p) if pos is None else pos, velocity=list(v) if vel is None else vel)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * self.dt_ns, 10**9)
+        return msg
+
+    def send(self, states, rate_hz: float, odom: bool = False, stamp_offset_ns: int = 0) -> None:
+        """Publish ``states`` at consecutive stamps from ``self.k``, paced at ``rate_hz``."""
+        start = time.monotonic()
+        for i, x in enumerate(states):
+            msg = self.joint_state(self.k, x)
+            self.pub.publish(msg)
+            if odom:
+                self.odom.publish(odometry(self.k * self.dt_ns + stamp_offset_ns, x, self.layout))
+            self.k += 1
+            ahead = (i + 1) / rate_hz - (time.monotonic() - start)
+            if ahead > 0.002:
+                time.sleep(ahead)
+
+    def settled(self, predicate, timeout: float, what: str) -> dict:
+        """Wait until ``predicate(counters)`` holds and the worker's queue is empty; returns the counters."""
+        def ok():
+            return self.status() is not None and predicate(c := self.counters()) and c["backlog_blocks"] == 0
+        try:
+            self.probe.wait_for(ok, timeout, what)
+        except TimeoutError:
+            pytest.fail(f"{what}: counters {self.counters() if self.status() else None}\n{self.proc.log()[-3000:]}")
+        time.sleep(1.2)  # one more 1 Hz diagnostics period
+        return self.counters()
+
+    def close(self) -> int:
+        self.probe.close()
+        return self.proc.stop(signal.SIGINT)
+
+
+def odometry(stamp_ns: int, x, layout) -> Odometry:
+    position, quat, linear, angular = conversions.odometry_fields(x, layout)
+    msg = Odometry()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+    msg.header.frame_id, msg.child_frame_id = conversions.WORLD_FRAME, layout.base_frame
+    p, o, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
+    p.x, p.y, p.z = map(float, position)
+    o.x, o.y, o.z, o.w = map(float, quat)
+    t.linear.x, t.linear.y, t.linear.z = map(float, linear)
+    t.angular.x, t.angular.y, t.angular.z = map(float, angular)
+    return msg
+
+
+def accounted(c: dict) -> bool:
+    """Every received JointState is rejected by a reason, skipped, accepted or waiting for its odometry."""
+    return c["samples_received"] == (sum(c[k] for k in REJECT_KEYS) + c["skipped_transient"] + c["accepted"]
+                                     + c["pending_joint_states"])
+
+
+def blocks_accounted(c: dict, hop: int) -> bool:
+    """Every completed block was either estimated or dropped for backlog (counted)."""
+    blocks = (c["accepted"] - c["discarded_partial"] - c["filling"]) // hop
+    return blocks == c["windows_computed"] + c["dropped_blocks_backlog"]
+
+
+@pytest.fixture(scope="module")
+def rig():
+    private_domain()
+    r = Rig("manipulator", MONITOR)
+    r.states = jacobians.c_trajectory(MANIPULATOR, MANIPULATOR.params, 2000)
+    try:
+        r.proc.wait_for_log("ready", STARTUP_TIMEOUT)
+        r.probe.wait_for(lambda: r.pub.get_subscription_count() >= 1, 20.0, "monitor subscription")
+        yield r
+    finally:
+        assert r.close() == 0, r.proc.log()
+
+
+def cycle(states, n, start=0):
+    return [states[(start + i) % len(states)] for i in range(n)]
+
+
+def test_foreign_joint_names_are_an_error_at_start_up(rig):
+    """Before any valid state, messages of another robot's joints: ERROR naming both sets, still running."""
+    x = rig.states[0]
+    foreign = ["shoulder", "elbow"]
+    deadline = time.monotonic() + 20.0
+    while not (rig.status() and rig.status().level == DiagnosticStatus.ERROR):
+        assert time.monotonic() < deadline, f"no ERROR; status {rig.status()}\n{rig.proc.log()}"
+        rig.pub.publish(rig.joint_state(rig.k, x, names=foreign))
+        time.sleep(0.05)
+    message = rig.status().message
+    assert "expected ['q1', 'q2']" in message and "received ['shoulder', 'elbow']" in message, message
+    assert "joint names do not match robot 'manipulator'" in rig.proc.log()
+    assert rig.counters()["accepted"] == 0 and rig.proc.proc.poll() is None
+
+
+def test_matching_stream_recovers_and_publishes(rig):
+    n = len(rig.spectra)
+    rig.send(cycle(rig.states, 400), rate_hz=1000.0)
+    c = rig.settled(lambda c: c["windows_computed"] >= 7, 30.0, "windows after recovery")
+    assert "joint names" not in rig.status().message  # the start-up error is over (levels now judge λ)
+    assert len(rig.spectra) > n and np.isfinite(rig.spectra[-1].data).all()
+    assert c["accepted"] == 350 and c["skipped_transient"] == 50 and accounted(c)
+
+
+def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig):
+    before = rig.settled(lambda c: True, 10.0, "baseline")
+    x = rig.states[5]
+    p, v = (list(a) for a in conversions.joint_fields(x, rig.layout))
+    faults = {
+        "non_finite": [dict(pos=[math.nan, p[1]]), dict(vel=[v[0], math.inf]), dict(pos=[-math.inf, 0.0])],
+        "names": [dict(names=["q1"], pos=p[:1], vel=v[:1]), dict(names=JOINTS + ["q3"], pos=p + [0.0], vel=v + [0.0]),
+                  dict(names=["q1", "q1"])],
+        "length": [dict(pos=p[:1]), dict(vel=v + [0.0])],
+        "empty": [dict(names=[], pos=[], vel=[])],
+        "no_velocity": [dict(vel=[])],
+    }
+    for i in range(3):  # three rounds, interleaved with valid states
+        for reason, variants in faults.items():
+            for variant in variants:
+                rig.pub.publish(rig.joint_state(rig.k, x, **variant))
+        rig.send(cycle(rig.states, 100, start=400 + 100 * i), rate_hz=1000.0)
+    n_valid = 300
+    expected = {f"rejected_{r}": before[f"rejected_{r}"] + 3 * len(vs) for r, vs in faults.items()}
+    c = rig.settled(lambda c: all(c[k] >= n for k, n in expected.items())
+                    and c["accepted"] >= before["accepted"] + n_valid, 20.0, "rejections counted")
+    for key, n in expected.items():
+        assert c[key] == n, (key, c)
+    assert c["accepted"] == before["accepted"] + n_valid and c["generation"] == before["generation"]
+    assert accounted(c) and blocks_accounted(c, MONITOR["hop"])
+    assert np.isfinite(rig.spectra[-1].data).all() and c["non_finite_jacobians"] == 0
+
+
+def test_reordered_names_are_accepted(rig):
+    before = rig.settled(lambda c: True, 10.0, "baseline")
+    for x in cycle(rig.states, 100, start=900):
+        p, v = conversions.joint_fields(x, rig.layout)
+        rig.pub.publish(rig.joint_state(rig.k, x, names=JOINTS[::-1], pos=list(p[::-1]), vel=list(v[::-1])))
+        rig.k += 1
+        time.sleep(0.001)
+    c = rig.settled(lambda c: c["accepted"] >= before["accepted"] + 100, 20.0, "reordered states accepted")
+    assert c["accepted"] == before["accepted"] + 100 and c["rejected_names"] == before["rejected_names"]
+
+
+@pytest.mark.parametrize("fault, reason", [("backwards", "stamp_backwards"), ("repeat", "stamp_repeat"),
+                                           ("gap", "stamp_gap")])
+def test_stamp_faults_restart_the_window_with_reason(rig, fault, reason):
+    before = rig.settled(lambda c: True, 10.0, "baseline")
+    rig.k += {"backwards": -20, "repeat": -1, "gap": 5}[fault]
+    rig.send(cycle(rig.states, 150, start=1000), rate_hz=1000.0)
+    c = rig.settled(lambda c: c[f"restart_{reason}"] > before[f"restart_{reason}"], 20.0, f"{reason} restart")
+    assert c[f"restart_{reason}"] == before[f"restart_{reason}"] + 1
+    assert c["generation"] == before["generation"] + 1
+    restarts = [k for k in c if k.startswith("restart_")]
+    assert sum(c[k] for k in restarts) == sum(before[k] for k in restarts) + 1
+    # the window restarted: transient skipped again, and the new run yields windows
+    assert c["skipped_transient"] == before["skipped_transient"] + MONITOR["transient"]
+    assert accounted(c)
+
+
+def test_burst_of_ten_times_the_rate_is_survived_and_accounted(rig):
+    before = rig.settled(lambda c: True, 10.0, "baseline")
+    sent = 20_000
+    t0 = time.monotonic()
+    rig.send(cycle(rig.states, sent, start=0), rate_hz=10_000.0)
+    rate = sent / (time.monotonic() - t0)
+    c = rig.settled(lambda c: True, 60.0, "after the burst")
+    print(f"\nburst: {rate:.0f} JointState/s sent; received {c['samples_received'] - before['samples_received']}, "
+          f"restarts gap {c['restart_stamp_gap'] - before['restart_stamp_gap']}, "
+          f"backlog {c['restart_backlog'] - before['restart_backlog']}")
+    assert rig.proc.proc.poll() is None
+    assert rate > 5_000  # the test really drove the monitor above 5x nominal
+    assert accounted(c) and blocks_accounted(c, MONITOR["hop"]), c
+    received = c["samples_received"] - before["samples_received"]
+    lost = sent - received
+    assert 0 <= lost and (lost == 0 or c["restart_stamp_gap"] > before["restart_stamp_gap"])
+    assert c["restart_backlog"] == c["dropped_blocks_backlog"]
+    # and it recovers at the nominal rate
+    n = c["windows_computed"]
+    rig.send(cycle(rig.states, 300), rate_hz=1000.0)
+    rig.settled(lambda c: c["windows_computed"] >= n + 3, 30.0, "windows after the burst")
+    assert np.isfinite(rig.spectra[-1].data).all()
+
+
+def test_monitor_log_names_the_restarts_it_counted(rig):
+    c = rig.counters()
+    assert c["restart_stamp_backwards"] >= 1 and c["restart_stamp_repeat"] >= 1 and c["restart_stamp_gap"] >= 1
+    log = rig.proc.log()
+    for reason in ("stamp_backwards", "stamp_repeat", "stamp_gap"):
+        assert f"window restarted: {reason}" in log, log[-2000:]
+
+
+def test_floating_base_without_matching_odometry_never_fills_the_window():
+    private_domain()
+    quad = systems.get("quadruped")
+    r = Rig("quadruped", dict(robot="quadruped", backend="fd", param_source="own", window=60, hop=20,
+                              transient=10))
+    x0 = np.asarray(quad.x0, np.float64)
+    try:
+        r.proc.wait_for_log("ready", STARTUP_TIMEOUT)
+        r.probe.wait_for(lambda: r.pub.get_subscription_count() >= 1 and r.odom.get_subscription_count() >= 1,
+                         20.0, "monitor subscriptions")
+        r.send([x0] * 100, rate_hz=100.0)  # no /odom at all
+        c = r.settled(lambda c: c["samples_received"] >= 100, 20.0, "joint states without odometry")
+        assert c["rejected_unmatched"] == c["samples_received"] - c["pending_joint_states"] > 0
+        assert c["accepted"] == 0 and c["windows_computed"] == 0
+        r.send([x0] * 100, rate_hz=100.0, odom=True, stamp_offset_ns=1)  # stamps off by 1 ns
+        c = r.settled(lambda c: c["odom_received"] >= 100, 20.0, "unmatched odometry")
+        assert c["odom_unmatched"] + c["pending_odometry"] == c["odom_received"]
+        assert c["accepted"] == 0 and c["windows_computed"] == 0 and accounted(c)
+        r.send([x0] * 100, rate_hz=100.0, odom=True)  # matched: the window fills
+        c = r.settled(lambda c: c["windows_computed"] >= 4, 30.0, "windows with matched odometry")
+        assert c["accepted"] >= 80 and accounted(c) and np.isfinite(r.spectra[-1].data).all()
+    finally:
+        assert r.close() == 0, r.proc.log()
