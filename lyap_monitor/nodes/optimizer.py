@@ -227,8 +227,10 @@ class Optimizer(Node):
         self._last = {"status": status, "reason": str(report.get("reason", ""))}
         response.success = status == "applied"
         response.message = json.dumps(report)
-        log = self.get_logger().warning if status == "failed" else self.get_logger().info
-        log(f"optimize: {response.message}")
+        if status == "failed":  # rclpy: one severity per call site
+            self.get_logger().warning(f"optimize: {response.message}")
+        else:
+            self.get_logger().info(f"optimize: {response.message}")
         return response
 
     def _publish_diagnostics(self) -> None:
