@@ -124,9 +124,7 @@ class Optimizer(Node):
             system = systems.get(warm)  # KeyError for an unknown robot, before any thread starts
             self._busy.acquire()
             self.get_logger().info(f"services up; compiling the optimisation of {warm} in the background")
-            self._warm_thread = threading.Thread(target=self._warm_up, args=(system,), name="warm-up",
-                                                 daemon=True)
-            self._warm_thread.start()
+            threading.Thread(target=self._warm_up, args=(system,), name="warm-up", daemon=True).start()
         else:
             self._ready(0.0)
 
