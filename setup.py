@@ -46,6 +46,7 @@ setup(
             "simulator = lyap_monitor.nodes.simulator:main",
             "monitor = lyap_monitor.nodes.monitor:main",
             "optimizer = lyap_monitor.nodes.optimizer:main",
+            "recorder = lyap_monitor.nodes.recorder:main",
         ],
     },
 )

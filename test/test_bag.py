@@ -212,3 +212,37 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
     print(f"\nlive vs offline: {compared} windows agree to 1e-9 (max |diff| "
           f"{max(np.abs(by_stamp[s][1] - e).max() for s, _, e in live[:compared]):.2e} 1/s)")
     assert compared >= 5
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("storage", ["sqlite3"])
+def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage):
+    """simulator -> recorder process (raw CDR into rosbags' Writer) -> ``lyap bag``: no sample rejected."""
+    from ros_harness import NodeProcess, private_domain
+    private_domain()
+    out = tmp_path / "rec"
+    recorder = NodeProcess("recorder", params=dict(path=str(out), storage=storage, topics=["/joint_states"],
+                                                   monitor_outputs=False))
+    simulator = None
+    try:
+        recorder.wait_for_log("ready", 60.0)
+        simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
+        simulator.wait_for_log("ready", 120.0)
+        time.sleep(2.0)
+        assert simulator.stop() == 0
+    finally:
+        if simulator is not None:
+            simulator.stop()
+        assert recorder.stop() == 0, recorder.log()
+    assert "closed:" in recorder.log()
+    result = bag.analyse(out, SYSTEM, theta=SYSTEM.params, window_steps=WINDOW, hop=HOP, transient=TRANSIENT)
+    c = result.counters
+    assert c["received"] >= 1000 and len(result.stamps_ns) >= (c["received"] - TRANSIENT) // HOP - 1
+    assert sum(v for k, v in c.items() if k.startswith("rejected_")) == 0
+    assert np.isfinite(result.exponents).all()
+
+
+def test_recorder_refuses_an_existing_path(tmp_path):
+    proc = subprocess.run([str(pathlib.Path(sys.executable).parent / "recorder"), "--ros-args", "-p",
+                           f"path:={tmp_path}"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "exists" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

@@ -1,0 +1,126 @@
+"""The ``recorder`` node: writes a rosbag2 (MCAP or sqlite3) that ``lyap bag`` reads.
+
+A minimal stand-in for ``ros2 bag record /joint_states /odom`` on installs
+without rosbag2 (the PyPI rclpy wheels).  Each topic is subscribed *raw*
+(the CDR bytes DDS delivered, nothing is deserialised or re-serialised) and
+queued to one writer thread, which owns the ``rosbags`` Writer (sqlite3
+objects must stay in the thread that made them); the message definitions
+come from the ROS 2 Jazzy typestore of ``rosbags``.  Log time = this node's
+clock at reception [ns].
+
+Parameters (read-only)
+----------------------
+path (output directory, must not exist), storage (mcap|sqlite3),
+topics (names), monitor_outputs (also record ``/monitor/spectrum``,
+``/monitor/window_stamp`` and ``/monitor/robustness``), reliable (subscribe
+reliable instead of best effort; a reliable publisher then never drops for
+the recorder).  Stops and closes the bag on SIGINT/SIGTERM.
+"""
+from __future__ import annotations
+
+import pathlib
+import queue
+import sys
+import threading
+
+from nav_msgs.msg import Odometry
+from rclpy.exceptions import ParameterException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.rosbag2 import Writer
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, Header
+
+from lyap_monitor import bag, systems
+from lyap_monitor.nodes import params, shutdown
+
+TOPIC_TYPES = {"/joint_states": JointState, "/odom": Odometry}
+MONITOR_TYPES = {"/monitor/spectrum": Float64MultiArray, "/monitor/window_stamp": Header,
+                 "/monitor/robustness": Float64}
+
+
+def type_name(msg_type) -> str:
+    """``sensor_msgs/msg/JointState`` of an rclpy message class."""
+    module = msg_type.__module__.split(".")[0]
+    return f"{module}/msg/{msg_type.__name__}"
+
+
+class Recorder(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("recorder", **kwargs)
+        declare = self.declare_parameter
+        path = declare("path", "", params.setting("output rosbag2 directory (must not exist)", read_only=True)).value
+        storage = declare("storage", "mcap", params.setting("mcap or sqlite3", read_only=True)).value
+        topics = declare("topics", ["/joint_states", "/odom"], params.setting(
+            f"topics to record, of {sorted(TOPIC_TYPES)}", read_only=True)).value
+        with_monitor = declare("monitor_outputs", True, params.setting(
+            "also record the monitor's spectrum, window stamps and robustness", read_only=True)).value
+        reliable = declare("reliable", True, params.setting(
+            "subscribe reliable (true) or best effort", read_only=True)).value
+        if not path:
+            raise systems.ParameterError("parameter 'path' (output directory) is required")
+        if pathlib.Path(path).exists():
+            raise systems.ParameterError(f"path {path!r} exists; rosbag2 needs a new directory")
+        if storage not in bag.STORAGES:
+            raise systems.ParameterError(f"storage {storage!r} is not one of {tuple(bag.STORAGES)}")
+        unknown = [t for t in topics if t not in TOPIC_TYPES]
+        if unknown:
+            raise systems.ParameterError(f"cannot record {unknown}: known topics {sorted(TOPIC_TYPES)}")
+        wanted = {t: TOPIC_TYPES[t] for t in topics} | (MONITOR_TYPES if with_monitor else {})
+        self.counts = dict.fromkeys(wanted, 0)
+        self._queue: queue.Queue = queue.Queue()
+        self._closed = False
+        opened = threading.Event()
+        self._thread = threading.Thread(target=self._write_all, name="bag-writer", daemon=True,
+                                        args=(pathlib.Path(path), bag.STORAGES[storage],
+                                              {t: type_name(m) for t, m in wanted.items()}, opened))
+        self._thread.start()
+        if not opened.wait(10.0):
+            raise systems.ParameterError(f"cannot open a {storage} bag at {path!r}")
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE if reliable
+                         else ReliabilityPolicy.BEST_EFFORT)
+        for topic, msg_type in wanted.items():
+            self.create_subscription(msg_type, topic, self._enqueue_for(topic), qos, raw=True)
+        self.get_logger().info(f"ready: recording {sorted(wanted)} to {path} ({storage})")
+
+    def _enqueue_for(self, topic: str):
+        def enqueue(raw: bytes) -> None:
+            if not self._closed:
+                self._queue.put((topic, self.get_clock().now().nanoseconds, raw))
+        return enqueue
+
+    def _write_all(self, path: pathlib.Path, storage, types: dict, opened: threading.Event) -> None:
+        with Writer(path, version=9, storage_plugin=storage) as writer:
+            connections = {t: writer.add_connection(t, m, typestore=bag.TYPESTORE) for t, m in types.items()}
+            opened.set()
+            while (item := self._queue.get()) is not None:
+                topic, stamp_ns, raw = item
+                writer.write(connections[topic], stamp_ns, raw)
+                self.counts[topic] += 1
+
+    def close(self) -> None:
+        """Write what is queued and close the bag (called on shutdown); later messages are ignored."""
+        self._closed = True
+        self._queue.put(None)
+        self._thread.join(timeout=30.0)
+        self.get_logger().info(f"closed: {self.counts}")
+
+
+def main(args=None) -> int:
+    shutdown.init(args)
+    stop = shutdown.install_stop_handlers()
+    try:
+        node = Recorder()
+    except (systems.ParameterError, ParameterException) as exc:
+        print(f"recorder: error: {exc}", file=sys.stderr)
+        shutdown.rclpy.try_shutdown()
+        return 2
+    shutdown.spin_until_signal(SingleThreadedExecutor(), [node], stop, on_stop=node.close)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
