@@ -246,3 +246,44 @@ def test_recorder_refuses_an_existing_path(tmp_path):
     proc = subprocess.run([str(pathlib.Path(sys.executable).parent / "recorder"), "--ros-args", "-p",
                            f"path:={tmp_path}"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "exists" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
+# --- any MJCF under a joint-PD spec -------------------------------------------
+
+PENDULUM_XML = """
+<mujoco><option timestep="0.001" gravity="0 0 0" integrator="Euler"/>
+  <worldbody><body name="arm"><joint name="hinge" type="hinge" axis="0 0 1"/>
+    <inertial pos="0.5 0 0" mass="1" diaginertia="0.01 0.01 0.01"/></body></worldbody>
+  <actuator><motor joint="hinge" gear="2"/></actuator>
+</mujoco>"""
+
+
+def test_model_and_controller_spec_give_the_exact_linear_spectrum(tmp_path):
+    """A hinge (I = 0.26 kg m²) under PD without gravity is linear: the exponents are
+    log|eig(A)|/h of MuJoCo's semi-implicit Euler map A, and their sum is log(1 − h kd/I)/h."""
+    (tmp_path / "arm.xml").write_text(PENDULUM_XML)
+    (tmp_path / "pd.yaml").write_text("joints: [hinge]\nposture: [0.3]\nkp: [20.0]\nkd: [5.0]\n")
+    rng = np.random.default_rng(0)
+    recs = [("/joint_states", bag.JOINT_STATE, k * 10**6,
+             bag.joint_state_message(k * 10**6, ["hinge"], [rng.normal()], [rng.normal()])) for k in range(4000)]
+    bag.write_bag(tmp_path / "run", recs)
+    out = tmp_path / "out"
+    assert main(["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"), "--controller",
+                 str(tmp_path / "pd.yaml"), "--window", "1000", "--hop", "500", "--transient", "0",
+                 "--out", str(out)]) == 0
+    result = json.loads((out / "spectrum.json").read_text())
+    h, inertia, kp, kd = 1e-3, 0.26, 20.0, 5.0
+    a = np.array([[1 - h * h * kp / inertia, h * (1 - h * kd / inertia)], [-h * kp / inertia, 1 - h * kd / inertia]])
+    exact = np.sort(np.log(np.abs(np.linalg.eigvals(a))))[::-1] / h
+    assert result["final_robustness"] == pytest.approx(np.log(1 - h * kd / inertia) / h, rel=1e-6)
+    # the carried QR basis has converged after 3 s (gap λ1 − λ2 ≈ 8.2 1/s)
+    np.testing.assert_allclose(result["final_window_exponents"], exact, rtol=1e-6)
+
+
+def test_model_without_matching_joint_is_a_one_line_error(tmp_path, capsys):
+    (tmp_path / "arm.xml").write_text(PENDULUM_XML)
+    (tmp_path / "pd.yaml").write_text("joints: [elbow]\nposture: [0]\nkp: [1]\nkd: [1]\n")
+    bag.write_bag(tmp_path / "run", records(np.zeros((5, 4))))
+    err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
+                          "--controller", str(tmp_path / "pd.yaml")])
+    assert "no hinge joint 'elbow'" in err

@@ -8,6 +8,10 @@ step (`lyap_monitor.bag.analyse`).  Writes ``spectrum.csv`` (one row per
 window: stamp [s], generation, valid steps, L_λ, λ1…λd [1/s]),
 ``spectrum.json`` (the same plus the counters) and ``spectrum.png`` (the
 spectrum and L_λ over time) to ``--out``.
+
+Instead of a registered ``--robot``, ``--model robot.xml --controller pd.yaml``
+analyses any MJCF whose joint names match the recording, under the joint-PD
+controller of the spec (`lyap_monitor.model_spec`).
 """
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, jacobians, lyapunov, systems
+from lyap_monitor import bag, jacobians, lyapunov, model_spec, systems
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import load_params, load_system, print_json, to_jsonable
 
@@ -26,7 +30,9 @@ def add_parser(sub) -> None:
     p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
-    p.add_argument("--robot", required=True, help=f"robot of the recording, one of {systems.robot_names()}")
+    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {systems.robot_names()}")
+    p.add_argument("--model", default=None, help="MJCF file of the robot, instead of --robot")
+    p.add_argument("--controller", default=None, help="joint-PD controller spec (YAML) for --model")
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
     p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
@@ -76,7 +82,10 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
 
 
 def run(args) -> int:
-    system = load_system(args.robot)
+    if (args.robot is None) == (args.model is None) or (args.model is None) != (args.controller is None):
+        raise UsageError("give either --robot NAME or --model FILE.xml --controller SPEC.yaml")
+    system = (model_spec.load(args.model, args.controller) if args.model is not None
+              else load_system(args.robot))
     if system.robot is None:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     if args.window < 2 or args.hop < 1 or args.transient < 0 or not args.max_gap_periods > 1:
