@@ -33,7 +33,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_sched
 import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from mujoco import mjx  # noqa: E402,F401
+from lyap_monitor._mjx import mjx  # noqa: E402,F401
 
 import lyap_monitor  # noqa: E402
 from lyap_monitor import jacobians, systems  # noqa: E402

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import yaml
-from mujoco import mjx
+from lyap_monitor._mjx import mjx
 
 from lyap_monitor.systems.base import ParamSpec, System
 from lyap_monitor.systems import mjx_robot

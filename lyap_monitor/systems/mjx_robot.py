@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from lyap_monitor._mjx import mjx
 
 from lyap_monitor.systems.base import ParamSpec, System
 

@@ -26,10 +26,12 @@ advances it by dt.  The map is autonomous on (x, t); t's trivial direction
 (exponent 0) is excluded from the tangent space (retract leaves it,
 difference ignores it).
 
-Baseline gait (``DEFAULT_PARAMS``): a trot (δ = π) at 1.5 Hz that crawls
-forward along +y; its measured speed and base height are in
-test/test_robots.py.  Initial state: base at 0.36 m, joints at the nominal
-posture, at rest, t = 0.
+Baseline gait (``DEFAULT_PARAMS``): a trot (δ = π) at 1.5 Hz, A0 = A1 =
+0.3 rad, P0 = 0, P1 = −π/2 (the knee folds while the hip swings forward),
+kp = 60 N·m/rad, kd = 1.5 N·m·s/rad.  Measured over the default 10 s: it
+crawls forward along +y at 0.177 m/s (between 2 s and 10 s) with the base at
+0.344 m on average and 0.18 m of sideways drift (test/test_robots.py).
+Initial state: base at 0.36 m, joints at the nominal posture, at rest, t = 0.
 """
 from __future__ import annotations
 
@@ -39,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from lyap_monitor._mjx import mjx
 
 from lyap_monitor.systems import mjx_robot
 from lyap_monitor.systems.base import ParamSpec, System

@@ -8,7 +8,8 @@ foot down); 16 actuated joints, nq = 23, nv = 22, tangent_dim = 44.  Contacts:
 only the 8 foot spheres and the torso sphere touch the floor plane (9
 sphere-plane pairs, pyramidal friction cone, μ = 1).  Solver: Newton with 4
 iterations and 4 line-search iterations — small to keep MJX Jacobians cheap;
-at rest it converges to well below the FD/MJX agreement tolerance.  Euler,
+at rest on the floor the MJX Jacobian still equals MuJoCo's centred FD to
+1.6e-7 (relative, test/test_jacobians.py).  Euler,
 timestep 4 ms, one timestep per control period: dt = 4 ms per step; default
 horizon 500 steps = 2 s.  Joint armature 0.02 kg·m² keeps the explicit PD
 damping stable for kd < 2·armature/timestep ≈ 10 N·m·s/rad (upper bound of
@@ -34,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from lyap_monitor._mjx import mjx
 
 from lyap_monitor.systems import mjx_robot
 from lyap_monitor.systems.base import ParamSpec, System
