@@ -92,6 +92,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from lyap_monitor import parallel
 from lyap_monitor.lyapunov import tangent_jacobian
 from lyap_monitor.systems.base import System, validate_params
 
@@ -350,18 +351,18 @@ def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint:
 
 
 def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, weight):
-    """``(loss, aux)`` averaged over the starts ``x0s (S, n)``.
+    """``(loss, aux)`` averaged over the starts ``x0s (S, n)``, sharded over every device.
 
     ``aux``: ``cost``, ``robustness`` (L_λ [1/s]), ``n_unresolved`` (unresolved
     steps over all starts; 0 when the task does not check) and the task's ``metrics``.
     """
-    def one(x0):
-        states, logdets, resolved = rollout_terms(system, params, x0, horizon_steps,
+    def one(params_, x0):
+        states, logdets, resolved = rollout_terms(system, params_, x0, horizon_steps,
                                                   check_resolution=task.check_resolution)
-        cost, metrics = task.cost(x0, states, params, system.dt)
+        cost, metrics = task.cost(x0, states, params_, system.dt)
         return cost, jnp.mean(logdets) / system.dt, jnp.sum(~resolved), metrics
 
-    costs, lams, unresolved, metrics = _batched(task, one, x0s)
+    costs, lams, unresolved, metrics = parallel.sharded_map(one, x0s, shared=(params,), inner=task.batch)
     cost, lam = jnp.mean(costs), jnp.mean(lams)
     aux = {"cost": cost, "robustness": lam, "n_unresolved": jnp.sum(unresolved),
            "metrics": jax.tree_util.tree_map(jnp.mean, metrics)}
@@ -369,7 +370,11 @@ def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, wei
 
 
 def _batched(task: Task, fn, xs):
-    """``fn`` over the leading axis of ``xs`` with the task's batching (vmap or lax.map)."""
+    """``fn`` over the leading axis of ``xs`` with the task's batching (vmap or lax.map).
+
+    Used for the finite-difference shifts, whose loss already shards its starts
+    over the devices (`_loss_terms`); shard_map does not nest over one mesh axis.
+    """
     batch = task.batch
     if batch == "auto":
         batch = "map" if jax.default_backend() == "cpu" else "vmap"

@@ -29,7 +29,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 BATCH_AXIS = "batch"
 INNER_MODES = ("auto", "vmap", "map")
@@ -49,20 +49,6 @@ def _resolve_inner(inner: str, mesh: Mesh) -> str:
     return "map" if mesh.devices.flat[0].platform == "cpu" else "vmap"
 
 
-@functools.lru_cache(maxsize=64)
-def _compiled(fn: Callable, mesh: Mesh, inner: str, n_args: int) -> Callable:
-    spec = PartitionSpec(BATCH_AXIS)
-
-    def shard(*args):
-        if inner == "vmap":
-            return jax.vmap(fn)(*args)
-        return jax.lax.map(lambda a: fn(*a), args)
-
-    # Examples are independent: no collective, so the varying-axis check adds nothing.
-    mapped = jax.shard_map(shard, mesh=mesh, in_specs=(spec,) * n_args, out_specs=spec, check_vma=False)
-    return jax.jit(mapped)
-
-
 def _pad(x: jax.Array, n_padded: int) -> jax.Array:
     n = x.shape[0]
     if n == n_padded:
@@ -70,8 +56,61 @@ def _pad(x: jax.Array, n_padded: int) -> jax.Array:
     return jnp.concatenate([x, jnp.repeat(x[-1:], n_padded - n, axis=0)], axis=0)
 
 
+def _batch_size(batched) -> int:
+    leaves = jax.tree.leaves(batched)
+    if not leaves:
+        raise ValueError("a batched map needs at least one batched argument")
+    n = int(leaves[0].shape[0])
+    if n == 0 or any(int(leaf.shape[0]) != n for leaf in leaves):
+        raise ValueError(f"batched arguments need the same non-zero leading size; got "
+                         f"{[tuple(np.shape(leaf)) for leaf in leaves]}")
+    return n
+
+
+def sharded_map(fn: Callable, *batched, shared: tuple = (), mesh: Mesh | None = None,
+                inner: str = "auto"):
+    """Traceable ``[fn(*shared, *example) for example in zip(*batched)]``, sharded over ``mesh``.
+
+    Usable inside ``jit``, ``grad`` and ``jacfwd`` (the optimizer's multi-start
+    loss uses it): the batch is padded to a multiple of the device count, each
+    device maps ``fn`` over its shard (``inner``: ``"vmap"``, ``"map"`` or
+    ``"auto"``, see the module docstring), and the padding is cut off.
+    Values that every example needs (parameters) go in ``shared`` and are
+    replicated; ``fn`` must not close over traced values of an enclosing
+    transformation (shard_map cannot differentiate through such closures).
+
+    Returns:
+      ``fn``'s output pytree with a leading axis of the batch size.
+    """
+    mesh = batch_mesh() if mesh is None else mesh
+    inner = _resolve_inner(inner, mesh)
+    n = _batch_size(batched)
+    n_padded = -(-n // mesh.size) * mesh.size
+    padded = jax.tree.map(lambda a: _pad(jnp.asarray(a), n_padded), batched)
+    spec = PartitionSpec(BATCH_AXIS)
+
+    n_shared = len(shared)
+
+    def shard(*args):
+        common, examples = args[:n_shared], args[n_shared:]
+        if inner == "vmap":
+            return jax.vmap(lambda *e: fn(*common, *e))(*examples)
+        return jax.lax.map(lambda e: fn(*common, *e), examples)
+
+    # Examples are independent: no collective, so the varying-axis check adds nothing.
+    in_specs = (PartitionSpec(),) * n_shared + (spec,) * len(batched)
+    out = jax.shard_map(shard, mesh=mesh, in_specs=in_specs, out_specs=spec,
+                        check_vma=False)(*shared, *padded)
+    return jax.tree.map(lambda a: a[:n], out)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(fn: Callable, mesh: Mesh, inner: str) -> Callable:
+    return jax.jit(lambda *args: sharded_map(fn, *args, mesh=mesh, inner=inner))
+
+
 def map_batched(fn: Callable, *batched, mesh: Mesh | None = None, inner: str = "auto"):
-    """``[fn(*example) for example in zip(*batched)]``, stacked, sharded over devices.
+    """`sharded_map` compiled once per ``(fn, mesh, inner)``: the entry point for host code.
 
     Args:
       fn: pure JAX function of one example (each argument without the batch
@@ -85,19 +124,7 @@ def map_batched(fn: Callable, *batched, mesh: Mesh | None = None, inner: str = "
       ``fn``'s output pytree with a leading axis of size B (jax arrays).
     """
     mesh = batch_mesh() if mesh is None else mesh
-    inner = _resolve_inner(inner, mesh)
-    leaves = jax.tree.leaves(batched)
-    if not leaves:
-        raise ValueError("map_batched needs at least one batched argument")
-    n = int(leaves[0].shape[0])
-    if n == 0 or any(int(leaf.shape[0]) != n for leaf in leaves):
-        raise ValueError(f"batched arguments need the same non-zero leading size; got "
-                         f"{[tuple(np.shape(leaf)) for leaf in leaves]}")
-    n_padded = -(-n // mesh.size) * mesh.size
-    sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
-    padded = jax.tree.map(lambda a: jax.device_put(_pad(jnp.asarray(a), n_padded), sharding), batched)
-    out = _compiled(fn, mesh, inner, len(batched))(*padded)
-    return jax.tree.map(lambda a: a[:n], out)
+    return _compiled(fn, mesh, _resolve_inner(inner, mesh))(*batched)
 
 
 def initialize_distributed() -> bool:

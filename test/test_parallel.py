@@ -80,3 +80,55 @@ def test_distributed_env_is_validated(monkeypatch):
     monkeypatch.delenv("LYAP_COORDINATOR")
     assert parallel.initialize_distributed() is False
     assert jax.process_count() == 1
+
+
+OPT_SCRIPT = """
+import json
+import lyap_monitor, jax
+from lyap_monitor import optimize, systems
+res = optimize.optimize(systems.get("vanderpol"), iterations=2, learning_rate=0.05, horizon_steps=300,
+                        n_starts=6, seed=0)
+print(json.dumps({"devices": jax.device_count(),
+                  "losses": [h["loss"] for h in res.history],
+                  "robustness": res.optimized.robustness}))
+"""
+
+
+def test_multi_start_optimisation_on_four_devices_equals_one():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    proc = subprocess.run([sys.executable, "-c", OPT_SCRIPT], capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    four = json.loads(proc.stdout.strip().splitlines()[-1])
+    from lyap_monitor import optimize
+    one = optimize.optimize(systems.get("vanderpol"), iterations=2, learning_rate=0.05, horizon_steps=300,
+                            n_starts=6, seed=0)
+    assert four["devices"] == 4
+    np.testing.assert_allclose(four["losses"], [h["loss"] for h in one.history], rtol=0, atol=1e-12)
+    assert abs(four["robustness"] - one.optimized.robustness) < 1e-12
+
+
+SWEEP_SCRIPT = """
+import json
+import numpy as np
+import lyap_monitor, jax
+from lyap_monitor import systems
+from lyap_monitor.cli.figure import gain_grid_robustness
+sums, dropped, heights = gain_grid_robustness(systems.get("spider"), {"kp": np.array([5.0, 50.0, 100.0]),
+                                              "kd": np.array([0.5, 2.0, 4.0])}, 20, backend="mjx")
+print(json.dumps({"devices": jax.device_count(), "sums": sums.tolist(), "heights": heights.tolist()}))
+"""
+
+
+@pytest.mark.slow
+def test_spider_sweep_on_four_devices_equals_one():
+    results = []
+    for n in (4, 1):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"}
+        proc = subprocess.run([sys.executable, "-c", SWEEP_SCRIPT], capture_output=True, text=True, env=env,
+                              timeout=1200)
+        assert proc.returncode == 0, proc.stderr
+        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    assert [r["devices"] for r in results] == [4, 1]
+    np.testing.assert_allclose(results[0]["sums"], results[1]["sums"], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(results[0]["heights"], results[1]["heights"], rtol=0, atol=1e-12)

@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from lyap_monitor import parallel
+        parallel.initialize_distributed()  # multi-host runs: see README "Several GPUs and hosts"
         return int(args.func(args) or 0)
     except (UsageError, ValueError, KeyError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc

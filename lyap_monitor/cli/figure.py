@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import jacobians, lyapunov, systems
+from lyap_monitor import jacobians, lyapunov, parallel, systems
 from lyap_monitor.cli import UsageError
 
 BLOCK = 100  # steps per sample of the running estimate (vanderpol)
@@ -89,7 +89,7 @@ def vanderpol_convergence(n_ics: int, seconds: float, seed: int = 0):
 
 @functools.lru_cache(maxsize=8)
 def _mjx_log_det_program(system_name: str, n_steps: int, batch: str):
-    """jit(batch over params of: rollout from x0 + Σ log|det dΦ|), heights; one compile per batch size.
+    """Batched over params: rollout from x0 + Σ log|det dΦ|, heights; one compile per batch size.
 
     Cached per (system, steps, batch mode), so repeated sweeps reuse the compilation.
     """
@@ -104,9 +104,8 @@ def _mjx_log_det_program(system_name: str, n_steps: int, batch: str):
         _, (logdets, heights) = jax.lax.scan(body, jnp.asarray(system.x0), None, length=n_steps)
         ok = jnp.isfinite(logdets)
         return jnp.where(ok, logdets, 0.0).sum() / jnp.maximum(ok.sum(), 1), (~ok).sum(), heights
-    if batch == "vmap":
-        return jax.jit(jax.vmap(one))
-    return jax.jit(lambda p: jax.lax.map(one, p))
+    # Sharded over every device (several GPUs or hosts), vmap or lax.map inside each.
+    return lambda param_batch: parallel.map_batched(one, param_batch, inner=batch)
 
 
 def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str = "fd"):
@@ -118,7 +117,8 @@ def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str =
         ``system.params``.
       n_steps: steps of each rollout from ``system.x0``.
       backend: ``"fd"`` (C twin + mjd_transitionFD, sequential) or ``"mjx"``
-        (one batched program; vmap on accelerators, lax.map on the CPU).
+        (one batched program sharded over every device with
+        `lyap_monitor.parallel.map_batched`; vmap on accelerators, lax.map on the CPU).
 
     Returns:
       ``(sums (B,) per second, n_dropped (B,), heights (B, n_steps) [m])``.
