@@ -67,7 +67,10 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     import matplotlib.pyplot as plt
     t = result.stamps_ns * 1e-9
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
-    ax1.plot(t, result.exponents, lw=1)
+    d = result.exponents.shape[1]
+    ax1.plot(t, result.exponents, lw=1, label=[f"λ{j} (sorted)" for j in range(1, d + 1)])
+    if d <= 8:
+        ax1.legend(fontsize=7, ncol=min(d, 4))
     ax1.set_ylabel("window λ_j [1/s]")
     ax1.set_title(title)
     ax2.plot(t, result.robustness, color="k", lw=1.2)
