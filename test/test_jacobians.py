@@ -132,7 +132,7 @@ def test_resting_spider_mjx_equals_fd():
     a = jacobians.make_jacobian_fn(spider, "mjx")(x[None], spider.params)
     b = jacobians.make_jacobian_fn(spider, "fd", centred=True)(x[None], spider.params)
     assert a.jacobians.shape == (1, 44, 44) and a.finite.all()
-    assert _rel(b.jacobians, a.jacobians) < 1e-5
+    assert _rel(b.jacobians, a.jacobians) < 1e-5  # measured 1.6e-7
     # d(rotation)/d(ω) is far from the zero block an unguarded MJX step gives (about 0.6 h here,
     # contact damping included).
     assert np.all(np.diag(a.jacobians[0][3:6, 22 + 3:22 + 6]) > 0.5 * spider.robot.timestep)
@@ -140,10 +140,10 @@ def test_resting_spider_mjx_equals_fd():
 
 @pytest.mark.slow
 def test_quadruped_mjx_equals_fd_while_walking():
+    """Measured 2.4e-7 (worst of 3 states, 1.0–1.5 s into the trot)."""
     quad = systems.get("quadruped")
-    states, _ = jacobians.trajectory(quad, quad.params, quad.x0, 150)
-    states = states[100::25]
+    states = jacobians.c_trajectory(quad, quad.params, 151)[100::25]
     a = jacobians.make_jacobian_fn(quad, "mjx")(states, quad.params)
     b = jacobians.make_jacobian_fn(quad, "fd", centred=True)(states, quad.params)
-    assert a.jacobians.shape == (2, 28, 28) and a.finite.all()
-    assert _rel(b.jacobians, a.jacobians) < 1e-3
+    assert a.jacobians.shape == (3, 28, 28) and a.finite.all()
+    assert _rel(b.jacobians, a.jacobians) < 1e-5
