@@ -8,7 +8,7 @@ from lyap_monitor import cli
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()
-NODES = ("simulator", "monitor", "optimizer")
+NODES = ("simulator", "monitor", "optimizer", "recorder")
 DECLARED = re.compile(r'declare(?:_parameter)?\(\s*"([a-z_0-9]+)"')
 
 
@@ -27,7 +27,7 @@ def test_every_declared_parameter_is_in_the_readme(node):
 @pytest.mark.parametrize("topic", ["/joint_states", "/odom", "/clock", "/monitor/spectrum",
                                    "/monitor/spectrum_cumulative", "/monitor/robustness", "/diagnostics",
                                    "/optimizer/progress", "/simulator/reset", "/simulator/perturb",
-                                   "/optimizer/optimize"])
+                                   "/optimizer/optimize", "/monitor/window_stamp"])
 def test_interface_names_are_documented(topic):
     assert f"`{topic}`" in README
 
