@@ -14,7 +14,7 @@ import sys
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-EXECUTABLES = ("simulator", "monitor", "optimizer", "lyap")
+EXECUTABLES = ("simulator", "monitor", "optimizer", "recorder", "lyap")
 BIN = pathlib.Path(sys.executable).parent
 
 
