@@ -294,7 +294,7 @@ def main(args=None) -> int:
         shutdown.rclpy.try_shutdown()
         return 2
     shutdown.spin_until_signal(MultiThreadedExecutor(num_threads=4), [node], stop, on_stop=node.stop)
-    return 0
+    return shutdown.leave(0)  # the background compile may still be running
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ destroys the nodes and shuts rclpy down in order.
 """
 from __future__ import annotations
 
+import os
 import signal
+import sys
 import threading
 from typing import Callable, Iterable
 
@@ -60,3 +62,18 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
     for node in nodes:
         node.destroy_node()
     rclpy.try_shutdown()
+
+
+def leave(code: int) -> int:
+    """Return ``code``, or end the process at once if a worker thread is still busy.
+
+    A thread still inside native code (an XLA compile cannot be interrupted)
+    makes interpreter teardown abort ("terminate called ..."); once the nodes
+    are destroyed and rclpy is shut down nothing is lost by exiting directly.
+    """
+    busy = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive()]
+    if busy:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
