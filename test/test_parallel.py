@@ -132,3 +132,19 @@ def test_spider_sweep_on_four_devices_equals_one():
     assert [r["devices"] for r in results] == [4, 1]
     np.testing.assert_allclose(results[0]["sums"], results[1]["sums"], rtol=1e-12, atol=0)
     np.testing.assert_allclose(results[0]["heights"], results[1]["heights"], rtol=0, atol=1e-12)
+
+
+def test_analyze_initial_states_cli_sharded_equals_single_device():
+    args = [sys.executable, "-m", "lyap_monitor.cli", "analyze", "vanderpol", "--initial-states", "6",
+            "--steps", "20000", "--transient", "5000", "--json"]
+    outs = []
+    for n in (4, 1):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"}
+        proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        outs.append(json.loads(proc.stdout))
+    assert [o["devices"] for o in outs] == [4, 1]
+    np.testing.assert_allclose(outs[0]["sums"], outs[1]["sums"], rtol=0, atol=1e-12)
+    assert len(outs[1]["sums"]) == 6 and outs[1]["n_dropped"] == 0
+    # Every start converges to the limit cycle: λ ≈ (0, -2.4) 1/s after 20 s.
+    assert abs(outs[1]["exponents"][0]) < 0.1 and abs(outs[1]["exponents"][1] + 2.4) < 0.1

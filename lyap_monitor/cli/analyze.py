@@ -12,10 +12,11 @@ from __future__ import annotations
 import argparse
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import jacobians, lyapunov
+from lyap_monitor import jacobians, lyapunov, parallel
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import load_params, load_system, print_json
 
@@ -32,6 +33,11 @@ def add_parser(sub) -> None:
     p.add_argument("--method", choices=lyapunov.METHODS, default="qr",
                    help="qr: Lyapunov exponents; svd: the paper's Algorithm 1 (only the sum is exact)")
     p.add_argument("--blocks", type=int, default=10, help="batch-means blocks for the error bar")
+    p.add_argument("--initial-states", type=int, default=None, metavar="N",
+                   help="instead: QR spectra from N random starts x0 ⊕ δ, δ ~ N(0, spread²) in tangent "
+                        "coordinates, sharded over every device (MJX, qr)")
+    p.add_argument("--spread", type=float, default=0.1, help="--initial-states: std. dev. of δ")
+    p.add_argument("--seed", type=int, default=0, help="--initial-states: random seed")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -81,6 +87,43 @@ def analyze(system, params, *, steps: int, transient: int, backend: str, method:
     }
 
 
+def multi_start(system, params, *, n_states: int, steps: int, transient: int, spread: float,
+                seed: int) -> dict:
+    """QR spectra from ``n_states`` random starts, batched with `parallel.map_batched`.
+
+    Each start is ``x0 ⊕ δ`` with ``δ ~ N(0, spread²)`` per tangent coordinate;
+    it is advanced ``transient`` steps, then averaged over ``steps``.  Reports
+    the mean and standard deviation over the starts (per second) and each
+    start's L_λ.
+    """
+    t0 = time.perf_counter()
+    robot = system.robot is not None
+    retract = system.retract if robot else None
+    difference = system.difference if robot else None
+    deltas = spread * np.random.default_rng(seed).normal(size=(n_states, system.tangent_dim))
+    x0 = jnp.asarray(system.x0, dtype=jnp.float64)
+    step = retract if robot else (lambda x, d: x + d)
+    x0s = jax.vmap(step, in_axes=(None, 0))(x0, jnp.asarray(deltas))
+    theta = {k: jnp.asarray(v) for k, v in params.items()}
+
+    def one(start):
+        x = lyapunov._advance(system.step, theta, start, transient) if transient else start
+        return lyapunov.exponents_per_step(system.step, x, steps, params=theta, retract=retract,
+                                           difference=difference)
+
+    lam, n_valid = parallel.map_batched(one, x0s)
+    lam = np.sort(np.asarray(lam), axis=1)[:, ::-1] / system.dt
+    sums = lam.sum(axis=1)
+    return {
+        "system": system.name, "backend": "mjx", "method": "qr", "dt": system.dt, "steps": steps,
+        "transient": transient, "initial_states": n_states, "spread": spread, "seed": seed,
+        "devices": jax.device_count(), "exponents": lam.mean(axis=0), "exponents_std": lam.std(axis=0),
+        "sum": float(sums.mean()), "sum_std": float(sums.std()), "sums": sums,
+        "n_dropped": int((steps - np.asarray(n_valid)).sum()), "tangent_dim": system.tangent_dim,
+        "wall_s": {"total": time.perf_counter() - t0},
+    }
+
+
 def run(args) -> int:
     system = load_system(args.system)
     params = load_params(system, args.params)
@@ -91,6 +134,26 @@ def run(args) -> int:
                          f"got {steps}, {transient}, {args.blocks}")
     if args.backend == "fd" and system.robot is None:
         raise UsageError(f"--backend fd needs a MuJoCo robot; {system.name} is a plain system (use mjx)")
+    if args.initial_states is not None:
+        if args.initial_states < 1 or not (np.isfinite(args.spread) and args.spread >= 0):
+            raise UsageError(f"need --initial-states >= 1 and a finite --spread >= 0; "
+                             f"got {args.initial_states}, {args.spread}")
+        if args.backend != "mjx" or args.method != "qr":
+            raise UsageError("--initial-states uses the batched MJX QR path: leave --backend mjx --method qr")
+        out = multi_start(system, params, n_states=args.initial_states, steps=steps, transient=transient,
+                          spread=args.spread, seed=args.seed)
+        if args.json:
+            print_json(out)
+            return 0
+        print(f"{system.name}: {out['initial_states']} starts (spread {out['spread']:g}, seed {out['seed']}), "
+              f"{steps} steps after {transient} transient, dt = {out['dt']:g} s/step, "
+              f"{out['devices']} device(s)")
+        print(f"{'j':>3} {'mean lambda [1/s]':>18} {'std over starts':>16}")
+        for j, (lam, sd) in enumerate(zip(out["exponents"], out["exponents_std"]), 1):
+            print(f"{j:>3} {lam:>18.6f} {sd:>16.3g}")
+        print(f"robustness L_lambda = {out['sum']:.6f} (std over starts {out['sum_std']:.3g}) 1/s; "
+              f"dropped Jacobians: {out['n_dropped']}; wall time {out['wall_s']['total']:.2f} s")
+        return 0
     out = analyze(system, params, steps=steps, transient=transient, backend=args.backend,
                   method=args.method, n_blocks=args.blocks)
     if args.json:
