@@ -66,8 +66,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterEvent, SetParametersResult
 from rcl_interfaces.srv import GetParameters
-from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, qos_profile_parameter_events, qos_profile_sensor_data
@@ -412,16 +410,7 @@ class Monitor(Node):
 
 
 def main(args=None) -> int:
-    shutdown.init(args)
-    stop = shutdown.install_stop_handlers()
-    try:
-        node = Monitor()
-    except (systems.ParameterError, ParameterException) as exc:
-        print(f"monitor: error: {exc}", file=sys.stderr)
-        shutdown.rclpy.try_shutdown()
-        return 2
-    shutdown.spin_until_signal(SingleThreadedExecutor(), [node], stop, on_stop=node.stop)
-    return 0
+    return shutdown.run("monitor", Monitor, lambda node: node.stop(), args=args)
 
 
 if __name__ == "__main__":

@@ -52,7 +52,6 @@ from rcl_interfaces.msg import SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.exceptions import ParameterException
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
@@ -285,16 +284,8 @@ class Optimizer(Node):
 
 
 def main(args=None) -> int:
-    shutdown.init(args)
-    stop = shutdown.install_stop_handlers()
-    try:
-        node = Optimizer()
-    except (systems.ParameterError, ParameterException, KeyError) as exc:
-        print(f"optimizer: error: {exc}", file=sys.stderr)
-        shutdown.rclpy.try_shutdown()
-        return 2
-    shutdown.spin_until_signal(MultiThreadedExecutor(num_threads=4), [node], stop, on_stop=node.stop)
-    return shutdown.leave(0)  # the background compile may still be running
+    return shutdown.run("optimizer", Optimizer, lambda node: node.stop(), args=args,
+                        executor=lambda: MultiThreadedExecutor(num_threads=4))
 
 
 if __name__ == "__main__":

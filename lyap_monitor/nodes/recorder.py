@@ -24,8 +24,6 @@ import sys
 import threading
 
 from nav_msgs.msg import Odometry
-from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Writer
@@ -110,16 +108,7 @@ class Recorder(Node):
 
 
 def main(args=None) -> int:
-    shutdown.init(args)
-    stop = shutdown.install_stop_handlers()
-    try:
-        node = Recorder()
-    except (systems.ParameterError, ParameterException) as exc:
-        print(f"recorder: error: {exc}", file=sys.stderr)
-        shutdown.rclpy.try_shutdown()
-        return 2
-    shutdown.spin_until_signal(SingleThreadedExecutor(), [node], stop, on_stop=node.close)
-    return 0
+    return shutdown.run("recorder", Recorder, lambda node: node.close(), args=args)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ import threading
 from typing import Callable, Iterable
 
 import rclpy
-from rclpy.executors import Executor
+from rclpy.exceptions import ParameterException
+from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 
@@ -77,3 +78,29 @@ def leave(code: int) -> int:
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
+        executor: Callable[[], Executor] = SingleThreadedExecutor) -> int:
+    """The executables' ``main``: init, build the node, spin until SIGINT/SIGTERM, tear down.
+
+    A node that refuses its parameters at construction (``ValueError`` such as
+    `lyap_monitor.systems.ParameterError`, ``KeyError``, rclpy's
+    ``ParameterException``) ends with one line on stderr and status 2.
+
+    Args:
+      name: executable name, for the error line.
+      make_node: ``() -> Node``.
+      on_stop: ``(node) -> None``, run before the executor stops (join workers).
+      executor: executor factory.
+    """
+    init(args)
+    stop = install_stop_handlers()
+    try:
+        node = make_node()
+    except (ValueError, KeyError, ParameterException) as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    spin_until_signal(executor(), [node], stop, on_stop=lambda: on_stop(node))
+    return leave(0)

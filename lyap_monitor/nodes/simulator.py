@@ -51,8 +51,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException, ParameterNotDeclaredException
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.exceptions import ParameterNotDeclaredException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -323,16 +322,7 @@ class Simulator(Node):
 
 
 def main(args=None) -> int:
-    shutdown.init(args)
-    stop = shutdown.install_stop_handlers()
-    try:
-        node = Simulator()
-    except (systems.ParameterError, ParameterException) as exc:
-        print(f"simulator: error: {exc}", file=sys.stderr)
-        shutdown.rclpy.try_shutdown()
-        return 2
-    shutdown.spin_until_signal(SingleThreadedExecutor(), [node], stop, on_stop=node.stop)
-    return 0
+    return shutdown.run("simulator", Simulator, lambda node: node.stop(), args=args)
 
 
 if __name__ == "__main__":
