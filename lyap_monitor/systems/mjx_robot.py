@@ -368,3 +368,28 @@ def tangent_labels(model: mujoco.MjModel) -> tuple[str, ...]:
 def asset_path(filename: str) -> str:
     """Absolute path of an MJCF file in ``lyap_monitor/systems/assets``."""
     return str(pathlib.Path(__file__).with_name("assets") / filename)
+
+
+@dataclasses.dataclass(frozen=True)
+class FixedHardware:
+    """The models of a robot without hardware parameters, loaded once from its MJCF.
+
+    ``mj_model_for(params)`` and ``mjx_model_for(params)`` ignore ``params``
+    (they fit `RobotInfo`'s fields); ``mj_model`` is the nominal MjModel.
+    """
+
+    mj_model: mujoco.MjModel
+    mjx_model: Any
+
+    def mj_model_for(self, params) -> mujoco.MjModel:  # noqa: ARG002 - RobotInfo signature
+        return self.mj_model
+
+    def mjx_model_for(self, params):  # noqa: ARG002 - RobotInfo signature
+        return self.mjx_model
+
+
+def fixed_hardware(filename: str) -> FixedHardware:
+    """Load ``assets/<filename>`` as a `FixedHardware` (MjModel and its mjx.Model)."""
+    mj_model = mujoco.MjModel.from_xml_path(asset_path(filename))
+    with jax.ensure_compile_time_eval():
+        return FixedHardware(mj_model, mjx.put_model(mj_model))

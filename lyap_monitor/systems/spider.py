@@ -31,11 +31,8 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from lyap_monitor._mjx import mjx
 
 from lyap_monitor.systems import mjx_robot
 from lyap_monitor.systems.base import ParamSpec, System
@@ -62,24 +59,9 @@ def controller(x, params):
 
 
 @functools.cache
-def _mj_model() -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_path(mjx_robot.asset_path(ASSET))
-
-
-@functools.cache
-def _mjx_model() -> mjx.Model:
-    with jax.ensure_compile_time_eval():
-        return mjx.put_model(_mj_model())
-
-
-def _mjx_model_for(params) -> mjx.Model:
-    """No hardware parameters: the nominal mjx.Model whatever ``params``."""
-    return _mjx_model()
-
-
-def _mj_model_for(params) -> mujoco.MjModel:
-    """No hardware parameters: the nominal MjModel."""
-    return _mj_model()
+def _models() -> mjx_robot.FixedHardware:
+    """No hardware parameters: the nominal models, loaded once."""
+    return mjx_robot.fixed_hardware(ASSET)
 
 
 def initial_state() -> np.ndarray:
@@ -93,6 +75,6 @@ def make() -> System:
     return mjx_robot.build_robot(
         name="spider",
         summary="8-legged spider (16 hinges + free base) dropped from 1 m, joint PD, dt=4 ms",
-        mj_model=_mj_model(), joint_names=JOINT_NAMES, base_body="torso", substeps=1, has_clock=False,
-        controller=controller, mj_model_for=_mj_model_for, mjx_model_for=_mjx_model_for,
+        mj_model=_models().mj_model, joint_names=JOINT_NAMES, base_body="torso", substeps=1, has_clock=False,
+        controller=controller, mj_model_for=_models().mj_model_for, mjx_model_for=_models().mjx_model_for,
         x0=initial_state(), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=500)
