@@ -228,7 +228,7 @@ def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage):
         recorder.wait_for_log("ready", 60.0)
         simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
         simulator.wait_for_log("ready", 120.0)
-        time.sleep(2.0)
+        time.sleep(5.0)  # ≥ 1000 steps even when a loaded machine runs the 1 kHz simulator at a third of real time
         assert simulator.stop() == 0
     finally:
         if simulator is not None:

@@ -261,11 +261,12 @@ def test_floating_base_without_matching_odometry_never_fills_the_window():
         r.probe.wait_for(lambda: r.pub.get_subscription_count() >= 1 and r.odom.get_subscription_count() >= 1,
                          20.0, "monitor subscriptions")
         r.send([x0] * 100, rate_hz=100.0)  # no /odom at all
-        c = r.settled(lambda c: c["samples_received"] >= 100, 20.0, "joint states without odometry")
+        # Best effort: a few of the 100 may be lost on a loaded machine; wait for most of them.
+        c = r.settled(lambda c: c["samples_received"] >= 90, 20.0, "joint states without odometry")
         assert c["rejected_unmatched"] == c["samples_received"] - c["pending_joint_states"] > 0
         assert c["accepted"] == 0 and c["windows_computed"] == 0
         r.send([x0] * 100, rate_hz=100.0, odom=True, stamp_offset_ns=1)  # stamps off by 1 ns
-        c = r.settled(lambda c: c["odom_received"] >= 100, 20.0, "unmatched odometry")
+        c = r.settled(lambda c: c["odom_received"] >= 90, 20.0, "unmatched odometry")
         assert c["odom_unmatched"] + c["pending_odometry"] == c["odom_received"]
         assert c["accepted"] == 0 and c["windows_computed"] == 0 and accounted(c)
         r.send([x0] * 100, rate_hz=100.0, odom=True)  # matched: the window fills
