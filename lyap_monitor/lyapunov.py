@@ -536,7 +536,8 @@ def window_estimate(state: StreamState, dt: float, n_dropped_before: int | None 
     cumulative = np.asarray(state.total) / n_used / dt if n_used else np.full(d, np.nan)
     n_blocks = int(state.n_blocks)
     if n_blocks >= 2:
-        stderr = np.sqrt(np.asarray(state.block_m2) / (n_blocks - 1) / n_blocks) / dt
+        # M2 >= 0 exactly; rounding can leave -1e-30 when every block is equal
+        stderr = np.sqrt(np.maximum(np.asarray(state.block_m2), 0.0) / (n_blocks - 1) / n_blocks) / dt
     else:
         stderr = np.full(d + 1, np.nan)
     return WindowEstimate(

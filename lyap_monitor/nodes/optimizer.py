@@ -171,12 +171,14 @@ class Optimizer(Node):
         return SetParametersResult(successful=True)
 
     # --- talking to the simulator -------------------------------------------
-    def _wait(self, future, what: str):
+    def _wait(self, future, service: str):
+        """Block until ``future`` is done; ``service`` is the simulator's service name, for the error."""
         deadline = time.monotonic() + self._timeout
         while not future.done():
             if time.monotonic() > deadline or self._stop.is_set():
                 future.cancel()
-                raise SimulatorUnavailable(f"{what}: no answer from /{self._simulator} within {self._timeout:g} s")
+                raise SimulatorUnavailable(
+                    f"/{self._simulator}/{service}: no answer within {self._timeout:g} s")
             time.sleep(0.01)
         return future.result()
 
