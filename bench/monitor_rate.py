@@ -17,9 +17,11 @@ jump back to 0).  From the monitor's ``/diagnostics`` counters:
 A rate is *sustained* when every message arrived, no window restarted,
 every update was computed, and the latency did not grow over the replay
 (median of the last quarter of windows minus that of the first < 100 ms;
-otherwise a backlog is building up and would eventually overflow).  Latency is measured here, end to end: from
-publishing the last state of a hop to receiving its ``~/spectrum`` (median and
-95th percentile, ms), and the monitor's own receive→publish time.
+otherwise a backlog is building up and would eventually overflow).  Latency
+is measured end to end: from publishing the last state of a hop (this
+process) to receiving its ``~/spectrum`` in a separate listener process, so
+that the publisher's busy loop does not delay the receipt (median and 95th
+percentile, ms); and the monitor's own receive→publish time.
 
 Prints a markdown table (and writes it to ``--out``).
 """
@@ -88,19 +90,16 @@ def build_messages(system, xs):
     return out
 
 
-class Bench:
-    """A replay publisher plus listeners on an isolated context."""
+class Publisher:
+    """The replay publisher, on its own rclpy context in this process."""
 
-    def __init__(self, robot: str):
+    def __init__(self):
         import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float64MultiArray
         self.rclpy = rclpy
         self.context = Context()
         rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
@@ -108,26 +107,6 @@ class Bench:
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_js = self.node.create_publisher(JointState, "/joint_states", qos)
         self.pub_odom = self.node.create_publisher(Odometry, "/odom", qos)
-        self.name = f"lyap_monitor: {robot}"
-        self.status = None
-        self.spectra: list[float] = []
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-        self.node.create_subscription(Float64MultiArray, "/monitor/spectrum",
-                                      lambda m: self.spectra.append(time.perf_counter()), 100)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
-
-    def _on_diag(self, msg):
-        for s in msg.status:
-            if s.name == self.name:
-                self.status = {kv.key: kv.value for kv in s.values}
-
-    def counters(self) -> dict:
-        s = self.status or {}
-        return {k: int(s.get(k, 0)) for k in ("samples_received", "windows_computed", "restart_stamp_gap",
-                                               "restart_backlog")}
 
     def replay(self, messages, rate: float) -> np.ndarray:
         """Publish ``messages`` at ``rate`` Hz; returns the publish times (perf_counter)."""
@@ -148,10 +127,83 @@ class Bench:
         return times
 
     def close(self):
-        self.executor.shutdown(timeout_sec=5.0)
-        self.thread.join(timeout=5.0)
         self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.context)
+
+
+def listen(robot: str) -> None:
+    """``--listen ROBOT``: print ``spectrum <perf_counter>`` per ``/monitor/spectrum`` and
+    ``status <json>`` per diagnostics status of the monitor, until stdin closes.
+
+    A process of its own, so that the publisher's busy loop in the parent cannot
+    delay the receive times (perf_counter is CLOCK_MONOTONIC, the same clock in
+    every process of the machine).
+    """
+    import json
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+    rclpy.init()
+    node = Node("rate_bench_listener")
+    name = f"lyap_monitor: {robot}"
+
+    def on_diag(msg):
+        for s in msg.status:
+            if s.name == name:
+                print("status", json.dumps({kv.key: kv.value for kv in s.values}), flush=True)
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    node.create_subscription(Float64MultiArray, "/monitor/spectrum",
+                             lambda m: print("spectrum", time.perf_counter(), flush=True), 100)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    print("listening", flush=True)
+    sys.stdin.read()
+    executor.shutdown(timeout_sec=5.0)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+class Listener:
+    """A `listen` subprocess; its spectrum receive times and the monitor's last diagnostics counters."""
+
+    def __init__(self, robot: str):
+        import json
+        self._json = json
+        self.proc = subprocess.Popen([sys.executable, __file__, "--listen", robot], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+        self.status: dict | None = None
+        self.spectra: list[float] = []
+        self.ready = threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+        if not self.ready.wait(60.0):
+            raise RuntimeError("listener did not start")
+
+    def _read(self):
+        for line in self.proc.stdout:
+            kind, _, rest = line.partition(" ")
+            if kind == "spectrum":
+                self.spectra.append(float(rest))
+            elif kind == "status":
+                self.status = self._json.loads(rest)
+            elif kind.strip() == "listening":
+                self.ready.set()
+
+    def counters(self) -> dict:
+        s = self.status or {}
+        return {k: int(s.get(k, 0)) for k in ("samples_received", "windows_computed", "restart_stamp_gap",
+                                               "restart_backlog")}
+
+    def close(self):
+        self.proc.stdin.close()
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
 
 
 def start_monitor(robot: str, backend: str, window: int, hop: int, log) -> subprocess.Popen:
@@ -170,7 +222,7 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
                                       delete=False)
     proc = start_monitor(robot, backend, window, hop, log)
     rows = []
-    bench = Bench(robot)
+    publisher, bench = Publisher(), Listener(robot)
     try:
         t0 = time.perf_counter()
         while "ready" not in pathlib.Path(log.name).read_text():
@@ -186,7 +238,7 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
             count = int(rate * seconds) - int(rate * seconds) % hop
             before = bench.counters()
             first_spectrum = len(bench.spectra)
-            sent_at = bench.replay(messages[:count], rate)
+            sent_at = publisher.replay(messages[:count], rate)
             time.sleep(3.0 + 2 * hop / rate)
             after = bench.counters()
             delta = {k: after[k] - before[k] for k in after}
@@ -210,6 +262,7 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
             print(rows[-1], flush=True)
     finally:
         bench.close()
+        publisher.close()
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGINT)
             try:
@@ -243,7 +296,11 @@ def main(argv=None) -> int:
     parser.add_argument("--rates", nargs="+", type=float, default=None, help="override the rate ladder [Hz]")
     parser.add_argument("--out", default=None, help="also write the markdown table here")
     parser.add_argument("--append", action="store_true", help="append to --out instead of overwriting")
+    parser.add_argument("--listen", metavar="ROBOT", help=argparse.SUPPRESS)  # the listener subprocess
     args = parser.parse_args(argv)
+    if args.listen:
+        listen(args.listen)
+        return 0
     os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 101))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     rows = []

@@ -92,7 +92,7 @@ def messages(path: pathlib.Path, topics: dict[str, str]) -> Iterable[tuple[str, 
 
 def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_topic: str = "/odom",
             window_steps: int = 1000, hop: int = 100, transient: int = 200, max_gap_periods: float = 1.5,
-            backend: str = "fd", method: str = "qr") -> Analysis:
+            backend: str = "fd", fd_differences: str = "centred", method: str = "qr") -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 
     Args:
@@ -100,7 +100,7 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
       system: the robot `System` whose joints the recording carries.
       theta: parameter values for the Jacobians.
       joint_topic, odom_topic: topic names (odometry only for a floating base).
-      window_steps, hop, transient [steps], max_gap_periods [periods], backend, method:
+      window_steps, hop, transient [steps], max_gap_periods [periods], backend, fd_differences, method:
         as the monitor's parameters.
 
     Raises:
@@ -115,7 +115,7 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
         topics[odom_topic] = ODOMETRY
     stream = samples.SampleStream(layout, dt=system.dt, hop=hop, transient=transient,
                                   max_gap_periods=max_gap_periods)
-    jac_fn = jacobians.make_jacobian_fn(system, backend)
+    jac_fn = jacobians.make_jacobian_fn(system, backend, centred=fd_differences == "centred")
     est = window.EMPTY
     rows, non_finite = [], 0
     for topic, msg in messages(resolve(path), topics):

@@ -53,6 +53,12 @@ from lyap_monitor import lyapunov
 from lyap_monitor.systems.base import System
 
 BACKENDS = ("mjx", "fd")
+# Finite differences of the "fd" backend.  Forward costs about half of centred
+# (spider 0.69 / 1.48 ms, quadruped 1.1 / 2.1 ms per Jacobian on the 2-core dev
+# machine) and is less accurate per Jacobian (quadruped median relative error
+# against MJX autodiff 4e-4 vs 7e-8), while windowed sums differ by ~0.1 %:
+# docs/bench_monitor_rate.md, "finite differences".
+FD_DIFFERENCES = ("centred", "forward")
 BATCH_MODES = ("auto", "vmap", "map")
 
 

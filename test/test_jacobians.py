@@ -138,6 +138,23 @@ def test_resting_spider_mjx_equals_fd():
     assert np.all(np.diag(a.jacobians[0][3:6, 22 + 3:22 + 6]) > 0.5 * spider.robot.timestep)
 
 
+def test_forward_fd_keeps_the_spider_window_sum():
+    """Forward differences (the spider's monitor config) vs centred along its fall and settling:
+    the window sum L_λ agrees to 1e-6 relative (measured 4e-11), the Jacobians to 1e-3 (measured 4e-4)."""
+    spider = systems.get("spider")
+    states = jacobians.c_trajectory(spider, spider.params, 300)
+    sums, jacs = {}, {}
+    for centred in (True, False):
+        res = jacobians.make_jacobian_fn(spider, "fd", centred=centred)(states, spider.params)
+        jacs[centred] = res.jacobians
+        total, dropped = lyapunov.log_det_sum(res.jacobians, spider.dt)
+        assert dropped == 0
+        sums[centred] = total
+    assert sums[False] == pytest.approx(sums[True], rel=1e-6)
+    assert sums[True] < 0
+    assert 0 < _rel(jacs[False], jacs[True]) < 1e-3
+
+
 @pytest.mark.slow
 def test_quadruped_mjx_equals_fd_while_walking():
     """Measured 2.4e-7 (worst of 3 states, 1.0–1.5 s into the trot)."""

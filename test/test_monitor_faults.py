@@ -274,3 +274,19 @@ def test_floating_base_without_matching_odometry_never_fills_the_window():
         assert c["accepted"] >= 80 and accounted(c) and np.isfinite(r.spectra[-1].data).all()
     finally:
         assert r.close() == 0, r.proc.log()
+
+
+@pytest.mark.parametrize("params, fragment", [
+    (dict(backend="fd", fd_differences="sideways"), "fd_differences 'sideways' is not one of"),
+    (dict(backend="jax"), "backend 'jax' is not one of"),
+])
+def test_monitor_refuses_invalid_settings_at_start_up(params, fragment):
+    """An invalid read-only setting ends the monitor with one error line and status 2."""
+    private_domain()
+    proc = NodeProcess("monitor", params=params)
+    try:
+        code = proc.proc.wait(STARTUP_TIMEOUT)
+    finally:
+        proc.stop()
+    log = proc.log()
+    assert code == 2 and f"monitor: error: {fragment}" in log and "Traceback" not in log, log

@@ -264,4 +264,5 @@ def test_config_files_parse_as_ros_params_files(robot):
         rclpy.try_shutdown(context=context)
     assert values["simulator"]["robot"] == robot and values["monitor"]["robot"] == robot
     assert values["monitor"]["backend"] in ("mjx", "fd") and values["monitor"]["hop"] <= values["monitor"]["window"]
+    assert values["monitor"].get("fd_differences", "centred") in ("centred", "forward")
     assert values["optimizer"]["simulator_node"] == "simulator"

@@ -42,6 +42,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-gap-periods", type=float, default=1.5,
                    help="largest stamp advance without a restart [periods]")
     p.add_argument("--backend", choices=jacobians.BACKENDS, default="fd", help="Jacobian backend")
+    p.add_argument("--fd-differences", choices=jacobians.FD_DIFFERENCES, default="centred",
+                   help="finite differences of the fd backend (as the monitor's fd_differences)")
     p.add_argument("--method", choices=lyapunov.METHODS, default="qr",
                    help="qr: Lyapunov exponents; svd: paper's per-step estimator (only the sum is exact)")
     p.add_argument("--out", default="bag_out", help="directory for spectrum.csv/.json/.png")
@@ -98,14 +100,15 @@ def run(args) -> int:
         result = bag.analyse(args.recording, system, theta=theta, joint_topic=args.joint_states,
                              odom_topic=args.odom, window_steps=args.window, hop=args.hop,
                              transient=args.transient, max_gap_periods=args.max_gap_periods,
-                             backend=args.backend, method=args.method)
+                             backend=args.backend, fd_differences=args.fd_differences, method=args.method)
     except bag.BagError as exc:
         raise UsageError(str(exc)) from None
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))
     summary = {
-        "robot": system.name, "backend": args.backend, "method": args.method, "window": args.window,
+        "robot": system.name, "backend": args.backend, "fd_differences": args.fd_differences,
+        "method": args.method, "window": args.window,
         "hop": args.hop, "transient": args.transient, "dt": system.dt, "windows": int(result.stamps_ns.shape[0]),
         "final_window_exponents": result.exponents[-1], "final_robustness": float(result.robustness[-1]),
         "final_cumulative": result.cumulative[-1], "counters": result.counters,

@@ -32,7 +32,8 @@ listening and recovers as soon as matching messages arrive.
 
 Parameters (read-only unless noted)
 -----------------------------------
-robot, window [steps], hop [steps], backend (mjx|fd), method (qr|svd: svd is
+robot, window [steps], hop [steps], backend (mjx|fd), fd_differences
+(centred|forward, for fd), method (qr|svd: svd is
 the paper's per-step estimator, only its sum meaningful), transient [steps],
 param_source (simulator|own), simulator_node, queue_depth (subscription depth),
 max_backlog [blocks], max_gap_periods [periods], names_error_after [messages];
@@ -66,6 +67,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterEvent, SetParametersResult
 from rcl_interfaces.srv import GetParameters
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, qos_profile_parameter_events, qos_profile_sensor_data
@@ -78,6 +80,7 @@ from lyap_monitor.nodes import conversions, params, shutdown, window
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "fd")
 PARAM_SOURCES = ("simulator", "own")
+DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 
 
 def spectrum_message(values: np.ndarray) -> Float64MultiArray:
@@ -123,6 +126,9 @@ class Monitor(Node):
             lower=1, upper=1_000_000, integer=True)).value
         self.backend = declare("backend", "mjx", params.setting(
             f"Jacobian backend, one of {BACKENDS}", read_only=True)).value
+        self.fd_differences = declare("fd_differences", "centred", params.setting(
+            f"finite differences of the fd backend, one of {jacobians.FD_DIFFERENCES} "
+            "(forward: about half the cost, less accurate)", read_only=True)).value
         self.method = declare("method", "qr", params.setting(
             "qr (Lyapunov exponents) or svd (paper's per-step estimator; only the sum is meaningful)",
             read_only=True)).value
@@ -156,7 +162,8 @@ class Monitor(Node):
             "error_lambda1": declare("error_lambda1", 1.0, params.setting(
                 "ERROR when the window lambda1 [1/s] exceeds this")).value,
         }
-        for name, choices in (("backend", BACKENDS), ("method", lyapunov.METHODS),
+        for name, choices in (("backend", BACKENDS), ("fd_differences", jacobians.FD_DIFFERENCES),
+                              ("method", lyapunov.METHODS),
                               ("param_source", PARAM_SOURCES)):
             if getattr(self, name) not in choices:
                 raise systems.ParameterError(f"{name} {getattr(self, name)!r} is not one of {choices}")
@@ -174,7 +181,8 @@ class Monitor(Node):
         self._names_checked = False  # the start-up name check has run (or a state was accepted)
 
         # Worker side.
-        self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend)
+        self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend,
+                                                     centred=self.fd_differences == "centred")
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._windows = 0
@@ -195,9 +203,12 @@ class Monitor(Node):
         sensor = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
                             durability=qos_profile_sensor_data.durability,
                             history=qos_profile_sensor_data.history)
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, sensor)
+        self._sources = [(self.create_subscription(JointState, "/joint_states", self._on_joint_state, sensor),
+                          self._take_joint_state)]
         if self.layout.floating_base:
-            self.create_subscription(Odometry, "/odom", self._on_odom, sensor)
+            self._sources.append((self.create_subscription(Odometry, "/odom", self._on_odom, sensor),
+                                  self._take_odom))
+        self._warned_at: dict[str, float] = {}
         if self.param_source == "simulator":
             self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event,
                                      qos_profile_parameter_events)
@@ -277,6 +288,38 @@ class Monitor(Node):
 
     # --- receiving ----------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
+        self._take_joint_state(msg)
+        self._drain()
+
+    def _on_odom(self, msg: Odometry) -> None:
+        self._take_odom(msg)
+        self._drain()
+
+    def _drain(self) -> None:
+        """Handle the messages already queued behind the one just received.
+
+        The executor's cost per wake-up (rebuilding and waiting on its wait
+        set, ~50-100 µs in rclpy) is what bounds the receive rate, not the
+        handling of a message.  Taking what is already queued here handles a
+        burst for one wake-up.  Both topics are taken in turn, so a
+        JointState and its Odometry stay close in the pairing by stamp.  At
+        most `DRAIN_MAX` messages per topic, so timers and services still run.
+        """
+        for _ in range(DRAIN_MAX):
+            took = False
+            for subscription, take in self._sources:
+                try:
+                    with subscription.handle:
+                        got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+                except InvalidHandle:  # destroyed during shutdown
+                    return
+                if got is not None:
+                    take(got[0])
+                    took = True
+            if not took:
+                return
+
+    def _take_joint_state(self, msg: JointState) -> None:
         stream, stamp = self.stream, msg.header.stamp
         rejected, generation = stream.n_rejected, stream.generation
         block = stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
@@ -284,7 +327,7 @@ class Monitor(Node):
             self._report(rejected, generation)
         self._enqueue(block)
 
-    def _on_odom(self, msg: Odometry) -> None:
+    def _take_odom(self, msg: Odometry) -> None:
         stream, stamp, pose, twist = self.stream, msg.header.stamp, msg.pose.pose, msg.twist.twist
         rejected, generation = stream.n_rejected, stream.generation
         block = stream.add_odometry(
@@ -296,15 +339,27 @@ class Monitor(Node):
             self._report(rejected, generation)
         self._enqueue(block)
 
+    def _warn(self, key: str, period_s: float, text) -> None:
+        """Log ``text()`` as a WARN at most once per ``period_s`` for ``key``.
+
+        rclpy's own ``throttle_duration_sec`` inspects the caller's frame on
+        every call (~0.1 ms), which under a flood of bad input costs more
+        than handling the message; this check is a dict lookup.
+        """
+        now = time.monotonic()
+        if now - self._warned_at.get(key, -np.inf) >= period_s:
+            self._warned_at[key] = now
+            self.get_logger().warning(text())
+
     def _report(self, rejected: int, generation: int) -> None:
         """Log a rejection or restart the last message caused (throttled; /diagnostics counts them all)."""
-        stream, log = self.stream, self.get_logger()
+        stream = self.stream
         if stream.generation != generation:
-            log.warning(f"window restarted: {stream.last_restart_reason} "
-                        f"(restarts by reason on /diagnostics)", throttle_duration_sec=1.0)
+            self._warn("restart", 1.0, lambda: f"window restarted: {stream.last_restart_reason} "
+                                                f"(restarts by reason on /diagnostics)")
         if stream.n_rejected != rejected:
-            log.warning(f"rejected input: {stream.last_reject_reason} "
-                        f"(rejections by reason on /diagnostics)", throttle_duration_sec=2.0)
+            self._warn("reject", 2.0, lambda: f"rejected input: {stream.last_reject_reason} "
+                                               f"(rejections by reason on /diagnostics)")
             if not self._names_checked and stream.last_reject_reason == "names":
                 self._check_names()
 
@@ -332,9 +387,8 @@ class Monitor(Node):
         if self._queue.qsize() >= self.max_backlog:
             self.stream.restart("backlog")
             self._dropped_blocks += 1
-            self.get_logger().warning(
-                f"window restarted: backlog ({self._queue.qsize()} blocks waiting for the worker; "
-                f"dropped the newest)", throttle_duration_sec=1.0)
+            self._warn("backlog", 1.0, lambda: f"window restarted: backlog ({self._queue.qsize()} blocks "
+                                                f"waiting for the worker; dropped the newest)")
             return
         self._queue.put((block, self.theta, time.perf_counter()))
 
