@@ -1,6 +1,6 @@
 """Highest JointState rate the monitor sustains, and its spectrum latency.
 
-    .venv/bin/python bench/monitor_rate.py [--robots manipulator quadruped] [--backends mjx fd]
+    .venv/bin/python bench/monitor_rate.py [--robots manipulator quadruped] [--backends mjx fd fd-forward]
         [--seconds 4] [--out bench/monitor_rate.md]
 
 For each robot and Jacobian backend, a ``monitor`` process is started on a
@@ -44,8 +44,8 @@ import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import systems
 from lyap_monitor.nodes import conversions
 
-RATES = {"manipulator": (500, 1000, 2000, 4000, 6000), "quadruped": (50, 100, 200, 400),
-         "spider": (50, 100, 200, 400)}
+RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 1000),
+         "spider": (100, 200, 500, 700, 1000)}
 MAX_LATENCY_GROWTH_MS = 100.0  # a backlog that keeps growing is not sustained
 WINDOW_HOP = {"manipulator": (1000, 100), "quadruped": (500, 50), "spider": (500, 50)}
 
@@ -207,8 +207,11 @@ class Listener:
 
 
 def start_monitor(robot: str, backend: str, window: int, hop: int, log) -> subprocess.Popen:
+    """``backend`` is ``mjx``, ``fd`` (centred differences) or ``fd-forward``."""
     exe = pathlib.Path(sys.executable).parent / "monitor"
+    backend, _, differences = backend.partition("-")
     args = [str(exe), "--ros-args", "-p", f"robot:={robot}", "-p", f"backend:={backend}",
+            "-p", f"fd_differences:={differences or 'centred'}",
             "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
             "-p", "param_source:=own", "-p", "queue_depth:=5000"]
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
@@ -291,7 +294,8 @@ def table(rows: list[dict]) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", nargs="+", default=["manipulator"])
-    parser.add_argument("--backends", nargs="+", default=["mjx", "fd"])
+    parser.add_argument("--backends", nargs="+", default=["mjx", "fd"],
+                        help="mjx, fd (centred differences) or fd-forward")
     parser.add_argument("--seconds", type=float, default=4.0, help="replay length per rate [s]")
     parser.add_argument("--rates", nargs="+", type=float, default=None, help="override the rate ladder [Hz]")
     parser.add_argument("--out", default=None, help="also write the markdown table here")

@@ -33,8 +33,9 @@ BENCHMARKS = {
     "jacobians": (f"{PY} bench/jacobians.py --robots manipulator spider quadruped --batches 64 256 "
                   "--out docs/bench_jacobians.md",
                   "bench_jacobians.md", "Tangent Jacobians per second, per robot and backend (CPU)"),
-    "monitor": (f"{PY} bench/monitor_rate.py --robots manipulator quadruped spider --backends fd mjx "
-                "--out docs/bench_monitor_rate.md",
+    "monitor": (f"{PY} bench/monitor_rate.py --robots manipulator --backends mjx fd "
+                f"--out docs/bench_monitor_rate.md && {PY} bench/monitor_rate.py --robots spider quadruped "
+                "--backends fd-forward fd --out docs/bench_monitor_rate.md --append",
                 "bench_monitor_rate.md", "Monitor end to end: sustained JointState rate and latency"),
     "optimize": (f"{PY} bench/optimize.py --iterations 10 --quadruped-horizon 20 --quadruped-iterations 3 "
                  "--out docs/bench_optimize.md",

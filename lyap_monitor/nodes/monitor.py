@@ -81,6 +81,7 @@ DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "fd")
 PARAM_SOURCES = ("simulator", "own")
 DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
+GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
 
 
 def spectrum_message(values: np.ndarray) -> Float64MultiArray:
@@ -464,6 +465,12 @@ class Monitor(Node):
 
 
 def main(args=None) -> int:
+    # The executor thread (draining messages) and the estimator thread share
+    # the GIL; with Python's default 5 ms switch interval the estimator waits
+    # up to 5 ms at each of its many GIL re-acquisitions.  Arm at 5 kHz
+    # (bench/monitor_rate.py, 2 cores): median window latency 69-344 ms with
+    # 5 ms, 10-12 ms with 0.5 ms, 8.4 ms with 0.2 ms.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     return shutdown.run("monitor", Monitor, lambda node: node.stop(), args=args)
 
 
