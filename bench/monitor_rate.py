@@ -44,7 +44,7 @@ import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import systems
 from lyap_monitor.nodes import conversions
 
-RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 1000),
+RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 700, 1000),
          "spider": (100, 200, 500, 700, 1000)}
 MAX_LATENCY_GROWTH_MS = 100.0  # a backlog that keeps growing is not sustained
 WINDOW_HOP = {"manipulator": (1000, 100), "quadruped": (500, 50), "spider": (500, 50)}
@@ -207,11 +207,13 @@ class Listener:
 
 
 def start_monitor(robot: str, backend: str, window: int, hop: int, log) -> subprocess.Popen:
-    """``backend`` is ``mjx``, ``fd`` (centred differences) or ``fd-forward``."""
+    """``backend`` is ``mjx``, ``fd`` (centred differences) or ``fd-forward``, each
+    optionally with ``xN`` for ``fd_threads`` N (``fd-forward-x2``)."""
     exe = pathlib.Path(sys.executable).parent / "monitor"
-    backend, _, differences = backend.partition("-")
+    name, _, threads = backend.partition("-x")
+    backend, _, differences = name.partition("-")
     args = [str(exe), "--ros-args", "-p", f"robot:={robot}", "-p", f"backend:={backend}",
-            "-p", f"fd_differences:={differences or 'centred'}",
+            "-p", f"fd_differences:={differences or 'centred'}", "-p", f"fd_threads:={threads or 1}",
             "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
             "-p", "param_source:=own", "-p", "queue_depth:=5000"]
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
@@ -295,7 +297,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", nargs="+", default=["manipulator"])
     parser.add_argument("--backends", nargs="+", default=["mjx", "fd"],
-                        help="mjx, fd (centred differences) or fd-forward")
+                        help="mjx, fd (centred differences) or fd-forward; -xN: N fd threads")
     parser.add_argument("--seconds", type=float, default=4.0, help="replay length per rate [s]")
     parser.add_argument("--rates", nargs="+", type=float, default=None, help="override the rate ladder [Hz]")
     parser.add_argument("--out", default=None, help="also write the markdown table here")

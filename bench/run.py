@@ -35,7 +35,7 @@ BENCHMARKS = {
                   "bench_jacobians.md", "Tangent Jacobians per second, per robot and backend (CPU)"),
     "monitor": (f"{PY} bench/monitor_rate.py --robots manipulator --backends mjx fd "
                 f"--out docs/bench_monitor_rate.md && {PY} bench/monitor_rate.py --robots spider quadruped "
-                "--backends fd-forward fd --out docs/bench_monitor_rate.md --append",
+                "--backends fd-forward-x2 fd-forward fd --out docs/bench_monitor_rate.md --append",
                 "bench_monitor_rate.md", "Monitor end to end: sustained JointState rate and latency"),
     "optimize": (f"{PY} bench/optimize.py --iterations 10 --quadruped-horizon 20 --quadruped-iterations 3 "
                  "--out docs/bench_optimize.md",

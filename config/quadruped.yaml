@@ -15,6 +15,7 @@ monitor:
     hop: 50               # steps (2 Hz)
     transient: 100
     backend: fd
+    fd_threads: 2         # MuJoCo releases the GIL: ~1.8x on 2 cores
     fd_differences: forward  # 1.1 ms vs 2.1 ms centred per Jacobian; window sums within 0.2 % (contact events)
     method: qr
     param_source: simulator

@@ -14,6 +14,7 @@ monitor:
     hop: 100
     transient: 200
     backend: fd           # MuJoCo C finite differences: ~1 ms per 44x44 Jacobian vs ~7 ms MJX on a CPU
+    fd_threads: 2         # MuJoCo releases the GIL: ~1.8x on 2 cores
     fd_differences: forward  # 0.69 ms vs 1.48 ms centred per Jacobian; window sums agree to 1e-6
     method: qr
     param_source: simulator

@@ -155,6 +155,18 @@ def test_forward_fd_keeps_the_spider_window_sum():
     assert 0 < _rel(jacs[False], jacs[True]) < 1e-3
 
 
+def test_fd_threads_give_the_same_jacobians():
+    """FD states split over 3 threads (each its own MjData) equal the one-thread loop exactly."""
+    quad = systems.get("quadruped")
+    states = jacobians.c_trajectory(quad, quad.params, 40)[5:]
+    one = jacobians.make_jacobian_fn(quad, "fd", centred=False)(states, quad.params)
+    three = jacobians.make_jacobian_fn(quad, "fd", centred=False, threads=3)(states, quad.params)
+    np.testing.assert_array_equal(three.jacobians, one.jacobians)
+    assert one.finite.all()
+    with pytest.raises(ValueError, match="threads"):
+        jacobians.make_jacobian_fn(quad, "fd", threads=0)
+
+
 @pytest.mark.slow
 def test_quadruped_mjx_equals_fd_while_walking():
     """Measured 2.4e-7 (worst of 3 states, 1.0–1.5 s into the trot)."""

@@ -279,6 +279,7 @@ def test_floating_base_without_matching_odometry_never_fills_the_window():
 @pytest.mark.parametrize("params, fragment", [
     (dict(backend="fd", fd_differences="sideways"), "fd_differences 'sideways' is not one of"),
     (dict(backend="jax"), "backend 'jax' is not one of"),
+    (dict(backend="fd", fd_threads=0), "Parameter fd_threads out of range. Min: 1, Max: 64"),
 ])
 def test_monitor_refuses_invalid_settings_at_start_up(params, fragment):
     """An invalid read-only setting ends the monitor with one error line and status 2."""
@@ -289,4 +290,5 @@ def test_monitor_refuses_invalid_settings_at_start_up(params, fragment):
     finally:
         proc.stop()
     log = proc.log()
-    assert code == 2 and f"monitor: error: {fragment}" in log and "Traceback" not in log, log
+    assert code == 2 and "monitor: error: " in log and fragment in log and "Traceback" not in log, log
+    assert len(log.strip().splitlines()) == 1, log

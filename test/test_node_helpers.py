@@ -265,4 +265,5 @@ def test_config_files_parse_as_ros_params_files(robot):
     assert values["simulator"]["robot"] == robot and values["monitor"]["robot"] == robot
     assert values["monitor"]["backend"] in ("mjx", "fd") and values["monitor"]["hop"] <= values["monitor"]["window"]
     assert values["monitor"].get("fd_differences", "centred") in ("centred", "forward")
+    assert 1 <= values["monitor"].get("fd_threads", 1) <= 64
     assert values["optimizer"]["simulator_node"] == "simulator"

@@ -33,7 +33,7 @@ listening and recovers as soon as matching messages arrive.
 Parameters (read-only unless noted)
 -----------------------------------
 robot, window [steps], hop [steps], backend (mjx|fd), fd_differences
-(centred|forward, for fd), method (qr|svd: svd is
+(centred|forward, for fd), fd_threads (for fd), method (qr|svd: svd is
 the paper's per-step estimator, only its sum meaningful), transient [steps],
 param_source (simulator|own), simulator_node, queue_depth (subscription depth),
 max_backlog [blocks], max_gap_periods [periods], names_error_after [messages];
@@ -130,6 +130,9 @@ class Monitor(Node):
         self.fd_differences = declare("fd_differences", "centred", params.setting(
             f"finite differences of the fd backend, one of {jacobians.FD_DIFFERENCES} "
             "(forward: about half the cost, less accurate)", read_only=True)).value
+        self.fd_threads = declare("fd_threads", 1, params.setting(
+            "threads sharing the fd backend's Jacobians of a block (MuJoCo releases the GIL)",
+            read_only=True, lower=1, upper=64, integer=True)).value
         self.method = declare("method", "qr", params.setting(
             "qr (Lyapunov exponents) or svd (paper's per-step estimator; only the sum is meaningful)",
             read_only=True)).value
@@ -183,7 +186,8 @@ class Monitor(Node):
 
         # Worker side.
         self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend,
-                                                     centred=self.fd_differences == "centred")
+                                                     centred=self.fd_differences == "centred",
+                                                     threads=self.fd_threads)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._windows = 0
