@@ -106,22 +106,29 @@ def main(argv=None) -> int:
     context = Context()
     rclpy.init(context=context, domain_id=domain)
     node = Node("demo_viewer", context=context)
-    latest = {"level": "STALE", "message": "no diagnostics yet"}
+    latest = {"spectrum": None, "windows": 0}
     first = threading.Event()
 
     def on_spectrum(msg):
-        # L_lambda is the sum of the window exponents (what ~/robustness carries); the level
-        # is the one of the latest /diagnostics (topics are not ordered among each other).
-        print(f"spectrum [1/s] {[round(v, 3) for v in msg.data]}  L_lambda {sum(msg.data):+.3f} 1/s  "
-              f"{latest['level']}: {latest['message']}", flush=True)
-        first.set()
+        latest["spectrum"] = [round(v, 3) for v in msg.data]
 
     def on_diagnostics(msg):
+        # The monitor publishes each window's ~/spectrum and then its /diagnostics; a line is
+        # printed when the diagnostics report a new window, with that window's spectrum and
+        # level.  L_lambda is the sum of the window exponents (what ~/robustness carries).
         for status in msg.status:
-            if status.name == f"lyap_monitor: {args.robot}":
-                level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
-                    else int(status.level)
-                latest["level"], latest["message"] = LEVELS.get(level, "?"), status.message
+            if status.name != f"lyap_monitor: {args.robot}":
+                continue
+            values = {kv.key: kv.value for kv in status.values}
+            windows = int(values.get("windows_computed", 0))
+            if latest["spectrum"] is None or windows <= latest["windows"]:
+                continue
+            latest["windows"] = windows
+            level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
+                else int(status.level)
+            print(f"spectrum [1/s] {latest['spectrum']}  L_lambda {float(values['robustness']):+.3f} 1/s  "
+                  f"{LEVELS.get(level, '?')}: {status.message}", flush=True)
+            first.set()
 
     node.create_subscription(Float64MultiArray, "/monitor/spectrum", on_spectrum, 10)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
