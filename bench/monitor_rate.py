@@ -41,27 +41,13 @@ import time
 import numpy as np
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import systems
+from lyap_monitor import jacobians, systems
 from lyap_monitor.nodes import conversions
 
 RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 700, 1000),
          "spider": (100, 200, 500, 700, 1000)}
 MAX_LATENCY_GROWTH_MS = 100.0  # a backlog that keeps growing is not sustained
 WINDOW_HOP = {"manipulator": (1000, 100), "quadruped": (500, 50), "spider": (500, 50)}
-
-
-def trajectory(system: systems.System, n: int) -> np.ndarray:
-    """``(n, state_dim)`` states from ``x0`` by the MuJoCo C twin of the step."""
-    robot = system.robot
-    model = robot.mj_model_for(system.params)
-    import mujoco
-    data = mujoco.MjData(model)
-    xs = np.empty((n, system.state_dim))
-    x = np.asarray(system.x0, dtype=np.float64)
-    for i in range(n):
-        xs[i] = x
-        x = robot.step_c(model, data, x, system.params)
-    return xs
 
 
 def build_messages(system, xs):
@@ -237,7 +223,7 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
         startup = time.perf_counter() - t0
         n = int(max(rates) * seconds)
         n -= n % hop
-        messages = build_messages(system, trajectory(system, n))
+        messages = build_messages(system, jacobians.c_trajectory(system, system.params, n))
         time.sleep(2.0)  # discovery
         for rate in rates:
             count = int(rate * seconds) - int(rate * seconds) % hop

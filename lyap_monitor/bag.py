@@ -119,16 +119,8 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
     est = window.EMPTY
     rows, non_finite = [], 0
     for topic, msg in messages(resolve(path), topics):
-        stamp = msg.header.stamp
-        if topic == joint_topic:
-            block = stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
-        else:
-            pose, twist = msg.pose.pose, msg.twist.twist
-            block = stream.add_odometry(
-                stamp.sec, stamp.nanosec, (pose.position.x, pose.position.y, pose.position.z),
-                (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
-                (twist.linear.x, twist.linear.y, twist.linear.z),
-                (twist.angular.x, twist.angular.y, twist.angular.z))
+        block = (stream.add_joint_state_message(msg) if topic == joint_topic
+                 else stream.add_odometry_message(msg))
         if block is None:
             continue
         est, result, bad = window.feed(est, block.generation, block.states, jac_fn, theta,

@@ -369,13 +369,14 @@ def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, wei
     return cost + weight * lam, aux
 
 
-def _batched(task: Task, fn, xs):
-    """``fn`` over the leading axis of ``xs`` with the task's batching (vmap or lax.map).
+def _batched(batch: str, fn, xs):
+    """``fn`` over the leading axis of ``xs``: ``batch`` is ``"vmap"``, ``"map"`` (`jax.lax.map`)
+    or ``"auto"`` (``map`` on the CPU, ``vmap`` elsewhere; `Task.batch`).
 
-    Used for the finite-difference shifts, whose loss already shards its starts
-    over the devices (`_loss_terms`); shard_map does not nest over one mesh axis.
+    Not sharded: used for the finite-difference shifts, whose loss already
+    shards its starts over the devices (`_loss_terms`; shard_map does not nest
+    over one mesh axis), and for `simulate`.
     """
-    batch = task.batch
     if batch == "auto":
         batch = "map" if jax.default_backend() == "cpu" else "vmap"
     return jax.vmap(fn)(xs) if batch == "vmap" else jax.lax.map(fn, xs)
@@ -418,7 +419,7 @@ def _compiled(system_key, horizon_steps: int, keys: tuple[str, ...], gradient: s
             k = flat.shape[0]
             shifts = task.fd_step * jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), -jnp.eye(k)])
             one = lambda d: loss_u(unravel(flat + d), fixed, x0s, weight)  # noqa: E731
-            losses, auxs = _batched(task, one, shifts)
+            losses, auxs = _batched(task.batch, one, shifts)
             grad = unravel((losses[1:k + 1] - losses[k + 1:]) / (2 * task.fd_step))
             return losses[0], jax.tree_util.tree_map(lambda a: a[0], auxs), grad
     else:
@@ -474,15 +475,13 @@ def _simulate(step, params, x0s, n_steps, batch):
             x_next = step(x, params)
             return x_next, x_next
         return jnp.concatenate([x0[None], jax.lax.scan(body, x0, None, length=n_steps)[1]])
-    return jax.vmap(one)(x0s) if batch == "vmap" else jax.lax.map(one, x0s)
+    return _batched(batch, one, x0s)
 
 
 def simulate(system: System, params, x0s, n_steps: int) -> np.ndarray:
     """Trajectories ``(S, n_steps + 1, state_dim)`` from ``x0s (S, state_dim)`` (for figures)."""
     params = validate_params(system, params or {})
     batch = _task_for(system).batch if system.name in TASKS else "vmap"
-    if batch == "auto":
-        batch = "map" if jax.default_backend() == "cpu" else "vmap"
     return np.asarray(_simulate(system.step, params, jnp.asarray(x0s), int(n_steps), batch))
 
 

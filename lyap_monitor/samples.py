@@ -155,6 +155,20 @@ class SampleStream:
             return None
         return self._merge(x, base, stamp)
 
+    def add_joint_state_message(self, msg) -> Block | None:
+        """`add_joint_state` from a ``sensor_msgs/JointState`` object (rclpy's or rosbags'; read by attribute)."""
+        stamp = msg.header.stamp
+        return self.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
+
+    def add_odometry_message(self, msg) -> Block | None:
+        """`add_odometry` from a ``nav_msgs/Odometry`` object (rclpy's or rosbags'; read by attribute)."""
+        stamp, pose, twist = msg.header.stamp, msg.pose.pose, msg.twist.twist
+        return self.add_odometry(
+            stamp.sec, stamp.nanosec, (pose.position.x, pose.position.y, pose.position.z),
+            (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
+            (twist.linear.x, twist.linear.y, twist.linear.z),
+            (twist.angular.x, twist.angular.y, twist.angular.z))
+
     def restart(self, reason: str) -> None:
         """Discard the partial block, start a new generation and skip ``transient`` states again."""
         self._restarts[reason] += 1

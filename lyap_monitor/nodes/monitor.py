@@ -208,11 +208,12 @@ class Monitor(Node):
         sensor = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
                             durability=qos_profile_sensor_data.durability,
                             history=qos_profile_sensor_data.history)
+        # (subscription, the SampleStream method that takes its messages)
         self._sources = [(self.create_subscription(JointState, "/joint_states", self._on_joint_state, sensor),
-                          self._take_joint_state)]
+                          self.stream.add_joint_state_message)]
         if self.layout.floating_base:
             self._sources.append((self.create_subscription(Odometry, "/odom", self._on_odom, sensor),
-                                  self._take_odom))
+                                  self.stream.add_odometry_message))
         self._warned_at: dict[str, float] = {}
         if self.param_source == "simulator":
             self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event,
@@ -293,11 +294,11 @@ class Monitor(Node):
 
     # --- receiving ----------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
-        self._take_joint_state(msg)
+        self._take(self.stream.add_joint_state_message, msg)
         self._drain()
 
     def _on_odom(self, msg: Odometry) -> None:
-        self._take_odom(msg)
+        self._take(self.stream.add_odometry_message, msg)
         self._drain()
 
     def _drain(self) -> None:
@@ -312,34 +313,23 @@ class Monitor(Node):
         """
         for _ in range(DRAIN_MAX):
             took = False
-            for subscription, take in self._sources:
+            for subscription, add in self._sources:
                 try:
                     with subscription.handle:
                         got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
                 except InvalidHandle:  # destroyed during shutdown
                     return
                 if got is not None:
-                    take(got[0])
+                    self._take(add, got[0])
                     took = True
             if not took:
                 return
 
-    def _take_joint_state(self, msg: JointState) -> None:
-        stream, stamp = self.stream, msg.header.stamp
+    def _take(self, add, msg) -> None:
+        """Feed ``msg`` to the stream with ``add`` (a `SampleStream.add_*_message`); report, queue its block."""
+        stream = self.stream
         rejected, generation = stream.n_rejected, stream.generation
-        block = stream.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
-        if stream.n_rejected != rejected or stream.generation != generation:
-            self._report(rejected, generation)
-        self._enqueue(block)
-
-    def _take_odom(self, msg: Odometry) -> None:
-        stream, stamp, pose, twist = self.stream, msg.header.stamp, msg.pose.pose, msg.twist.twist
-        rejected, generation = stream.n_rejected, stream.generation
-        block = stream.add_odometry(
-            stamp.sec, stamp.nanosec, (pose.position.x, pose.position.y, pose.position.z),
-            (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
-            (twist.linear.x, twist.linear.y, twist.linear.z),
-            (twist.angular.x, twist.angular.y, twist.angular.z))
+        block = add(msg)
         if stream.n_rejected != rejected or stream.generation != generation:
             self._report(rejected, generation)
         self._enqueue(block)
