@@ -23,6 +23,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from lyap_monitor import jacobians, samples
+from lyap_monitor.errors import UserError
 from lyap_monitor.nodes import conversions, window
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -31,7 +32,7 @@ ODOMETRY = "nav_msgs/msg/Odometry"
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 
 
-class BagError(Exception):
+class BagError(UserError):
     """The recording cannot be analysed (missing topic, unreadable file, wrong robot); one line."""
 
 

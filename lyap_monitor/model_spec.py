@@ -26,11 +26,12 @@ import numpy as np
 import yaml
 from lyap_monitor._mjx import mjx
 
+from lyap_monitor.errors import UserError
 from lyap_monitor.systems.base import ParamSpec, System
 from lyap_monitor.systems import mjx_robot
 
 
-class SpecError(ValueError):
+class SpecError(UserError):
     """The MJCF or the controller spec cannot be used; one line."""
 
 
@@ -46,7 +47,8 @@ def load(model_path: str, spec_path: str) -> System:
 
     Raises:
       SpecError: unreadable files, unknown joints, a joint without exactly one
-        joint actuator, or malformed vectors.
+        joint actuator, a base body without a free joint, or malformed values.
+      mjx_robot.UnsupportedModelError: ball joints or actuator activations.
     """
     try:
         mj_model = mujoco.MjModel.from_xml_path(str(model_path))
@@ -61,6 +63,16 @@ def load(model_path: str, spec_path: str) -> System:
     joints = tuple(str(j) for j in spec["joints"])
     n = len(joints)
     posture, kp, kd = (_vector(spec, k, n) for k in ("posture", "kp", "kd"))
+    substeps = spec.get("substeps", 1)
+    if not isinstance(substeps, int) or isinstance(substeps, bool) or substeps < 1:
+        raise SpecError(f"controller spec: 'substeps' must be a positive integer; got {substeps!r}")
+    base_body = spec.get("base_body")
+    if base_body is not None:
+        base_body = str(base_body)
+        bid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, base_body)
+        if bid < 0 or not any(mj_model.jnt_bodyid[j] == bid and mj_model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+                              for j in range(mj_model.njnt)):
+            raise SpecError(f"{model_path}: base_body {base_body!r} is not a body with a free joint")
     qpos_index, dof_index, act_index, gear = [], [], [], []
     for name in joints:
         jid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, name)
@@ -88,7 +100,7 @@ def load(model_path: str, spec_path: str) -> System:
     x0 = np.concatenate([mj_model.qpos0, np.zeros(mj_model.nv)])
     return mjx_robot.build_robot(
         name=pathlib.Path(model_path).stem, summary=f"{model_path} under joint PD ({spec_path})",
-        mj_model=mj_model, joint_names=joints, base_body=spec.get("base_body"),
-        substeps=int(spec.get("substeps", 1)), has_clock=False, controller=controller,
+        mj_model=mj_model, joint_names=joints, base_body=base_body,
+        substeps=substeps, has_clock=False, controller=controller,
         mj_model_for=lambda params: mj_model, mjx_model_for=lambda params: mjx_model, x0=x0,
         params={"Kp": kp, "Kd": kd}, param_specs=specs, default_steps=1000)

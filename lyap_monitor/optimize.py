@@ -94,7 +94,7 @@ import optax
 
 from lyap_monitor import parallel
 from lyap_monitor.lyapunov import tangent_jacobian
-from lyap_monitor.systems.base import System, validate_params
+from lyap_monitor.systems.base import ParameterError, System, validate_params
 
 GRADIENT_MODES = ("reverse", "forward", "fd")
 MIN_LOG_MODULUS = -1.0  # smallest admissible log|eigenvalue| of dΦ per step (resolution check)
@@ -666,7 +666,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     keys = tuple(sorted(system.params) if keys is None else keys)
     unknown = [k for k in keys if k not in system.param_specs]
     if unknown or not keys:
-        raise ValueError(f"keys must be a non-empty subset of {sorted(system.param_specs)}; got {list(keys)}")
+        raise ParameterError(f"keys must be a non-empty subset of {sorted(system.param_specs)}; got {list(keys)}")
     if iterations < 0 or not (learning_rate > 0):
         raise ValueError(f"need iterations >= 0 and learning_rate > 0; got {iterations}, {learning_rate}")
     horizon = _horizon(system, task, horizon_steps)

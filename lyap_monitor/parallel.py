@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from lyap_monitor.errors import UserError
+
 BATCH_AXIS = "batch"
 INNER_MODES = ("auto", "vmap", "map")
 
@@ -134,6 +136,9 @@ def initialize_distributed() -> bool:
     ``LYAP_NUM_PROCESSES`` and ``LYAP_PROCESS_ID``; with none of them set but
     ``LYAP_DISTRIBUTED=auto`` it lets JAX detect the cluster (Slurm, Open MPI,
     ...).  Returns True when ``jax.distributed.initialize`` was called.
+
+    Raises:
+      UserError: ``LYAP_COORDINATOR`` without integer ``LYAP_NUM_PROCESSES`` and ``LYAP_PROCESS_ID``.
     """
     coordinator = os.environ.get("LYAP_COORDINATOR")
     if coordinator:
@@ -141,7 +146,7 @@ def initialize_distributed() -> bool:
             num_processes = int(os.environ["LYAP_NUM_PROCESSES"])
             process_id = int(os.environ["LYAP_PROCESS_ID"])
         except (KeyError, ValueError):
-            raise ValueError("LYAP_COORDINATOR needs integer LYAP_NUM_PROCESSES and LYAP_PROCESS_ID") from None
+            raise UserError("LYAP_COORDINATOR needs integer LYAP_NUM_PROCESSES and LYAP_PROCESS_ID") from None
         jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
         return True
     if os.environ.get("LYAP_DISTRIBUTED") == "auto":

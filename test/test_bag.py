@@ -287,3 +287,16 @@ def test_model_without_matching_joint_is_a_one_line_error(tmp_path, capsys):
     err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
                           "--controller", str(tmp_path / "pd.yaml")])
     assert "no hinge joint 'elbow'" in err
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    ("substeps: two\n", "'substeps' must be a positive integer; got 'two'"),
+    ("base_body: arm\n", "base_body 'arm' is not a body with a free joint"),
+])
+def test_bad_controller_spec_value_is_a_one_line_error(tmp_path, capsys, extra, fragment):
+    (tmp_path / "arm.xml").write_text(PENDULUM_XML)
+    (tmp_path / "pd.yaml").write_text("joints: [hinge]\nposture: [0]\nkp: [1]\nkd: [1]\n" + extra)
+    bag.write_bag(tmp_path / "run", records(np.zeros((5, 4))))
+    err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
+                          "--controller", str(tmp_path / "pd.yaml")])
+    assert fragment in err

@@ -181,7 +181,7 @@ def test_should_stop_ends_early(osc):
 
 
 def test_bad_arguments(osc):
-    with pytest.raises(ValueError, match="keys"):
+    with pytest.raises(systems.ParameterError, match="keys"):
         opt.optimize(osc, iterations=1, learning_rate=0.1, keys=["nope"], horizon_steps=10)
     with pytest.raises(ValueError, match="no optimisation task"):
         opt.evaluate(systems.get("lorenz"))

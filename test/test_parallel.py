@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from lyap_monitor import lyapunov, parallel, systems
+from lyap_monitor.errors import UserError
 
 N_IC, N_STEPS = 6, 3000  # 6 is not a multiple of 4: exercises the padding
 
@@ -75,7 +76,7 @@ def test_bad_batches_raise():
 def test_distributed_env_is_validated(monkeypatch):
     monkeypatch.setenv("LYAP_COORDINATOR", "localhost:1234")
     monkeypatch.delenv("LYAP_NUM_PROCESSES", raising=False)
-    with pytest.raises(ValueError, match="LYAP_NUM_PROCESSES"):
+    with pytest.raises(UserError, match="LYAP_NUM_PROCESSES"):
         parallel.initialize_distributed()
     monkeypatch.delenv("LYAP_COORDINATOR")
     assert parallel.initialize_distributed() is False

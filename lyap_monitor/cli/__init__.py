@@ -3,8 +3,9 @@
 Each subcommand lives in its own module of this package and defines
 ``add_parser(subparsers)``, which registers an ``argparse`` sub-parser whose
 ``func(args) -> int`` runs it.  User errors (unknown system, bad parameter
-file, invalid value) raise `UsageError` or `ValueError`/`KeyError` and end
-with a one-line message on stderr and exit status 2, never a traceback.
+file, invalid value) raise a `lyap_monitor.errors.UserError` (`UsageError`
+for the command line's own checks) and end with a one-line message on stderr
+and exit status 2; any other exception is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
@@ -12,11 +13,13 @@ import argparse
 import importlib
 import sys
 
+from lyap_monitor.errors import UserError
+
 SUBCOMMANDS = ("spectrum", "optimize", "analyze", "figure", "bag")
 
 
-class UsageError(Exception):
-    """A problem with the user's input; reported in one line, exit status 2."""
+class UsageError(UserError):
+    """A command-line argument that cannot be used; reported in one line, exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,9 +37,8 @@ def main(argv: list[str] | None = None) -> int:
         from lyap_monitor import parallel
         parallel.initialize_distributed()  # multi-host runs: see README "Several GPUs and hosts"
         return int(args.func(args) or 0)
-    except (UsageError, ValueError, KeyError) as exc:
-        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"lyap {args.command}: error: {message}", file=sys.stderr)
+    except UserError as exc:
+        print(f"lyap {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 

@@ -96,13 +96,10 @@ def run(args) -> int:
     if args.window < 2 or args.hop < 1 or args.transient < 0 or not args.max_gap_periods > 1:
         raise UsageError("need --window >= 2, --hop >= 1, --transient >= 0, --max-gap-periods > 1")
     theta = load_params(system, args.params)
-    try:
-        result = bag.analyse(args.recording, system, theta=theta, joint_topic=args.joint_states,
-                             odom_topic=args.odom, window_steps=args.window, hop=args.hop,
-                             transient=args.transient, max_gap_periods=args.max_gap_periods,
-                             backend=args.backend, fd_differences=args.fd_differences, method=args.method)
-    except bag.BagError as exc:
-        raise UsageError(str(exc)) from None
+    result = bag.analyse(args.recording, system, theta=theta, joint_topic=args.joint_states,
+                         odom_topic=args.odom, window_steps=args.window, hop=args.hop,
+                         transient=args.transient, max_gap_periods=args.max_gap_periods,
+                         backend=args.backend, fd_differences=args.fd_differences, method=args.method)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))

@@ -13,11 +13,8 @@ from lyap_monitor.cli import UsageError
 
 
 def load_system(name: str) -> systems.System:
-    """The registered system ``name``, or a `UsageError` listing the known names."""
-    try:
-        return systems.get(name)
-    except KeyError as exc:
-        raise UsageError(exc.args[0]) from None
+    """The registered system ``name``; raises `systems.UnknownSystemError` listing the known names."""
+    return systems.get(name)
 
 
 def load_params(system: systems.System, path: str | None) -> dict[str, np.ndarray]:

@@ -16,9 +16,15 @@ import threading
 from typing import Callable, Iterable
 
 import rclpy
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+
+from lyap_monitor.errors import UserError
+
+# What a node's construction raises for bad user input: our own checks, and rclpy's
+# refusal of a --ros-args/params-file value of the wrong type or outside its range.
+STARTUP_USER_ERRORS = (UserError, InvalidParameterTypeException, InvalidParameterValueException)
 
 
 def init(args=None) -> None:
@@ -84,9 +90,10 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
         executor: Callable[[], Executor] = SingleThreadedExecutor) -> int:
     """The executables' ``main``: init, build the node, spin until SIGINT/SIGTERM, tear down.
 
-    A node that refuses its parameters at construction (``ValueError`` such as
-    `lyap_monitor.systems.ParameterError`, ``KeyError``, rclpy's
-    ``ParameterException``) ends with one line on stderr and status 2.
+    A node that refuses its parameters at construction (a
+    `lyap_monitor.errors.UserError` such as `lyap_monitor.systems.ParameterError`,
+    or rclpy's refusal of a parameter value: `STARTUP_USER_ERRORS`) ends with
+    one line on stderr and status 2; any other exception keeps its traceback.
 
     Args:
       name: executable name, for the error line.
@@ -98,7 +105,7 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
     stop = install_stop_handlers()
     try:
         node = make_node()
-    except (ValueError, KeyError, ParameterException) as exc:
+    except STARTUP_USER_ERRORS as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2

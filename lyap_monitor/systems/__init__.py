@@ -9,7 +9,12 @@ from __future__ import annotations
 import functools
 import importlib
 
+from lyap_monitor.errors import UserError
 from lyap_monitor.systems.base import ParameterError, ParamSpec, System, validate_params
+
+
+class UnknownSystemError(UserError):
+    """No system is registered under the requested name."""
 
 # name -> (module, factory, is_robot).  Factories take no arguments.
 _REGISTRY: dict[str, tuple[str, str, bool]] = {
@@ -43,14 +48,13 @@ def get(name: str) -> System:
     """The `System` registered as ``name`` (built once per process).
 
     Raises:
-      KeyError: with the list of known names, if ``name`` is unknown.
+      UnknownSystemError: with the list of known names, if ``name`` is unknown.
     """
-    try:
-        module, factory, _ = _REGISTRY[name]
-    except KeyError:
-        raise KeyError(f"unknown system {name!r}; known: {', '.join(names())}") from None
+    if name not in _REGISTRY:
+        raise UnknownSystemError(f"unknown system {name!r}; known: {', '.join(names())}")
+    module, factory, _ = _REGISTRY[name]
     return getattr(importlib.import_module(module), factory)()
 
 
-__all__ = ["System", "ParamSpec", "ParameterError", "validate_params",
+__all__ = ["System", "ParamSpec", "ParameterError", "UnknownSystemError", "validate_params",
            "get", "names", "robot_names", "register"]

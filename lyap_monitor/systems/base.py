@@ -25,6 +25,8 @@ from typing import Any, Callable, Mapping
 import jax
 import numpy as np
 
+from lyap_monitor.errors import UserError
+
 Params = Mapping[str, jax.Array]
 StepFn = Callable[[jax.Array, Params], jax.Array]
 
@@ -105,7 +107,7 @@ class System:
         return int(np.shape(self.x0)[0])
 
 
-class ParameterError(ValueError):
+class ParameterError(UserError):
     """An invalid parameter set: unknown name, wrong shape, non-finite or out of range."""
 
 

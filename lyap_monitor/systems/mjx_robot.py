@@ -47,7 +47,13 @@ import mujoco
 import numpy as np
 from lyap_monitor._mjx import mjx
 
+from lyap_monitor.errors import UserError
 from lyap_monitor.systems.base import ParamSpec, System
+
+
+class UnsupportedModelError(UserError):
+    """The MuJoCo model uses a feature outside this state layout (ball joints, actuator activations)."""
+
 
 _SMALL_ANGLE2 = 1e-12  # squared angle [rad²] below which series expansions are used
 
@@ -129,7 +135,7 @@ class JointLayout:
     def from_model(cls, model: mujoco.MjModel, has_clock: bool) -> "JointLayout":
         types = np.asarray(model.jnt_type)
         if np.any(types == mujoco.mjtJoint.mjJNT_BALL):
-            raise ValueError("ball joints are not supported by this tangent layout")
+            raise UnsupportedModelError("ball joints are not supported by this tangent layout")
         free = np.flatnonzero(types == mujoco.mjtJoint.mjJNT_FREE)
         return cls(int(model.nq), int(model.nv),
                    tuple(int(model.jnt_qposadr[j]) for j in free),
@@ -332,7 +338,7 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
                 default_steps: int, default_transient: int = 0) -> System:
     """Assemble the `System` (with a `RobotInfo` in ``robot``) of one MJX robot."""
     if int(mj_model.na) != 0:
-        raise ValueError("actuator activations are not part of this state layout")
+        raise UnsupportedModelError("actuator activations are not part of this state layout")
     layout = JointLayout.from_model(mj_model, has_clock)
     timestep = float(mj_model.opt.timestep)
     info = RobotInfo(
