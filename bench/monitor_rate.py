@@ -41,8 +41,7 @@ import time
 import numpy as np
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import jacobians, systems
-from lyap_monitor.nodes import conversions
+from lyap_monitor import jacobians, message_fields, systems
 
 RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 700, 1000),
          "spider": (100, 200, 500, 700, 1000)}
@@ -54,17 +53,17 @@ def build_messages(system, xs):
     """Prebuilt JointState (and Odometry) messages for the states ``xs``, stamped i·dt."""
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import JointState
-    layout = conversions.layout_for(system)
+    layout = message_fields.layout_for(system)
     out = []
     for i, x in enumerate(xs):
-        sec, ns = conversions.seconds_to_stamp(i * system.dt if not layout.has_clock else x[-1])
+        sec, ns = message_fields.seconds_to_stamp(i * system.dt if not layout.has_clock else x[-1])
         js = JointState(name=list(layout.joint_names))
         js.header.stamp.sec, js.header.stamp.nanosec = sec, ns
-        pos, vel = conversions.joint_fields(x, layout)
+        pos, vel = message_fields.joint_fields(x, layout)
         js.position, js.velocity = pos.tolist(), vel.tolist()
         odom = None
         if layout.floating_base:
-            p, q, lin, ang = conversions.odometry_fields(x, layout)
+            p, q, lin, ang = message_fields.odometry_fields(x, layout)
             odom = Odometry()
             odom.header.stamp = js.header.stamp
             pose, twist = odom.pose.pose, odom.twist.twist

@@ -4,7 +4,7 @@
 
 * ``SampleStream.add_joint_state`` per JointState (fields as rclpy delivers them:
   a list of names and ``array.array('d')`` values), manipulator; window 1000 / hop 100.
-* ``window.feed`` per block of hop = 100 states (Jacobians + ``stream_update``,
+* ``samples.feed`` per block of hop = 100 states (Jacobians + ``stream_update``,
   after one warm-up call), manipulator, each backend and method.
 
 The implied rate is 1e6 / (µs per message + µs per state of the block step): the
@@ -21,14 +21,13 @@ import time
 import numpy as np
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import jacobians, samples, systems
-from lyap_monitor.nodes import conversions, window
+from lyap_monitor import jacobians, message_fields, samples, systems
 
 WINDOW, HOP = 1000, 100
 
 
 def per_message_us(system, n: int) -> float:
-    layout = conversions.layout_for(system)
+    layout = message_fields.layout_for(system)
     stream = samples.SampleStream(layout, dt=system.dt, hop=HOP)
     names = list(layout.joint_names)
     pos, vel = array.array("d", [0.1] * len(names)), array.array("d", [0.2] * len(names))
@@ -42,11 +41,11 @@ def per_message_us(system, n: int) -> float:
 def per_state_us(system, backend: str, method: str, blocks: int) -> float:
     fn = jacobians.make_jacobian_fn(system, backend)
     states = jacobians.c_trajectory(system, system.params, HOP * (blocks + 1)).reshape(blocks + 1, HOP, -1)
-    est, _, _ = window.feed(window.EMPTY, 0, states[0], fn, system.params, method=method, window=WINDOW,
-                            dt=system.dt)
+    est, _, _ = samples.feed(samples.EMPTY_WINDOW, 0, states[0], fn, system.params, method=method,
+                             window=WINDOW, dt=system.dt)
     start = time.perf_counter()
     for b in states[1:]:
-        est, result, _ = window.feed(est, 0, b, fn, system.params, method=method, window=WINDOW, dt=system.dt)
+        est, result, _ = samples.feed(est, 0, b, fn, system.params, method=method, window=WINDOW, dt=system.dt)
     assert np.isfinite(result.exponents).all()
     return (time.perf_counter() - start) / (blocks * HOP) * 1e6
 

@@ -5,7 +5,7 @@
 order they were logged, feeds their fields into the same
 `lyap_monitor.samples.SampleStream` the live monitor uses (same rejections,
 restarts and counters), and advances every completed block through the same
-estimator step (`lyap_monitor.nodes.window.feed`: the robot's Jacobian
+estimator step (`lyap_monitor.samples.feed`: the robot's Jacobian
 backend and `lyap_monitor.lyapunov.stream_update`).  The result is one row
 per window, as the monitor publishes it.  All exponents are per second.
 
@@ -22,9 +22,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from lyap_monitor import jacobians, samples
+from lyap_monitor import jacobians, message_fields, samples
 from lyap_monitor.errors import UserError
-from lyap_monitor.nodes import conversions, window
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -110,22 +109,22 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
     """
     if hop > window_steps:
         raise BagError(f"hop {hop} must not exceed window {window_steps}")
-    layout = conversions.layout_for(system)
+    layout = message_fields.layout_for(system)
     topics = {joint_topic: JOINT_STATE}
     if layout.floating_base:
         topics[odom_topic] = ODOMETRY
     stream = samples.SampleStream(layout, dt=system.dt, hop=hop, transient=transient,
                                   max_gap_periods=max_gap_periods)
     jac_fn = jacobians.make_jacobian_fn(system, backend, centred=fd_differences == "centred")
-    est = window.EMPTY
+    est = samples.EMPTY_WINDOW
     rows, non_finite = [], 0
     for topic, msg in messages(resolve(path), topics):
         block = (stream.add_joint_state_message(msg) if topic == joint_topic
                  else stream.add_odometry_message(msg))
         if block is None:
             continue
-        est, result, bad = window.feed(est, block.generation, block.states, jac_fn, theta,
-                                       method=method, window=window_steps, dt=system.dt)
+        est, result, bad = samples.feed(est, block.generation, block.states, jac_fn, theta,
+                                        method=method, window=window_steps, dt=system.dt)
         non_finite += bad
         rows.append((int(block.stamps[-1]), block.generation, np.sort(result.exponents)[::-1],
                      result.sum, np.sort(result.cumulative)[::-1], result.n_window))

@@ -31,6 +31,9 @@ Rules (each rejection / restart is counted by reason, see `counters`):
 The per-sample path allocates nothing but the handed-out block (one
 ``(hop, state_dim)`` array per hop) and caches the name permutation of every
 distinct name order.
+
+`feed` is the estimator step both consumers apply to each block: the robot's
+Jacobians (`lyap_monitor.jacobians`) into `lyapunov.stream_update`.
 """
 from __future__ import annotations
 
@@ -39,7 +42,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from lyap_monitor.nodes import conversions
+from lyap_monitor import lyapunov, message_fields
 
 JOINT_REJECT_REASONS = ("empty", "names", "no_velocity", "length", "non_finite", "unmatched")
 ODOM_REJECT_REASONS = ("non_finite", "quaternion")
@@ -75,7 +78,7 @@ class SampleStream:
     """Decode, check and block robot states; see the module docstring.
 
     Args:
-      layout: the robot's `conversions.JointLayout`.
+      layout: the robot's `message_fields.MessageLayout`.
       dt: expected seconds between consecutive states (the system step).
       hop: states per `Block`.
       transient: states skipped at the start and after every restart.
@@ -84,7 +87,7 @@ class SampleStream:
       pending: unmatched JointState / Odometry halves kept, each (floating base).
     """
 
-    def __init__(self, layout: conversions.JointLayout, *, dt: float, hop: int, transient: int = 0,
+    def __init__(self, layout: message_fields.MessageLayout, *, dt: float, hop: int, transient: int = 0,
                  max_gap_periods: float = 1.5, pending: int = DEFAULT_PENDING):
         if not (dt > 0 and hop >= 1 and transient >= 0 and max_gap_periods > 1 and pending >= 1):
             raise ValueError(f"need dt > 0, hop >= 1, transient >= 0, max_gap_periods > 1, pending >= 1; "
@@ -95,7 +98,7 @@ class SampleStream:
         self._dt_ns = dt * 1e9
         self._max_step_ns = max_gap_periods * dt * 1e9
         self._pending_max = int(pending)
-        self._decoder = conversions.JointStateDecoder(layout)
+        self._decoder = message_fields.JointStateDecoder(layout)
         self._scratch = np.zeros(layout.state_dim)
         self._block = np.empty((self.hop, layout.state_dim))
         self._stamps = np.empty(self.hop, dtype=np.int64)
@@ -223,7 +226,7 @@ class SampleStream:
                 self._odom_unmatched += 1
 
     def _merge(self, x: np.ndarray, base, stamp: int) -> Block | None:
-        reason = conversions.write_base(*base, self.layout, x)
+        reason = message_fields.write_base(*base, self.layout, x)
         if reason is not None:
             self._reject(reason)
             return None
@@ -261,3 +264,45 @@ class SampleStream:
         self._stamps = np.empty_like(self._stamps)
         self._fill = 0
         return block
+
+
+# --- the estimator step --------------------------------------------------------
+
+class Windowed(NamedTuple):
+    """Estimator state: the generation it belongs to and the `lyapunov.StreamState` (or ``None``)."""
+
+    generation: int | None
+    state: lyapunov.StreamState | None
+
+
+EMPTY_WINDOW = Windowed(None, None)
+
+
+def feed(est: Windowed, generation: int, states: np.ndarray, jacobian_fn, theta, *, method: str,
+         window: int, dt: float) -> tuple[Windowed, lyapunov.WindowEstimate, int]:
+    """Advance ``est`` by the Jacobians of ``states (hop, state_dim)`` (one `Block`'s states).
+
+    A block of a new generation (the stream restarted) starts a fresh
+    estimator.  ``method="qr"`` gives Lyapunov exponents; ``"svd"`` is the
+    paper's per-step estimator, whose window sums alone are Lyapunov
+    quantities (docs/design.md#qr-or-svd).
+
+    Args:
+      est: from `EMPTY_WINDOW` or a previous `feed`.
+      generation: the block's generation; a change restarts the estimator.
+      states: ``(hop, state_dim)`` consecutive states.
+      jacobian_fn: a `lyap_monitor.jacobians.JacobianFn` of the robot.
+      theta: parameter values the Jacobians are evaluated with.
+      method: ``"qr"`` or ``"svd"``.
+      window: window length [steps].
+      dt: seconds per step.
+
+    Returns:
+      ``(new Windowed, WindowEstimate (per second), number of non-finite Jacobians)``.
+    """
+    state = est.state
+    if generation != est.generation or state is None:
+        state = lyapunov.stream_init(jacobian_fn.system.tangent_dim, window)
+    jacs, finite = jacobian_fn(states, theta)
+    state, estimate = lyapunov.stream_update(state, jacs, dt, method=method)
+    return Windowed(generation, state), estimate, int(np.sum(~finite))

@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import bag, jacobians, lyapunov, systems
+from lyap_monitor import bag, jacobians, lyapunov, message_fields, systems
 from lyap_monitor.cli import main
-from lyap_monitor.nodes import conversions
 
 SYSTEM = systems.get("manipulator")
-LAYOUT = conversions.layout_for(SYSTEM)
+LAYOUT = message_fields.layout_for(SYSTEM)
 DT_NS = int(round(SYSTEM.dt * 1e9))
 N, WINDOW, HOP, TRANSIENT = 700, 200, 50, 100
 ARGS = ["--robot", "manipulator", "--window", str(WINDOW), "--hop", str(HOP), "--transient", str(TRANSIENT),
@@ -35,7 +34,7 @@ def records(states, names=LAYOUT.joint_names, topic="/joint_states", faults=None
     for k, x in enumerate(states):
         for names_f, pos_f, vel_f in (faults or {}).get(k, []):
             out.append((topic, bag.JOINT_STATE, k * DT_NS, bag.joint_state_message(k * DT_NS, names_f, pos_f, vel_f)))
-        pos, vel = conversions.joint_fields(x, LAYOUT)
+        pos, vel = message_fields.joint_fields(x, LAYOUT)
         order = [1, 0] if k % 2 else [0, 1]  # reordered names are accepted
         out.append((topic, bag.JOINT_STATE, k * DT_NS,
                     bag.joint_state_message(k * DT_NS, [names[i] for i in order], pos[order], vel[order])))

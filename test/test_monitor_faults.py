@@ -20,8 +20,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 import lyap_monitor  # noqa: F401
-from lyap_monitor import jacobians, samples, systems
-from lyap_monitor.nodes import conversions
+from lyap_monitor import jacobians, message_fields, samples, systems
 from ros_harness import NodeProcess, Probe, private_domain
 
 pytestmark = pytest.mark.ros
@@ -43,7 +42,7 @@ class Rig:
 
     def __init__(self, robot: str, params: dict):
         self.system = systems.get(robot)
-        self.layout = conversions.layout_for(self.system)
+        self.layout = message_fields.layout_for(self.system)
         self.proc = NodeProcess("monitor", params=params)
         self.probe = Probe()
         self.diagnostics = self.probe.collect(DiagnosticArray, "/diagnostics")
@@ -62,7 +61,7 @@ class Rig:
         return {k: int(v) for k, v in values(self.status()).items() if v.lstrip("-").isdigit()}
 
     def joint_state(self, k: int, x, names=None, pos=None, vel=None) -> JointState:
-        p, v = conversions.joint_fields(x, self.layout)
+        p, v = message_fields.joint_fields(x, self.layout)
         msg = JointState(name=list(names if names is not None else self.layout.joint_names),
                          position=list(p) if pos is None else pos, velocity=list(v) if vel is None else vel)
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * self.dt_ns, 10**9)
@@ -98,10 +97,10 @@ class Rig:
 
 
 def odometry(stamp_ns: int, x, layout) -> Odometry:
-    position, quat, linear, angular = conversions.odometry_fields(x, layout)
+    position, quat, linear, angular = message_fields.odometry_fields(x, layout)
     msg = Odometry()
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10**9)
-    msg.header.frame_id, msg.child_frame_id = conversions.WORLD_FRAME, layout.base_frame
+    msg.header.frame_id, msg.child_frame_id = message_fields.WORLD_FRAME, layout.base_frame
     p, o, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
     p.x, p.y, p.z = map(float, position)
     o.x, o.y, o.z, o.w = map(float, quat)
@@ -166,7 +165,7 @@ def test_matching_stream_recovers_and_publishes(rig):
 def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig):
     before = rig.settled(lambda c: True, 10.0, "baseline")
     x = rig.states[5]
-    p, v = (list(a) for a in conversions.joint_fields(x, rig.layout))
+    p, v = (list(a) for a in message_fields.joint_fields(x, rig.layout))
     faults = {
         "non_finite": [dict(pos=[math.nan, p[1]]), dict(vel=[v[0], math.inf]), dict(pos=[-math.inf, 0.0])],
         "names": [dict(names=["q1"], pos=p[:1], vel=v[:1]), dict(names=JOINTS + ["q3"], pos=p + [0.0], vel=v + [0.0]),
@@ -194,7 +193,7 @@ def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig)
 def test_reordered_names_are_accepted(rig):
     before = rig.settled(lambda c: True, 10.0, "baseline")
     for x in cycle(rig.states, 100, start=900):
-        p, v = conversions.joint_fields(x, rig.layout)
+        p, v = message_fields.joint_fields(x, rig.layout)
         rig.pub.publish(rig.joint_state(rig.k, x, names=JOINTS[::-1], pos=list(p[::-1]), vel=list(v[::-1])))
         rig.k += 1
         time.sleep(0.001)

@@ -27,8 +27,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import systems
-from lyap_monitor.nodes import conversions
+from lyap_monitor import message_fields, systems
 from ros_harness import NodeProcess, Probe, private_domain
 
 pytestmark = pytest.mark.ros
@@ -76,17 +75,17 @@ def ros():
 
 def state_of(msg: JointState, layout) -> np.ndarray:
     x = np.zeros(layout.state_dim)
-    assert conversions.JointStateDecoder(layout).decode(msg.name, msg.position, msg.velocity, x) is None
+    assert message_fields.JointStateDecoder(layout).decode(msg.name, msg.position, msg.velocity, x) is None
     return x
 
 
 def effort_error(msgs, theta) -> float:
     """Largest |published effort − controller(x, θ)| [N·m] over ``msgs``."""
-    layout = conversions.layout_for(SYSTEM)
+    layout = message_fields.layout_for(SYSTEM)
     worst = 0.0
     for msg in msgs:
         ctrl = np.asarray(SYSTEM.robot.controller(state_of(msg, layout), theta))
-        worst = max(worst, float(np.max(np.abs(conversions.joint_efforts(ctrl, layout) - msg.effort))))
+        worst = max(worst, float(np.max(np.abs(message_fields.joint_efforts(ctrl, layout) - msg.effort))))
     return worst
 
 

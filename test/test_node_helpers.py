@@ -1,4 +1,4 @@
-"""Fast tests of the node layer's pure parts: conversions, parameters, estimator, diagnostics."""
+"""Fast tests without DDS: message fields, ROS parameter descriptors, estimator step, diagnostics."""
 from __future__ import annotations
 
 import math
@@ -10,8 +10,8 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.parameter import Parameter
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import lyapunov, systems
-from lyap_monitor.nodes import conversions, params
+from lyap_monitor import lyapunov, message_fields, systems
+from lyap_monitor.nodes import params
 from lyap_monitor.nodes.monitor import diagnostic_level, spectrum_message
 
 # A free-floating torso with two hinges, so the layout has a free joint first.
@@ -42,7 +42,7 @@ FLOATING_XML = """
 @pytest.fixture(scope="module")
 def floating():
     model = mujoco.MjModel.from_xml_string(FLOATING_XML)
-    layout = conversions.layout_from_model(model, ("hip_a", "hip_b"), base_body="torso",
+    layout = message_fields.layout_from_model(model, ("hip_a", "hip_b"), base_body="torso",
                                            state_dim=model.nq + model.nv + 1)
     return model, layout
 
@@ -61,15 +61,15 @@ def test_layout_of_floating_model(floating):
     assert layout.qpos_index.tolist() == [7, 8] and layout.qvel_index.tolist() == [6, 7]
     assert layout.has_clock and layout.floating_base
     # effort = gear * ctrl of the actuator on that joint (actuators listed b, a)
-    np.testing.assert_array_equal(conversions.joint_efforts([3.0, 5.0], layout), [5.0, 6.0])
+    np.testing.assert_array_equal(message_fields.joint_efforts([3.0, 5.0], layout), [5.0, 6.0])
 
 
 def test_joint_state_round_trip_with_reordered_names(floating):
     _, layout = floating
     rng = np.random.default_rng(1)
     x = random_state(rng, layout)
-    pos, vel = conversions.joint_fields(x, layout)
-    decoder = conversions.JointStateDecoder(layout)
+    pos, vel = message_fields.joint_fields(x, layout)
+    decoder = message_fields.JointStateDecoder(layout)
     out = np.zeros_like(x)
     assert decoder.decode(["hip_b", "hip_a"], pos[::-1].tolist(), vel[::-1].tolist(), out) is None
     np.testing.assert_array_equal(out[layout.qpos_index], x[layout.qpos_index])
@@ -88,7 +88,7 @@ def test_joint_state_round_trip_with_reordered_names(floating):
 def test_invalid_joint_states_are_rejected_with_reason(floating, names, pos, vel, reason):
     _, layout = floating
     out = np.zeros(layout.state_dim)
-    assert conversions.JointStateDecoder(layout).decode(names, pos, vel, out) == reason
+    assert message_fields.JointStateDecoder(layout).decode(names, pos, vel, out) == reason
 
 
 def test_odometry_round_trip_and_twist_frame(floating):
@@ -96,9 +96,9 @@ def test_odometry_round_trip_and_twist_frame(floating):
     rng = np.random.default_rng(2)
     for _ in range(20):
         x = random_state(rng, layout)
-        p, q_xyzw, lin, ang = conversions.odometry_fields(x, layout)
+        p, q_xyzw, lin, ang = message_fields.odometry_fields(x, layout)
         out = np.zeros_like(x)
-        assert conversions.write_base(p, q_xyzw, lin, ang, layout, out) is None
+        assert message_fields.write_base(p, q_xyzw, lin, ang, layout, out) is None
         np.testing.assert_allclose(out[0:7], x[0:7], rtol=0, atol=1e-14)
         np.testing.assert_allclose(out[9:15], x[9:15], rtol=0, atol=1e-13)
     # The convention against MuJoCo itself: integrating qvel for h moves the base by
@@ -106,8 +106,8 @@ def test_odometry_round_trip_and_twist_frame(floating):
     x = random_state(rng, layout)
     qpos, qvel, h = x[:9].copy(), x[9:17], 1e-7
     mujoco.mj_integratePos(model, qpos, qvel, h)
-    _, _, lin_base, ang_base = conversions.odometry_fields(x, layout)
-    rot = conversions.quat_to_matrix(x[3:7])
+    _, _, lin_base, ang_base = message_fields.odometry_fields(x, layout)
+    rot = message_fields.quat_to_matrix(x[3:7])
     np.testing.assert_allclose((qpos[0:3] - x[0:3]) / h, rot @ lin_base, rtol=1e-7, atol=1e-7)
     omega = np.zeros(3)
     mujoco.mju_quat2Vel(omega, _rel(x[3:7], qpos[3:7]), h)
@@ -126,24 +126,24 @@ def _rel(q_from, q_to):
 def test_write_base_rejects_bad_quaternion_and_nan(floating):
     _, layout = floating
     out = np.zeros(layout.state_dim)
-    assert conversions.write_base([0, 0, 0], [0, 0, 0, 2.0], [0, 0, 0], [0, 0, 0], layout, out) == "quaternion"
-    assert conversions.write_base([0, 0, math.nan], [0, 0, 0, 1], [0, 0, 0], [0, 0, 0], layout, out) == "non_finite"
+    assert message_fields.write_base([0, 0, 0], [0, 0, 0, 2.0], [0, 0, 0], [0, 0, 0], layout, out) == "quaternion"
+    assert message_fields.write_base([0, 0, math.nan], [0, 0, 0, 1], [0, 0, 0], [0, 0, 0], layout, out) == "non_finite"
 
 
 def test_stamp_conversion_round_trip():
     for t in (0.0, 0.001, 1.2345678919, 12345.000000001):
-        sec, ns = conversions.seconds_to_stamp(t)
+        sec, ns = message_fields.seconds_to_stamp(t)
         assert 0 <= ns < 1_000_000_000
-        assert abs(conversions.stamp_to_seconds(sec, ns) - t) <= 0.5e-9 + 1e-12 * t
+        assert abs(message_fields.stamp_to_seconds(sec, ns) - t) <= 0.5e-9 + 1e-12 * t
 
 
 def test_manipulator_layout():
     system = systems.get("manipulator")
-    layout = conversions.layout_for(system)
+    layout = message_fields.layout_for(system)
     assert layout.joint_names == system.robot.joint_names
     assert not layout.floating_base and not layout.has_clock
     x = np.array([0.1, 0.2, 0.3, 0.4])
-    pos, vel = conversions.joint_fields(x, layout)
+    pos, vel = message_fields.joint_fields(x, layout)
     np.testing.assert_array_equal(np.concatenate([pos, vel]), x)
 
 

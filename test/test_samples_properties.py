@@ -9,8 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lyap_monitor import samples
-from lyap_monitor.nodes import conversions
+from lyap_monitor import message_fields, samples
 
 # Fixed base: two hinges.  Floating base: free joint + two hinges + clock entry.
 FIXED_XML = """
@@ -34,7 +33,7 @@ DT_NS = 1_000_000
 def _layout(xml, joints, base):
     model = mujoco.MjModel.from_xml_string(xml)
     extra = 1 if base else 0
-    return conversions.layout_from_model(model, joints, base_body=base,
+    return message_fields.layout_from_model(model, joints, base_body=base,
                                          state_dim=model.nq + model.nv + extra)
 
 
@@ -48,7 +47,7 @@ def fixed_states(n, seed=0):
 
 def send_fixed(stream, x, k, order=(0, 1)):
     """Publish state ``x`` at stamp ``k`` steps, joint names in ``order``."""
-    pos, vel = conversions.joint_fields(x, FIXED)
+    pos, vel = message_fields.joint_fields(x, FIXED)
     names = [FIXED.joint_names[i] for i in order]
     return stream.add_joint_state(*divmod(k * DT_NS, 10**9), names, pos[list(order)].tolist(),
                                   vel[list(order)].tolist())
@@ -86,7 +85,7 @@ def test_stamp_faults_restart_with_reason_and_skip_the_transient(stamp, reason):
     for k in range(11):
         send_fixed(stream, states[k], k)
     assert stream.counters()["filling"] == 1  # 2 skipped, 8 in two blocks, 1 filling
-    pos, vel = conversions.joint_fields(states[11], FIXED)
+    pos, vel = message_fields.joint_fields(states[11], FIXED)
     ns = int(round(stamp * DT_NS))
     assert stream.add_joint_state(ns // 10**9, ns % 10**9, ["q1", "q2"], pos, vel) is None
     c = stream.counters()
@@ -179,8 +178,8 @@ def test_floating_base_blocks_only_hold_matched_states(events):
         x[-1] = stamp * 1e-9
         truth[stamp] = x
         sec, ns = divmod(stamp, 10**9)
-        pos, vel = conversions.joint_fields(x, FLOATING)
-        p, o, lin, ang = conversions.odometry_fields(x, FLOATING)
+        pos, vel = message_fields.joint_fields(x, FLOATING)
+        p, o, lin, ang = message_fields.odometry_fields(x, FLOATING)
         calls = []
         if send_js:
             calls.append(lambda: stream.add_joint_state(sec, ns, ["hip_b", "hip_a"], pos[::-1], vel[::-1]))
@@ -207,7 +206,7 @@ def test_decoder_output_is_finite_exact_or_untouched(message):
     """decode either returns a documented reason and leaves ``out`` untouched, or writes the exact values."""
     names, pos, vel = message
     out = np.full(FIXED.state_dim, 7.0)
-    reason = conversions.JointStateDecoder(FIXED).decode(names, pos, vel, out)
+    reason = message_fields.JointStateDecoder(FIXED).decode(names, pos, vel, out)
     if reason is None:
         assert np.isfinite(out).all()
         order = [names.index(n) for n in FIXED.joint_names]

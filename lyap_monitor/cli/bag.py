@@ -11,7 +11,7 @@ spectrum and L_λ over time) to ``--out``.
 
 Instead of a registered ``--robot``, ``--model robot.xml --controller pd.yaml``
 analyses any MJCF whose joint names match the recording, under the joint-PD
-controller of the spec (`lyap_monitor.model_spec`).
+controller of the spec (`lyap_monitor.systems.model_spec`).
 """
 from __future__ import annotations
 
@@ -21,9 +21,10 @@ import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, jacobians, lyapunov, model_spec, systems
+from lyap_monitor import bag, jacobians, lyapunov, systems
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import load_params, load_system, print_json, to_jsonable
+from lyap_monitor.systems import model_spec
 
 
 def add_parser(sub) -> None:

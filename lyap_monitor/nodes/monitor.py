@@ -9,7 +9,7 @@ invalid messages, stamp checks, transient skip, blocks of ``hop`` states, all
 counters — the same code ``lyap bag`` runs offline).  Every completed block is
 queued to a worker thread, which computes the tangent-space Jacobians
 ``dΦ(x_i; θ)`` and advances the streaming estimator
-(`lyap_monitor.nodes.window.feed`); the subscription callback never calls JAX.  Jacobians come from
+(`lyap_monitor.samples.feed`); the subscription callback never calls JAX.  Jacobians come from
 `lyap_monitor.jacobians` (``mjx``: jitted ``jacfwd`` of the same ``System.step``
 the simulator steps; ``fd``: MuJoCo C ``mjd_transitionFD`` with the
 controller's derivative folded in), which flags non-finite ones.  θ follows the simulator's parameters
@@ -74,8 +74,8 @@ from rclpy.qos import QoSProfile, qos_profile_parameter_events, qos_profile_sens
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
-from lyap_monitor import jacobians, lyapunov, samples, systems
-from lyap_monitor.nodes import conversions, params, shutdown, window
+from lyap_monitor import jacobians, lyapunov, message_fields, samples, systems
+from lyap_monitor.nodes import params, shutdown
 
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "fd")
@@ -119,7 +119,7 @@ class Monitor(Node):
         if robot not in systems.robot_names():
             raise systems.ParameterError(f"robot {robot!r} is not one of {systems.robot_names()}")
         self.system = systems.get(robot)
-        self.layout = conversions.layout_for(self.system)
+        self.layout = message_fields.layout_for(self.system)
         self.window = declare("window", 1000, params.setting(
             "window length [steps]", read_only=True, lower=2, upper=10_000_000, integer=True)).value
         self.hop = declare("hop", 100, params.setting(
@@ -235,8 +235,8 @@ class Monitor(Node):
     def _warm_up(self) -> None:
         """Compile the Jacobians and the estimator update for ``hop`` states once."""
         states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.hop, axis=0)
-        window.feed(window.EMPTY, 0, states, self._jacobians, self.theta, method=self.method,
-                    window=self.window, dt=self.system.dt)
+        samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=self.method,
+                     window=self.window, dt=self.system.dt)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
@@ -389,15 +389,15 @@ class Monitor(Node):
 
     # --- estimating (worker thread) --------------------------------------------
     def _work(self) -> None:
-        est = window.EMPTY
+        est = samples.EMPTY_WINDOW
         while not self._stop.is_set():
             try:
                 block, theta, received = self._queue.get(timeout=0.2)
             except queue.Empty:
                 continue
             start = time.perf_counter()
-            est, result, non_finite = window.feed(est, block.generation, block.states, self._jacobians, theta,
-                                                  method=self.method, window=self.window, dt=self.system.dt)
+            est, result, non_finite = samples.feed(est, block.generation, block.states, self._jacobians, theta,
+                                                   method=self.method, window=self.window, dt=self.system.dt)
             done = time.perf_counter()
             self._dropped += result.n_dropped_update
             self._non_finite += non_finite

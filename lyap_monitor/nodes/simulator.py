@@ -31,7 +31,7 @@ non-finite, read-only) is logged as a warning with its reason and counted on
 Topics: ``/joint_states`` (sensor_msgs/JointState, RELIABLE depth 10; effort =
 joint torque commanded for the step that follows, N·m), ``/odom``
 (nav_msgs/Odometry, floating bases only, same stamp; frames in
-`lyap_monitor.nodes.conversions`), ``/clock``, ``/diagnostics`` (1 Hz, status
+`lyap_monitor.message_fields`), ``/clock``, ``/diagnostics`` (1 Hz, status
 ``simulator: <robot>``: ERROR once the state went non-finite; stepping stops
 until ``~/reset``).
 
@@ -59,8 +59,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from lyap_monitor import systems
-from lyap_monitor.nodes import conversions, params, shutdown
+from lyap_monitor import message_fields, systems
+from lyap_monitor.nodes import params, shutdown
 
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "mujoco")
@@ -106,7 +106,7 @@ class Simulator(Node):
         if robot not in systems.robot_names():
             raise systems.ParameterError(f"robot {robot!r} is not one of {systems.robot_names()}")
         self.system = systems.get(robot)
-        self.layout = conversions.layout_for(self.system)
+        self.layout = message_fields.layout_for(self.system)
         dt = self.system.dt
         backend = self.declare_parameter(
             "backend", "mjx", params.setting(f"stepping backend, one of {BACKENDS}", read_only=True)).value
@@ -235,7 +235,7 @@ class Simulator(Node):
 
     # --- stepping ---------------------------------------------------------
     def _sim_time(self, x) -> float:
-        t = conversions.clock_of(x, self.layout)
+        t = message_fields.clock_of(x, self.layout)
         return t if t is not None else self._steps * self.system.dt
 
     def _run(self) -> None:
@@ -277,19 +277,19 @@ class Simulator(Node):
                     deadline = time.perf_counter()
 
     def _publish_state(self, x: np.ndarray, ctrl: np.ndarray, t: float) -> None:
-        sec, nanosec = conversions.seconds_to_stamp(t)
-        pos, vel = conversions.joint_fields(x, self.layout)
+        sec, nanosec = message_fields.seconds_to_stamp(t)
+        pos, vel = message_fields.joint_fields(x, self.layout)
         msg = JointState()
         msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
         msg.name = list(self.layout.joint_names)
         msg.position = pos.tolist()
         msg.velocity = vel.tolist()
-        msg.effort = conversions.joint_efforts(ctrl, self.layout).tolist()
+        msg.effort = message_fields.joint_efforts(ctrl, self.layout).tolist()
         if self._pub_odom is not None:
-            p, q, lin, ang = conversions.odometry_fields(x, self.layout)
+            p, q, lin, ang = message_fields.odometry_fields(x, self.layout)
             odom = Odometry()
             odom.header.stamp = msg.header.stamp
-            odom.header.frame_id = conversions.WORLD_FRAME
+            odom.header.frame_id = message_fields.WORLD_FRAME
             odom.child_frame_id = self.layout.base_frame
             pose, twist = odom.pose.pose, odom.twist.twist
             pose.position.x, pose.position.y, pose.position.z = p.tolist()

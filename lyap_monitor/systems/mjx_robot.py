@@ -115,7 +115,7 @@ def quat_integrate(q: jax.Array, omega: jax.Array, h: float) -> jax.Array:
 # ---------------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True)
-class JointLayout:
+class TangentLayout:
     """Where the free joints sit in qpos/qvel; everything else is Euclidean.
 
     Attributes:
@@ -132,7 +132,7 @@ class JointLayout:
     has_clock: bool
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel, has_clock: bool) -> "JointLayout":
+    def from_model(cls, model: mujoco.MjModel, has_clock: bool) -> "TangentLayout":
         types = np.asarray(model.jnt_type)
         if np.any(types == mujoco.mjtJoint.mjJNT_BALL):
             raise UnsupportedModelError("ball joints are not supported by this tangent layout")
@@ -150,7 +150,7 @@ class JointLayout:
         return self.nq + self.nv + int(self.has_clock)
 
 
-def integrate_pos(layout: JointLayout, qpos: jax.Array, dq: jax.Array) -> jax.Array:
+def integrate_pos(layout: TangentLayout, qpos: jax.Array, dq: jax.Array) -> jax.Array:
     """``qpos ⊕ dq`` with ``dq`` (nv,) a position-tangent vector (``mj_integratePos`` with h=1)."""
     hinge_q = np.ones(layout.nq, bool)
     hinge_v = np.ones(layout.nv, bool)
@@ -164,7 +164,7 @@ def integrate_pos(layout: JointLayout, qpos: jax.Array, dq: jax.Array) -> jax.Ar
     return out
 
 
-def differentiate_pos(layout: JointLayout, qpos_a: jax.Array, qpos_b: jax.Array) -> jax.Array:
+def differentiate_pos(layout: TangentLayout, qpos_a: jax.Array, qpos_b: jax.Array) -> jax.Array:
     """``dq`` (nv,) with ``qpos_b ⊕ dq = qpos_a`` (``mj_differentiatePos`` with h=1)."""
     hinge_q = np.ones(layout.nq, bool)
     hinge_v = np.ones(layout.nv, bool)
@@ -181,7 +181,7 @@ def differentiate_pos(layout: JointLayout, qpos_a: jax.Array, qpos_b: jax.Array)
     return out
 
 
-def make_tangent_ops(layout: JointLayout):
+def make_tangent_ops(layout: TangentLayout):
     """``(retract, difference)`` for states ``x = (qpos, qvel[, t])`` (see module docstring)."""
     nq, nv = layout.nq, layout.nv
 
@@ -217,7 +217,7 @@ class RobotInfo:
       nq, nv, na, nu: MuJoCo sizes.
       timestep: MuJoCo timestep [s]; substeps: timesteps per control period.
       has_clock: whether ``x`` ends with the gait clock ``t`` [s].
-      layout: the `JointLayout`.
+      layout: the `TangentLayout`.
       controller: pure JAX ``(x (state_dim,), params) -> ctrl (nu,)`` [N·m].
       mj_model_for: ``params -> mujoco.MjModel`` with the hardware parameters
         applied (a fresh compiled C model; numpy, not traced).
@@ -237,7 +237,7 @@ class RobotInfo:
     timestep: float
     substeps: int
     has_clock: bool
-    layout: JointLayout
+    layout: TangentLayout
     controller: Controller
     mj_model_for: Callable[[Mapping[str, Any]], mujoco.MjModel]
     mjx_model_for: Callable[[Mapping[str, Any]], mjx.Model]
@@ -291,7 +291,7 @@ class RobotInfo:
         return self.pack_state(mj_data.qpos, mj_data.qvel, t + self.dt)
 
 
-def make_step(*, mj_model: mujoco.MjModel, layout: JointLayout, controller: Controller,
+def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Controller,
               mjx_model_for: Callable, substeps: int, timestep: float) -> Callable:
     """``step(x, params) -> x_next``: one control period with MJX (see module docstring).
 
@@ -339,7 +339,7 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
     """Assemble the `System` (with a `RobotInfo` in ``robot``) of one MJX robot."""
     if int(mj_model.na) != 0:
         raise UnsupportedModelError("actuator activations are not part of this state layout")
-    layout = JointLayout.from_model(mj_model, has_clock)
+    layout = TangentLayout.from_model(mj_model, has_clock)
     timestep = float(mj_model.opt.timestep)
     info = RobotInfo(
         mj_model=mj_model, joint_names=tuple(joint_names), floating_base=bool(layout.free_qpos),

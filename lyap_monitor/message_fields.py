@@ -27,7 +27,7 @@ The inverse maps are exact up to rounding (tested as a round trip).
 
 The gait clock ``t`` (quadruped) is not sent as a field: the simulator
 stamps every message with the simulation time, and for a system with a clock
-entry that time *is* ``t`` (see `JointLayout.has_clock`).
+entry that time *is* ``t`` (see `MessageLayout.has_clock`).
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ WORLD_FRAME = "odom"
 
 
 @dataclasses.dataclass(frozen=True)
-class JointLayout:
+class MessageLayout:
     """Where each published quantity lives in the state vector.
 
     Attributes:
@@ -78,8 +78,8 @@ class JointLayout:
 
 
 def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
-                      base_body: str | None, state_dim: int) -> JointLayout:
-    """Build the `JointLayout` of a MuJoCo model.
+                      base_body: str | None, state_dim: int) -> MessageLayout:
+    """Build the `MessageLayout` of a MuJoCo model.
 
     Args:
       model: the robot's ``mujoco.MjModel``.
@@ -114,7 +114,7 @@ def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
             name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, jid)
             if name in joint_names:
                 effort[list(joint_names).index(name), a] = model.actuator_gear[a, 0]
-    return JointLayout(
+    return MessageLayout(
         joint_names=tuple(joint_names),
         qpos_index=np.asarray(qpos_index, dtype=np.intp),
         qvel_index=np.asarray(qvel_index, dtype=np.intp),
@@ -126,8 +126,8 @@ def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
     )
 
 
-def layout_for(system) -> JointLayout:
-    """The `JointLayout` of a robot `System` (one with ``system.robot``)."""
+def layout_for(system) -> MessageLayout:
+    """The `MessageLayout` of a robot `System` (one with ``system.robot``)."""
     robot = system.robot
     return layout_from_model(robot.mj_model, robot.joint_names,
                              base_body=robot.base_body if robot.floating_base else None,
@@ -148,18 +148,18 @@ def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
 
 # --- state -> message fields -----------------------------------------------
 
-def joint_fields(x: np.ndarray, layout: JointLayout) -> tuple[np.ndarray, np.ndarray]:
+def joint_fields(x: np.ndarray, layout: MessageLayout) -> tuple[np.ndarray, np.ndarray]:
     """``(positions (n_joints,) rad, velocities (n_joints,) rad/s)`` of state ``x``."""
     x = np.asarray(x, dtype=np.float64)
     return x[layout.qpos_index], x[layout.nq + layout.qvel_index]
 
 
-def joint_efforts(ctrl: np.ndarray, layout: JointLayout) -> np.ndarray:
+def joint_efforts(ctrl: np.ndarray, layout: MessageLayout) -> np.ndarray:
     """Joint efforts ``(n_joints,)`` in N·m from the actuator controls ``ctrl (nu,)``."""
     return layout.effort_matrix @ np.asarray(ctrl, dtype=np.float64)
 
 
-def odometry_fields(x: np.ndarray, layout: JointLayout):
+def odometry_fields(x: np.ndarray, layout: MessageLayout):
     """Base pose and twist of ``x`` in the ROS Odometry convention (module docstring).
 
     Returns:
@@ -174,7 +174,7 @@ def odometry_fields(x: np.ndarray, layout: JointLayout):
     return x[p:p + 3].copy(), np.array([quat[1], quat[2], quat[3], quat[0]]), linear, x[v + 3:v + 6].copy()
 
 
-def clock_of(x: np.ndarray, layout: JointLayout) -> float | None:
+def clock_of(x: np.ndarray, layout: MessageLayout) -> float | None:
     """The clock entry ``t`` (seconds) of ``x``, or ``None`` if the state has none."""
     return float(x[-1]) if layout.has_clock else None
 
@@ -189,7 +189,7 @@ class JointStateDecoder:
     after the first message.  Decoding writes into a caller-provided buffer.
     """
 
-    def __init__(self, layout: JointLayout):
+    def __init__(self, layout: MessageLayout):
         self._layout = layout
         self._wanted = set(layout.joint_names)
         self._perm: dict[tuple[str, ...], np.ndarray | None] = {}
@@ -236,7 +236,7 @@ class JointStateDecoder:
 
 
 def write_base(position, orientation_xyzw, linear_base, angular_base,
-               layout: JointLayout, out: np.ndarray) -> str | None:
+               layout: MessageLayout, out: np.ndarray) -> str | None:
     """Inverse of `odometry_fields`: write the free-joint entries into ``out``.
 
     Returns ``None`` on success, else ``"non_finite"`` or ``"quaternion"``

@@ -1,0 +1,39 @@
+"""The numerical core imports without ROS: only lyap_monitor.nodes may use rclpy and ROS messages."""
+import json
+import subprocess
+import sys
+
+# Each name is made unimportable (sys.modules[name] = None raises ImportError on import).
+ROS_MODULES = ("rclpy", "rcl_interfaces", "builtin_interfaces", "std_msgs", "sensor_msgs", "nav_msgs",
+               "diagnostic_msgs", "rosgraph_msgs", "std_srvs", "ament_index_python")
+
+SCRIPT = f"""
+import importlib, json, pkgutil, sys
+for name in {ROS_MODULES!r}:
+    sys.modules[name] = None
+import lyap_monitor
+core = sorted(m.name for m in pkgutil.walk_packages(lyap_monitor.__path__, "lyap_monitor.")
+              if not (m.name == "lyap_monitor.nodes" or m.name.startswith("lyap_monitor.nodes."))
+              and not m.name.endswith(".__main__"))
+for name in core:
+    importlib.import_module(name)
+print(json.dumps(core))
+"""
+
+
+def test_every_core_module_imports_without_ros():
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    core = json.loads(proc.stdout.strip().splitlines()[-1])
+    # the walk found the core (a broken walk would pass vacuously)
+    for name in ("lyap_monitor.samples", "lyap_monitor.bag", "lyap_monitor.message_fields",
+                 "lyap_monitor.lyapunov", "lyap_monitor.jacobians", "lyap_monitor.systems.model_spec",
+                 "lyap_monitor.systems.spider", "lyap_monitor.cli.bag"):
+        assert name in core, core
+
+
+def test_the_check_fails_for_a_module_that_imports_ros():
+    """The blocking works: a node module cannot be imported under it."""
+    script = SCRIPT.split("import lyap_monitor")[0] + "import lyap_monitor.nodes.shutdown\n"
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "import of rclpy halted" in proc.stderr, proc.stderr
