@@ -13,6 +13,10 @@ import pathlib
 
 import numpy as np
 
+# A window counts as settled once it ends this many windows after its stage's event: one window so that
+# it holds only states after the change, half a window more for the monitor to adopt the simulator's
+# new parameters (it follows them through /parameter_events; measured up to 0.2 s late at load 16).
+SETTLE_WINDOWS = 1.5
 LEVEL_COLOURS = {"OK": "#4caf50", "WARN": "#ffb300", "ERROR": "#e53935", "STALE": "#9e9e9e"}
 
 
@@ -64,8 +68,8 @@ class StageSummary:
 
     ``before``: the last window before the stage (None for the first);
     ``last``: the stage's last window; ``settled_levels``: the levels of its
-    windows that lie entirely after its event (all of them for the first
-    stage), mildest first; ``moved``: the largest change of any exponent from
+    windows ending at least `SETTLE_WINDOWS` windows after its event (all of
+    them for the first stage; the last window if none), mildest first; ``moved``: the largest change of any exponent from
     ``before`` [1/s] over the stage; ``moved_last``: that change in ``last``.
     """
 
@@ -84,7 +88,7 @@ def summarise(record: Record, stage: str) -> StageSummary | None:
     earlier = [w for w in record.windows if w.t < rows[0].t]
     before = earlier[-1] if earlier else None
     start = record.start(stage)
-    settled = [w for w in rows if before is None or w.t - record.window_s >= start] or rows[-1:]
+    settled = [w for w in rows if before is None or w.t >= start + SETTLE_WINDOWS * record.window_s] or rows[-1:]
     levels = tuple(k for k in LEVEL_COLOURS if any(w.level == k for w in settled))
     moves = [max(abs(a - b) for a, b in zip(w.spectrum, before.spectrum)) if before else 0.0 for w in rows]
     return StageSummary(before, rows[-1], levels, max(moves), moves[-1])
@@ -148,13 +152,13 @@ def plot(path: pathlib.Path, record: Record) -> None:
     lo = min(float(L.min()) if L.size else -1.0, th["warn_robustness"])
     span = max(th["error_robustness"], float(L.max()) if L.size else 0.0) - lo
     top = max(th["error_robustness"], float(L.max()) if L.size else 0.0) + 0.12 * span
+    ax_l.plot(t, L, color="black", lw=1.8, label="window $L_\\lambda$", zorder=3)
     ax_l.axhspan(th["error_robustness"], top, color=LEVEL_COLOURS["ERROR"], alpha=0.15, lw=0)
     ax_l.axhspan(th["warn_robustness"], th["error_robustness"], color=LEVEL_COLOURS["WARN"], alpha=0.35, lw=0)
     ax_l.axhline(th["warn_robustness"], color=LEVEL_COLOURS["WARN"], ls="--", lw=1.2,
                  label=f"WARN above {th['warn_robustness']:g}")
     ax_l.axhline(th["error_robustness"], color=LEVEL_COLOURS["ERROR"], ls="--", lw=1.2,
                  label=f"ERROR above {th['error_robustness']:g}")
-    ax_l.plot(t, L, color="black", lw=1.8, label="window $L_\\lambda$")
     ax_l.set_ylim(lo - 0.08 * span, top)
     ax_l.set_ylabel("$L_\\lambda = \\Sigma\\lambda_i$  [1/s]\n(more negative: more robust)")
     ax_l.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
@@ -192,10 +196,10 @@ def plot(path: pathlib.Path, record: Record) -> None:
 
 
 def _band_lines(record: Record, stage: str, summary: StageSummary) -> list[str]:
-    """Under a stage's name: Σλ (before → after when it changed by over 1 1/s), the settled levels, a note."""
+    """Under a stage's name: L_λ (before → after when it changed by over 1 1/s), the settled levels, a note."""
     last = summary.last.robustness
     before = summary.before.robustness if summary.before else last
-    lines = [f"Σλ {before:.2f} → {last:.2f}" if abs(last - before) > 1.0 else f"Σλ {last:.2f}",
+    lines = [f"$L_\\lambda$ {before:.2f} → {last:.2f}" if abs(last - before) > 1.0 else f"$L_\\lambda$ {last:.2f}",
              "/".join(summary.settled_levels)]
     note = record.notes.get(stage)
     return lines + ([note] if note else [])

@@ -25,7 +25,11 @@ LINE = re.compile(r"^(?:\[ *[0-9.]+ s\] )?spectrum \[1/s\] \[(?P<values>[^\]]*)\
                   r"(?P<level>OK|WARN|ERROR|STALE): ", re.M)
 STAGES = ["baseline", "push", "Kd x2", "Kd x0.01", "NaN refused", "nominal"]
 CONFIG = yaml.safe_load((REPO / "config" / "manipulator.yaml").read_text())["monitor"]["ros__parameters"]
-PER_WINDOW = CONFIG["window"] // CONFIG["hop"]  # publications per full window
+WINDOW_S = CONFIG["window"] * 1e-3  # the arm's dt is 1 ms
+# A stage's window is "settled" when it ends 1.5 windows after the stage's event: one window to hold
+# only states after the change, half a window for the monitor to adopt the simulator's new gains
+# (it follows /parameter_events; measured up to 0.2 s late with the machine at load 16).
+SETTLE_S = 1.5 * WINDOW_S
 
 
 def run_demo(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
@@ -48,6 +52,7 @@ def check_window_lines(stdout: str) -> list[re.Match]:
 def story(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo_out")
     proc = run_demo("--out", str(out))
+    print(proc.stdout)  # the story as a user sees it (shown with -s or on a failure)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     with open(out / "demo.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -81,9 +86,18 @@ def reference():
 
 
 def windows(rows, stage: str, settled: bool = True) -> list[dict]:
-    """The stage's window rows; ``settled``: only those at least one full window after its event."""
+    """The stage's window rows; ``settled``: only those ending `SETTLE_S` or more after its event.
+
+    The baseline has no event: its windows settle `SETTLE_S` after its first (then the arm is past
+    its initial swing to the rest state even if the monitor started with the simulator).
+    """
     ws = [r for r in rows if r["kind"] == "window" and r["stage"] == stage]
-    return ws[PER_WINDOW:] if settled and stage != "baseline" else ws
+    events = [float(r["t_s"]) for r in rows if r["kind"] == "event" and r["stage"] == stage]
+    if settled and ws:
+        start = events[0] if events else float(ws[0]["t_s"])
+        ws = [r for r in ws if float(r["t_s"]) >= start + SETTLE_S]
+    assert ws, f"no {'settled ' if settled else ''}windows in stage {stage}"
+    return ws
 
 
 def spectrum(row) -> np.ndarray:
@@ -105,8 +119,8 @@ def test_story_prints_each_event_on_its_own_line_and_stops_both_nodes(story):
 def test_story_effects_match_the_independent_values(story, reference):
     _, _, rows = story
     base = [float(r["L_lambda_per_s"]) for r in windows(rows, "baseline")]
-    # Baseline: OK, and every window's L_lambda is log|det| at rest (1e-3 relative).
-    assert {r["level"] for r in windows(rows, "baseline")} == {"OK"}
+    # Baseline: OK, and every settled window's L_lambda is log|det| at rest (1e-3 relative).
+    assert {r["level"] for r in windows(rows, "baseline", settled=False)} == {"OK"}
     assert np.allclose(base, reference[5.0], rtol=1e-3), (base, reference)
 
     # Push: the spectrum moves by more than 0.5 1/s and comes back to within 0.25 1/s of the
@@ -118,10 +132,10 @@ def test_story_effects_match_the_independent_values(story, reference):
     assert np.abs(spectrum(push[-1]) - before).max() < 0.25, (spectrum(push[-1]), before)
     assert {r["level"] for r in push} == {"OK"}
 
-    # Kd doubled: within one window L_lambda is more negative than the baseline by more than
+    # Kd doubled: 1.5 windows later L_lambda is more negative than the baseline by more than
     # 10 1/s (measured: -34.69 against -17.25), and equals log|det| at Kd = 10.
     up = [float(r["L_lambda_per_s"]) for r in windows(rows, "Kd x2")]
-    assert up and max(up) < reference[5.0] - 10.0, up
+    assert max(up) < reference[5.0] - 10.0, up
     assert np.allclose(up, reference[10.0], rtol=1e-3)
 
     # Kd near 0: L_lambda rises to log|det| at Kd = 0.05 (about -0.17 1/s) and the level is not OK
@@ -129,7 +143,7 @@ def test_story_effects_match_the_independent_values(story, reference):
     low = windows(rows, "Kd x0.01")
     assert np.allclose([float(r["L_lambda_per_s"]) for r in low], reference[0.05], atol=2e-3)
     assert reference[0.05] > CONFIG["warn_robustness"]
-    assert low and "OK" not in {r["level"] for r in low}, [r["level"] for r in low]
+    assert "OK" not in {r["level"] for r in low}, [r["level"] for r in low]
 
     # The NaN update changed nothing: same L_lambda as before it, still not OK.
     refused = windows(rows, "NaN refused", settled=False)
@@ -138,7 +152,7 @@ def test_story_effects_match_the_independent_values(story, reference):
 
     # Nominal gains back: OK again, L_lambda back to the baseline's.
     back = windows(rows, "nominal")
-    assert back[-1]["level"] == "OK"
+    assert {r["level"] for r in back} == {"OK"}
     assert np.allclose([float(r["L_lambda_per_s"]) for r in back], reference[5.0], rtol=1e-3)
 
 
@@ -168,3 +182,12 @@ def test_no_story_prints_every_window_and_changes_nothing(tmp_path):
     assert {m["level"] for m in lines} == {"OK"}
     assert ">>> " not in proc.stdout and not (tmp_path / "out").exists()
     assert "exit status [0, 0]" in proc.stdout
+
+
+def test_unknown_robot_is_refused_before_anything_starts():
+    proc = subprocess.run([sys.executable, "-m", "lyap_monitor.nodes.demo", "--robot", "foo"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.splitlines()[-1].endswith("error: --robot 'foo' is not one of "
+                                                 "['manipulator', 'quadruped', 'spider']"), proc.stderr
+    assert "starting simulator" not in proc.stdout

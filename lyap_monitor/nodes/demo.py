@@ -1,28 +1,29 @@
-"""Live demo: simulator + monitor on a private ROS domain, and a short story told to them.
+"""Live demo: simulator + monitor on a private ROS domain, and a short story told to the robot.
 
     python -m lyap_monitor.nodes.demo [--robot manipulator] [--duration S] [--no-story]
                                       [--out demo_out] [--domain N]
 
 Starts the ``simulator`` and ``monitor`` executables of this environment as
 separate process groups on a private ``ROS_DOMAIN_ID`` (localhost discovery
-only) and listens to ``/monitor/spectrum`` and ``/diagnostics``.  Once the
-monitor's window is full it does to the robot what a user would, through the
-simulator's public interfaces only (``~/perturb``, ``~/set_parameters``,
-``~/get_parameters``), and shows what the monitor makes of it (see `plan`):
+only).  Once the monitor's window is full it does to the robot what a user
+would, through the simulator's services only (``~/perturb``,
+``~/set_parameters``, ``~/get_parameters``, ``~/list_parameters``), and shows
+what the monitor makes of it (`Story.plan`): baseline, push, damping doubled,
+damping removed, an invalid (NaN) gain refused, nominal gains back.
 
-    baseline, push, damping doubled, damping removed, an invalid (NaN) gain
-    refused, nominal gains back.
-
-Each stage's action is announced on its own line when it is made; a stage
-lasts a number of the monitor's full windows, counted from its publications,
-so a slow machine stretches the story instead of cutting it short.  One line
-is printed per full window (and whenever the level changes): the window
-exponents [1/s], their sum L_λ [1/s] (what ``/monitor/robustness``
-carries) and the monitor's diagnostic level and message.  At the end (or on
-Ctrl-C) it writes ``<out>/demo.csv`` and ``<out>/demo.png`` (see
-`lyap_monitor.demo_figure`) and stops both nodes with SIGINT to each process
-group.  ``--no-story`` only prints every window until Ctrl-C or
-``--duration``.  Needs nothing but this Python environment.
+Each action is announced on its own line when it is made.  A stage lasts a
+number of the monitor's full windows, counted in its publications, so a slow
+machine stretches the story instead of cutting it short.  Times are simulation
+seconds since the first full window (windows: ``~/window_stamp``; actions: the
+``/clock`` read after the service call returned).  A line is printed per full
+window of a stage and at the first window of each level in it: the window
+exponents [1/s], their sum L_λ [1/s] (what ``/monitor/robustness`` carries)
+and the monitor's ``/diagnostics`` level and message; each stage ends with its
+`demo_figure.StageSummary`.  At the end (or on Ctrl-C) it writes
+``<out>/demo.csv`` and ``<out>/demo.png`` (`lyap_monitor.demo_figure`) and
+stops both nodes with SIGINT to each process group.  ``--no-story`` only prints
+every window until Ctrl-C or ``--duration``.  Needs nothing but this Python
+environment.
 """
 from __future__ import annotations
 
@@ -39,6 +40,18 @@ import tempfile
 import threading
 import time
 from typing import Callable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray, Header
+from std_srvs.srv import Trigger
 
 from lyap_monitor import demo_figure, systems
 
@@ -63,7 +76,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 1-101)")
     parser.add_argument("--startup-timeout", type=float, default=600.0,
                         help="seconds to wait for the first full window (JIT compile included)")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.robot not in systems.robot_names():
+        parser.error(f"--robot {args.robot!r} is not one of {systems.robot_names()}")
+    if args.duration is not None and not args.duration > 0:
+        parser.error(f"--duration must be positive; got {args.duration:g}")
+    return args
 
 
 def config_file(robot: str) -> pathlib.Path | None:
@@ -153,23 +171,10 @@ class Viewer:
     the 1 kHz clock costs no callbacks).
     """
 
-    def __init__(self, robot: str, domain: int, on_row: Callable[[demo_figure.Window], None], stage: str):
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from rosgraph_msgs.msg import Clock
-        from std_msgs.msg import Float64MultiArray, Header
-        from std_srvs.srv import Trigger
-
-        self._rclpy = rclpy
+    def __init__(self, domain: int, on_row: Callable[[demo_figure.Window], None], stage: str):
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.node = Node("demo_viewer", context=self.context)
-        self.robot = robot
         self.on_row = on_row
         self.cond = threading.Condition()
         self.rows: list[demo_figure.Window] = []
@@ -277,7 +282,6 @@ class Viewer:
         return self._types[which].Request()
 
     def get(self, which: str, names: list[str]) -> dict:
-        from rclpy.parameter import parameter_value_to_python
         request = self.request(which)
         request.names = names
         values = self.call(which, request).values
@@ -287,7 +291,6 @@ class Viewer:
 
     def set(self, name: str, value) -> tuple[bool, str]:
         """``~/set_parameters`` of one simulator parameter: (accepted, reason)."""
-        from rclpy.parameter import Parameter
         request = self.request("set")
         kind = Parameter.Type.DOUBLE_ARRAY if isinstance(value, (list, tuple)) else Parameter.Type.DOUBLE
         request.parameters = [Parameter(name, kind, value).to_parameter_msg()]
@@ -303,7 +306,7 @@ class Viewer:
         self._spinner.join(timeout=5.0)
         self.node.destroy_node()
         self._clock_node.destroy_node()
-        self._rclpy.try_shutdown(context=self.context)
+        rclpy.try_shutdown(context=self.context)
 
 
 class Story:
@@ -407,11 +410,11 @@ class Story:
         if stage.note is not None:
             self.record.notes[stage.name] = stage.note(summary)
         last, before = summary.last, summary.before
-        change = f"{before.robustness:+.3f} -> " if before is not None else ""
-        print(f"{'':10}{stage.name}: L_lambda {change}{last.robustness:+.3f} 1/s, lambda1 {last.spectrum[0]:+.3f} "
-              f"1/s, levels once settled: {'/'.join(summary.settled_levels)}; spectrum moved up to "
-              f"{summary.moved:.2f} 1/s (last window {summary.moved_last:.2f})"
-              + (f"; {self.record.notes[stage.name]}" if stage.name in self.record.notes else ""), flush=True)
+        text = f"L_lambda {last.robustness:+.3f} 1/s"
+        if before is not None:
+            text = (f"L_lambda {before.robustness:+.3f} -> {last.robustness:+.3f} 1/s, window exponents moved "
+                    f"by up to {summary.moved:.2f} 1/s (last window: {summary.moved_last:.2f})")
+        print(f"{'':10}{stage.name}: {text}; level once settled: {'/'.join(summary.settled_levels)}", flush=True)
 
 
 def line(row: demo_figure.Window) -> str:
@@ -449,7 +452,7 @@ def main(argv=None) -> int:
         shown["since_stage"] += 1
         shown["levels"].add(row.level)
 
-    viewer = Viewer(args.robot, domain, on_row, stage="baseline")
+    viewer = Viewer(domain, on_row, stage="baseline")
     story = None
     status = 0
     try:
