@@ -48,7 +48,7 @@ import numpy as np
 from lyap_monitor._mjx import mjx
 
 from lyap_monitor.errors import UserError
-from lyap_monitor.systems.base import ParamSpec, System
+from lyap_monitor.systems.base import ParamSpec, System, Task
 
 
 class UnsupportedModelError(UserError):
@@ -335,8 +335,8 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
 def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_names: tuple[str, ...],
                 base_body: str | None, substeps: int, has_clock: bool, controller: Controller,
                 mj_model_for, mjx_model_for, x0: np.ndarray, params: dict, param_specs: dict[str, ParamSpec],
-                default_steps: int, default_transient: int = 0) -> System:
-    """Assemble the `System` (with a `RobotInfo` in ``robot``) of one MJX robot."""
+                default_steps: int, default_transient: int = 0, task: Task | None = None) -> System:
+    """Assemble the `System` (with a `RobotInfo` in ``robot``, and its optimisation ``task``) of one MJX robot."""
     if int(mj_model.na) != 0:
         raise UnsupportedModelError("actuator activations are not part of this state layout")
     layout = TangentLayout.from_model(mj_model, has_clock)
@@ -356,7 +356,7 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
         name=name, summary=summary, dt=info.dt, step=step, x0=np.asarray(x0, np.float64),
         params={k: np.asarray(v, np.float64) for k, v in params.items()}, param_specs=param_specs,
         tangent_dim=layout.tangent_dim, default_steps=default_steps, default_transient=default_transient,
-        retract=retract, difference=difference, state_labels=labels, robot=info)
+        retract=retract, difference=difference, state_labels=labels, robot=info, task=task)
 
 
 def tangent_labels(model: mujoco.MjModel) -> tuple[str, ...]:
