@@ -22,7 +22,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from lyap_monitor import jacobians, message_fields, samples
+from lyap_monitor import jacobians, message_fields, residual, samples
 from lyap_monitor.errors import UserError
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -47,6 +47,8 @@ class Analysis(NamedTuple):
       n_window: ``(n,)`` valid steps in each window.
       counters: the `SampleStream` counters at the end of the recording.
       non_finite_jacobians: Jacobians dropped as non-finite.
+      model_residual: ``(n,)`` median one-step prediction residual over the
+        window (`lyap_monitor.residual`; NaN where no pair was one period apart).
     """
 
     stamps_ns: np.ndarray
@@ -57,6 +59,7 @@ class Analysis(NamedTuple):
     n_window: np.ndarray
     counters: dict
     non_finite_jacobians: int
+    model_residual: np.ndarray
 
 
 def resolve(path: str | pathlib.Path) -> pathlib.Path:
@@ -71,14 +74,19 @@ def resolve(path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
-def messages(path: pathlib.Path, topics: dict[str, str]) -> Iterable[tuple[str, object]]:
-    """``(topic, message)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`."""
+def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | None = None
+             ) -> Iterable[tuple[str, object]]:
+    """``(topic, message)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`.
+
+    ``why`` adds, per topic, the reason it is needed to the missing-topic error.
+    """
     try:
         with AnyReader([path], default_typestore=TYPESTORE) as reader:
             present = {c.topic: c.msgtype for c in reader.connections}
             for topic, msgtype in topics.items():
                 if topic not in present:
-                    raise BagError(f"{path}: no topic {topic} (topics: {sorted(present)})")
+                    reason = f"; {why[topic]}" if why and topic in why else ""
+                    raise BagError(f"{path}: no topic {topic} (topics: {sorted(present)}){reason}")
                 if present[topic] != msgtype:
                     raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {msgtype}")
             connections = [c for c in reader.connections if c.topic in topics]
@@ -111,14 +119,18 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
         raise BagError(f"hop {hop} must not exceed window {window_steps}")
     layout = message_fields.layout_for(system)
     topics = {joint_topic: JOINT_STATE}
+    why = {}
     if layout.floating_base:
         topics[odom_topic] = ODOMETRY
+        why[odom_topic] = (f"robot {system.name!r} has a floating base (body {layout.base_frame!r}), whose state "
+                           f"comes from nav_msgs/Odometry (give --odom TOPIC)")
     stream = samples.SampleStream(layout, dt=system.dt, hop=hop, transient=transient,
                                   max_gap_periods=max_gap_periods)
     jac_fn = jacobians.make_jacobian_fn(system, backend, centred=fd_differences == "centred")
     est = samples.EMPTY_WINDOW
+    tracker = residual.Residuals(system, theta, window_steps)
     rows, non_finite = [], 0
-    for topic, msg in messages(resolve(path), topics):
+    for topic, msg in messages(resolve(path), topics, why):
         block = (stream.add_joint_state_message(msg) if topic == joint_topic
                  else stream.add_odometry_message(msg))
         if block is None:
@@ -127,18 +139,23 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
                                         method=method, window=window_steps, dt=system.dt)
         non_finite += bad
         rows.append((int(block.stamps[-1]), block.generation, np.sort(result.exponents)[::-1],
-                     result.sum, np.sort(result.cumulative)[::-1], result.n_window))
+                     result.sum, np.sort(result.cumulative)[::-1], result.n_window,
+                     tracker.update(block.generation, block.states, block.stamps)))
     counters = stream.counters()
     if not rows:
         if counters["rejected_names"] and stream.last_rejected_names is not None and not counters["accepted"]:
             raise BagError(f"{joint_topic}: joint names do not match robot {system.name!r}: expected "
-                           f"{list(layout.joint_names)}, received {list(stream.last_rejected_names)}")
+                           f"{list(layout.wire_names)}, received {list(stream.last_rejected_names)}")
+        if counters["rejected_no_effort"] and not counters["accepted"]:
+            raise BagError(f"{joint_topic}: the messages carry no efforts, from which the setpoints of robot "
+                           f"{system.name!r}'s servo actuators are recovered; give them as 'setpoint' in a "
+                           f"controller spec")
         raise BagError(f"{joint_topic}: no complete window: {counters['received']} messages, "
                        f"{counters['accepted']} states accepted after a transient of {transient}, "
                        f"need {hop} per window")
-    stamps, gens, exps, sums, cums, nwin = zip(*rows)
+    stamps, gens, exps, sums, cums, nwin, resid = zip(*rows)
     return Analysis(np.asarray(stamps, np.int64), np.asarray(gens), np.stack(exps), np.asarray(sums),
-                    np.stack(cums), np.asarray(nwin), counters, non_finite)
+                    np.stack(cums), np.asarray(nwin), counters, non_finite, np.asarray(resid))
 
 
 # --- writing ----------------------------------------------------------------
@@ -153,6 +170,22 @@ def joint_state_message(stamp_ns: int, names, positions, velocities, efforts=())
                               position=np.asarray(positions, np.float64),
                               velocity=np.asarray(velocities, np.float64),
                               effort=np.asarray(efforts, np.float64))
+
+
+def odometry_message(stamp_ns: int, child_frame: str, position, orientation_xyzw, linear_base, angular_base,
+                     frame: str = message_fields.WORLD_FRAME):
+    """A rosbags ``nav_msgs/msg/Odometry`` (m, quaternion x y z w, m/s and rad/s in the base frame)."""
+    t = TYPESTORE.types
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
+                                      frame_id=frame)
+    vec = t["geometry_msgs/msg/Vector3"]
+    pose = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](*map(float, position)),
+                                       orientation=t["geometry_msgs/msg/Quaternion"](*map(float, orientation_xyzw)))
+    twist = t["geometry_msgs/msg/Twist"](linear=vec(*map(float, linear_base)), angular=vec(*map(float, angular_base)))
+    return t[ODOMETRY](header=header, child_frame_id=child_frame,
+                       pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                       twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)))
 
 
 def write_bag(path, records: Iterable[tuple[str, str, int, object]], storage: str = "mcap") -> None:

@@ -174,9 +174,7 @@ class JacobianFn:
         a = np.zeros((d, d))
         b = np.zeros((d, nu))
         for i in rows:
-            qpos, qvel, _ = robot.unpack_state(states[i])
-            data.qpos[:], data.qvel[:] = qpos, qvel
-            data.qacc_warmstart[:] = 0.0
+            robot.load_c(data, states[i])
             data.ctrl[:] = ctrls[i]
             m_acc, n_acc = np.eye(d), np.zeros((d, nu))
             for _ in range(robot.substeps):

@@ -32,7 +32,7 @@ entry that time *is* ``t`` (see `MessageLayout.has_clock`).
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Any, Sequence
 
 import mujoco
 import numpy as np
@@ -55,6 +55,13 @@ class MessageLayout:
       has_clock: the state carries a trailing clock entry ``t`` (seconds).
       effort_matrix: ``(n_joints, nu)``; joint effort (N·m) = ``effort_matrix @ ctrl``
         (the gear of every actuator that drives that joint).
+      wire_names: the names in the messages, parallel to ``joint_names``.
+      ignore: message names that are dropped (not an error).
+      template: ``(state_dim,)`` values of the state entries no message writes
+        (held joints, held ctrl), or ``None`` for zeros.
+      recovery: held ctrl recovered from the message's efforts
+        (`lyap_monitor.systems.closed_loop.Recovery`), or ``None``.
+      extra_dim: state entries after qpos and qvel (activations, held ctrl, clock).
     """
 
     joint_names: tuple[str, ...]
@@ -67,6 +74,11 @@ class MessageLayout:
     base_frame: str
     has_clock: bool
     effort_matrix: np.ndarray
+    wire_names: tuple[str, ...] = ()
+    ignore: frozenset = frozenset()
+    template: np.ndarray | None = None
+    recovery: Any = None
+    extra_dim: int | None = None
 
     @property
     def floating_base(self) -> bool:
@@ -74,11 +86,13 @@ class MessageLayout:
 
     @property
     def state_dim(self) -> int:
-        return self.nq + self.nv + int(self.has_clock)
+        extra = int(self.has_clock) if self.extra_dim is None else self.extra_dim
+        return self.nq + self.nv + extra
 
 
 def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
-                      base_body: str | None, state_dim: int) -> MessageLayout:
+                      base_body: str | None, state_dim: int, has_clock: bool | None = None,
+                      wire=None) -> MessageLayout:
     """Build the `MessageLayout` of a MuJoCo model.
 
     Args:
@@ -87,7 +101,10 @@ def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
       base_body: name of the floating base body (``None`` for a fixed base);
         its free joint provides the odometry.
       state_dim: length of the system's state vector (``nq + nv`` or
-        ``nq + nv + 1`` with a clock entry).
+        ``nq + nv + 1`` with a clock entry, unless ``has_clock`` is given).
+      has_clock: whether the state ends with a clock entry (default: inferred).
+      wire: a user model's `lyap_monitor.systems.closed_loop.Wire` (message
+        names, ignored names, template, effort recovery), or ``None``.
     """
     qpos_index, qvel_index = [], []
     for name in joint_names:
@@ -105,7 +122,7 @@ def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
             raise ValueError(f"base body {base_body!r} has no free joint")
         base_qpos, base_qvel = int(model.jnt_qposadr[free[0]]), int(model.jnt_dofadr[free[0]])
     extra = state_dim - model.nq - model.nv
-    if extra not in (0, 1):
+    if has_clock is None and extra not in (0, 1):
         raise ValueError(f"state_dim {state_dim} is not nq + nv (+1 clock) = {model.nq} + {model.nv}")
     effort = np.zeros((len(joint_names), model.nu))
     for a in range(model.nu):
@@ -121,8 +138,13 @@ def layout_from_model(model: mujoco.MjModel, joint_names: Sequence[str], *,
         nq=int(model.nq), nv=int(model.nv),
         base_qpos=base_qpos, base_qvel=base_qvel,
         base_frame=base_body or "",
-        has_clock=extra == 1,
+        has_clock=extra == 1 if has_clock is None else bool(has_clock),
         effort_matrix=effort,
+        wire_names=tuple(joint_names) if wire is None else tuple(wire.names),
+        ignore=frozenset() if wire is None else wire.ignore,
+        template=None if wire is None else np.array(wire.template),
+        recovery=None if wire is None else wire.recovery,
+        extra_dim=extra,
     )
 
 
@@ -131,7 +153,7 @@ def layout_for(system) -> MessageLayout:
     robot = system.robot
     return layout_from_model(robot.mj_model, robot.joint_names,
                              base_body=robot.base_body if robot.floating_base else None,
-                             state_dim=system.state_dim)
+                             state_dim=system.state_dim, has_clock=robot.has_clock, wire=robot.wire)
 
 
 # --- quaternions (MuJoCo order w, x, y, z) ---------------------------------
@@ -191,45 +213,59 @@ class JointStateDecoder:
 
     def __init__(self, layout: MessageLayout):
         self._layout = layout
-        self._wanted = set(layout.joint_names)
+        self._wire = layout.wire_names or layout.joint_names
+        self._wanted = set(self._wire)
         self._perm: dict[tuple[str, ...], np.ndarray | None] = {}
 
     def permutation(self, names: Sequence[str]) -> np.ndarray | None:
-        """Index array ``p`` with ``positions[p]`` in layout order, or ``None`` if
-        the names are not exactly the layout's joints (missing, extra or repeated)."""
+        """Index array ``p`` with ``positions[p]`` in layout order, or ``None`` if the names
+        (less the layout's ignored ones) are not exactly the layout's joints (missing, extra or repeated)."""
         key = tuple(names)
         if key not in self._perm:
-            ok = len(key) == len(self._wanted) and set(key) == self._wanted
-            self._perm[key] = (np.array([key.index(n) for n in self._layout.joint_names], dtype=np.intp)
-                               if ok else None)
+            used = [n for n in key if n not in self._layout.ignore]
+            ok = len(used) == len(self._wanted) and set(used) == self._wanted
+            self._perm[key] = (np.array([key.index(n) for n in self._wire], dtype=np.intp) if ok else None)
         return self._perm[key]
 
-    def decode(self, names: Sequence[str], positions, velocities, out: np.ndarray) -> str | None:
+    def decode(self, names: Sequence[str], positions, velocities, out: np.ndarray, efforts=()) -> str | None:
         """Write the joint entries of the state into ``out`` (state_dim,).
 
         Args:
           names: joint names of the message.
           positions, velocities: sequences of floats (rad, rad/s), same order.
-          out: destination state vector; only the joint entries are written.
+          out: destination state vector; only the joint entries (and, with a
+            ``recovery``, the held ctrl entries) are written.
+          efforts: the message's efforts (N·m), used only by a layout's ``recovery``.
 
         Returns:
           ``None`` on success, else the rejection reason: ``"names"``,
-          ``"length"``, ``"no_velocity"`` or ``"non_finite"``.  ``out`` is
-          written only on success.
+          ``"length"``, ``"no_velocity"``, ``"no_effort"`` or ``"non_finite"``.
+          ``out`` is written only on success.
         """
         perm = self.permutation(names)
         if perm is None:
             return "names"
-        n = perm.shape[0]
+        n = len(names)
         if len(velocities) == 0:
             return "no_velocity"
         if len(positions) != n or len(velocities) != n:
             return "length"
+        layout = self._layout
+        recovery = layout.recovery
+        if recovery is not None and len(efforts) != n:
+            return "no_effort"
         pos = np.asarray(positions, dtype=np.float64)
         vel = np.asarray(velocities, dtype=np.float64)
         if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
             return "non_finite"
-        layout = self._layout
+        if recovery is not None:
+            x = out.copy()
+            x[layout.qpos_index] = pos[perm]
+            x[layout.nq + layout.qvel_index] = vel[perm]
+            held = recovery.ctrl(x, np.asarray(efforts, dtype=np.float64)[perm])
+            if not np.isfinite(held).all():
+                return "non_finite"
+            out[recovery.held_slot] = held
         out[layout.qpos_index] = pos[perm]
         out[layout.nq + layout.qvel_index] = vel[perm]
         return None

@@ -11,8 +11,10 @@ Rules (each rejection / restart is counted by reason, see `counters`):
 
 * A JointState is **rejected** (its state never enters a block) for
   ``empty`` (no names, positions or velocities), ``names`` (not exactly the
-  robot's joints: missing, extra or repeated; reordered names are accepted),
-  ``no_velocity``, ``length`` (position/velocity arrays not one per name) or
+  robot's joints: missing, extra or repeated; reordered names are accepted;
+  names the layout ignores are dropped), ``no_velocity``, ``no_effort`` (the
+  robot recovers held actuator setpoints from efforts and the message has
+  none), ``length`` (position/velocity arrays not one per name) or
   ``non_finite`` (NaN/inf).  An Odometry is rejected for ``non_finite`` or
   ``quaternion`` (norm off by > 1e-3).  A JointState (or Odometry) that is
   still unmatched when ``pending`` newer ones are waiting is dropped and
@@ -44,7 +46,7 @@ import numpy as np
 
 from lyap_monitor import lyapunov, message_fields
 
-JOINT_REJECT_REASONS = ("empty", "names", "no_velocity", "length", "non_finite", "unmatched")
+JOINT_REJECT_REASONS = ("empty", "names", "no_velocity", "no_effort", "length", "non_finite", "unmatched")
 ODOM_REJECT_REASONS = ("non_finite", "quaternion")
 REJECT_REASONS = JOINT_REJECT_REASONS + ("quaternion",)
 RESTART_REASONS = ("stamp_backwards", "stamp_repeat", "stamp_gap", "stamp_early", "backlog")
@@ -99,7 +101,8 @@ class SampleStream:
         self._max_step_ns = max_gap_periods * dt * 1e9
         self._pending_max = int(pending)
         self._decoder = message_fields.JointStateDecoder(layout)
-        self._scratch = np.zeros(layout.state_dim)
+        self._scratch = (np.zeros(layout.state_dim) if layout.template is None
+                         else np.array(layout.template, dtype=np.float64))
         self._block = np.empty((self.hop, layout.state_dim))
         self._stamps = np.empty(self.hop, dtype=np.int64)
         self._fill = 0
@@ -124,12 +127,12 @@ class SampleStream:
 
     # --- inputs -------------------------------------------------------------
     def add_joint_state(self, sec: int, nanosec: int, names: Sequence[str], positions,
-                        velocities) -> Block | None:
-        """One JointState (positions rad, velocities rad/s); returns a completed `Block` or ``None``."""
+                        velocities, efforts=()) -> Block | None:
+        """One JointState (positions rad, velocities rad/s, efforts N·m); returns a completed `Block` or ``None``."""
         self._received += 1
         x = self._scratch
         reason = ("empty" if len(names) == 0 and len(positions) == 0 and len(velocities) == 0
-                  else self._decoder.decode(names, positions, velocities, x))
+                  else self._decoder.decode(names, positions, velocities, x, efforts))
         if reason is not None:
             self._reject(reason)
             if reason == "names":
@@ -161,7 +164,7 @@ class SampleStream:
     def add_joint_state_message(self, msg) -> Block | None:
         """`add_joint_state` from a ``sensor_msgs/JointState`` object (rclpy's or rosbags'; read by attribute)."""
         stamp = msg.header.stamp
-        return self.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity)
+        return self.add_joint_state(stamp.sec, stamp.nanosec, msg.name, msg.position, msg.velocity, msg.effort)
 
     def add_odometry_message(self, msg) -> Block | None:
         """`add_odometry` from a ``nav_msgs/Odometry`` object (rclpy's or rosbags'; read by attribute)."""

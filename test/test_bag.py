@@ -285,7 +285,7 @@ def test_model_without_matching_joint_is_a_one_line_error(tmp_path, capsys):
     bag.write_bag(tmp_path / "run", records(np.zeros((5, 4))))
     err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
                           "--controller", str(tmp_path / "pd.yaml")])
-    assert "no hinge joint 'elbow'" in err
+    assert "has no joint 'elbow'" in err
 
 
 @pytest.mark.parametrize("extra, fragment", [

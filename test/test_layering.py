@@ -27,7 +27,8 @@ def test_every_core_module_imports_without_ros():
     core = json.loads(proc.stdout.strip().splitlines()[-1])
     # the walk found the core (a broken walk would pass vacuously)
     for name in ("lyap_monitor.samples", "lyap_monitor.bag", "lyap_monitor.message_fields",
-                 "lyap_monitor.lyapunov", "lyap_monitor.jacobians", "lyap_monitor.systems.model_spec",
+                 "lyap_monitor.lyapunov", "lyap_monitor.jacobians", "lyap_monitor.systems.closed_loop",
+                 "lyap_monitor.systems.robot_model", "lyap_monitor.residual",
                  "lyap_monitor.systems.spider", "lyap_monitor.cli.bag"):
         assert name in core, core
 

@@ -4,7 +4,13 @@ Pipeline: roll out ``transient + steps`` states (MJX for ``--backend mjx``,
 the MuJoCo C twin for ``--backend fd``), compute every tangent Jacobian with
 `lyap_monitor.jacobians`, run the QR method (or the paper's per-step SVD)
 over all of them with the basis carried through the transient, and average
-the last ``steps`` rows.  The error bar is the batch-means standard error over
+the last ``steps`` rows.
+
+Instead of a registered system, ``--model robot.xml|robot.urdf`` analyses a
+user's robot (`lyap_monitor.systems.closed_loop`): under its own actuators,
+or under the joint controller of ``--controller spec.yaml``; the rollout
+starts at rest from ``--keyframe`` (default ``home`` when the model has one,
+else ``qpos0``).  Its default backend is ``fd`` (MuJoCo C only).  The error bar is the batch-means standard error over
 ``--blocks`` consecutive blocks of rows.  All exponents are per second.
 """
 from __future__ import annotations
@@ -18,18 +24,20 @@ import numpy as np
 
 from lyap_monitor import jacobians, lyapunov, parallel
 from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import load_params, load_system, print_json
+from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("analyze", help="spectrum, robustness and error bar of a system via MJX or FD Jacobians",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("system", help="registered system name")
+    p.add_argument("system", nargs="?", default=None, help="registered system name (or give --model)")
+    add_model_arguments(p)
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides")
     p.add_argument("--steps", type=int, default=None, help="steps averaged (default: the system's)")
     p.add_argument("--transient", type=int, default=None, help="steps discarded first (default: the system's)")
-    p.add_argument("--backend", choices=jacobians.BACKENDS, default="mjx",
-                   help="Jacobians by MJX autodiff or MuJoCo C finite differences (robots only)")
+    p.add_argument("--backend", choices=jacobians.BACKENDS, default=None,
+                   help="Jacobians by MJX autodiff or MuJoCo C finite differences (robots only); "
+                        "default mjx, fd with --model")
     p.add_argument("--method", choices=lyapunov.METHODS, default="qr",
                    help="qr: Lyapunov exponents; svd: the paper's Algorithm 1 (only the sum is exact)")
     p.add_argument("--blocks", type=int, default=10, help="batch-means blocks for the error bar")
@@ -125,7 +133,11 @@ def multi_start(system, params, *, n_states: int, steps: int, transient: int, sp
 
 
 def run(args) -> int:
-    system = load_system(args.system)
+    if (args.system is None) == (args.model is None):
+        raise UsageError("give either a system name or --model FILE [--controller SPEC]")
+    system = system_from_args(args) if args.model is not None else load_system(args.system)
+    if args.backend is None:
+        args.backend = "fd" if args.model is not None else "mjx"
     params = load_params(system, args.params)
     steps = system.default_steps if args.steps is None else args.steps
     transient = system.default_transient if args.transient is None else args.transient

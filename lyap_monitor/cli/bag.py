@@ -5,13 +5,16 @@ sqlite3 rosbag2 recording, rebuilds the states exactly as the live monitor
 does (`lyap_monitor.samples.SampleStream`: same rejections, restarts and
 counters) and computes the windowed spectrum with the monitor's estimator
 step (`lyap_monitor.bag.analyse`).  Writes ``spectrum.csv`` (one row per
-window: stamp [s], generation, valid steps, L_λ, λ1…λd [1/s]),
+window: stamp [s], generation, valid steps, L_λ [1/s], model residual, λ1…λd [1/s]),
 ``spectrum.json`` (the same plus the counters) and ``spectrum.png`` (the
 spectrum and L_λ over time) to ``--out``.
 
-Instead of a registered ``--robot``, ``--model robot.xml --controller pd.yaml``
-analyses any MJCF whose joint names match the recording, under the joint-PD
-controller of the spec (`lyap_monitor.systems.model_spec`).
+Instead of a registered ``--robot``, ``--model robot.xml|robot.urdf
+[--controller spec.yaml]`` analyses a user's robot whose joint names match
+the recording (`lyap_monitor.systems.closed_loop`).  Each window also gets
+its ``model_residual``: the median one-step prediction residual of the
+recorded states (`lyap_monitor.residual`; above ``residual.THRESHOLD`` the
+model does not explain the data).
 """
 from __future__ import annotations
 
@@ -23,8 +26,9 @@ import numpy as np
 
 from lyap_monitor import bag, jacobians, lyapunov, systems
 from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import load_params, load_system, print_json, to_jsonable
-from lyap_monitor.systems import model_spec
+from lyap_monitor import residual
+from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args, \
+    to_jsonable
 
 
 def add_parser(sub) -> None:
@@ -32,8 +36,7 @@ def add_parser(sub) -> None:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
     p.add_argument("--robot", default=None, help=f"robot of the recording, one of {systems.robot_names()}")
-    p.add_argument("--model", default=None, help="MJCF file of the robot, instead of --robot")
-    p.add_argument("--controller", default=None, help="joint-PD controller spec (YAML) for --model")
+    add_model_arguments(p)
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
     p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
@@ -53,13 +56,14 @@ def add_parser(sub) -> None:
 
 
 def table(result: bag.Analysis) -> str:
-    """CSV text: stamp_s, generation, n_window, robustness, lambda_1..lambda_d (1/s)."""
+    """CSV text: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
     d = result.exponents.shape[1]
-    lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s",
+    lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s", "model_residual",
                        *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
     for i in range(result.stamps_ns.shape[0]):
         lines.append(",".join([f"{result.stamps_ns[i] * 1e-9:.9f}", str(result.generations[i]),
                                str(result.n_window[i]), repr(float(result.robustness[i])),
+                               repr(float(result.model_residual[i])),
                                *(repr(float(v)) for v in result.exponents[i])]))
     return "\n".join(lines) + "\n"
 
@@ -71,13 +75,22 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     t = result.stamps_ns * 1e-9
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
     d = result.exponents.shape[1]
-    ax1.plot(t, result.exponents, lw=1, label=[f"λ{j} (sorted)" for j in range(1, d + 1)])
     if d <= 8:
+        ax1.plot(t, result.exponents, lw=1, label=[f"λ{j} (sorted)" for j in range(1, d + 1)])
         ax1.legend(fontsize=7, ncol=min(d, 4))
+    else:  # one colour per rank j on a colour bar: a legend of d entries is unreadable
+        cmap = plt.get_cmap("viridis")
+        for j in range(d):
+            ax1.plot(t, result.exponents[:, j], lw=0.8, color=cmap(j / (d - 1)))
+        bar = fig.colorbar(matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(1, d), cmap), ax=ax1,
+                           pad=0.01)
+        bar.set_label("j (λ_j sorted)", fontsize=8)
     ax1.set_ylabel("window λ_j [1/s]")
     ax1.set_title(title)
     ax2.plot(t, result.robustness, color="k", lw=1.2)
     ax2.set_ylabel("L_λ [1/s]")
+    for ax in (ax1, ax2):
+        ax.ticklabel_format(axis="y", useOffset=False, style="plain")  # values as they are, no "+1.5e3"
     ax2.set_xlabel("stamp [s]")
     for restart in t[1:][np.diff(result.generations) != 0]:
         for ax in (ax1, ax2):
@@ -88,10 +101,9 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
 
 
 def run(args) -> int:
-    if (args.robot is None) == (args.model is None) or (args.model is None) != (args.controller is None):
-        raise UsageError("give either --robot NAME or --model FILE.xml --controller SPEC.yaml")
-    system = (model_spec.load(args.model, args.controller) if args.model is not None
-              else load_system(args.robot))
+    if (args.robot is None) == (args.model is None) or (args.model is None and args.controller is not None):
+        raise UsageError("give either --robot NAME or --model FILE [--controller SPEC.yaml]")
+    system = system_from_args(args) if args.model is not None else load_system(args.robot)
     if system.robot is None:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     if args.window < 2 or args.hop < 1 or args.transient < 0 or not args.max_gap_periods > 1:
@@ -111,11 +123,13 @@ def run(args) -> int:
         "final_window_exponents": result.exponents[-1], "final_robustness": float(result.robustness[-1]),
         "final_cumulative": result.cumulative[-1], "counters": result.counters,
         "non_finite_jacobians": result.non_finite_jacobians,
+        "final_model_residual": float(result.model_residual[-1]),
+        "model_residual_threshold": residual.THRESHOLD,
     }
     (out / "spectrum.json").write_text(json.dumps(to_jsonable({
         **summary, "stamps_ns": result.stamps_ns, "generations": result.generations,
         "n_window": result.n_window, "exponents": result.exponents, "robustness": result.robustness,
-        "cumulative": result.cumulative}), indent=1))
+        "cumulative": result.cumulative, "model_residual": result.model_residual}), indent=1))
     plot(result, out / "spectrum.png", f"{system.name}: {args.recording}")
     if args.json:
         print_json(summary)
@@ -128,5 +142,12 @@ def run(args) -> int:
           f"restarts {restarts or 'none'}")
     print(f"last window: L_lambda = {summary['final_robustness']:.6g} 1/s, lambda = "
           f"{np.array2string(result.exponents[-1], precision=4)} 1/s")
+    if system.robot.wire is not None and system.robot.wire.unrecovered:
+        print(f"note: ctrl of {list(system.robot.wire.unrecovered)} held at the spec's setpoint or the keyframe's "
+              "ctrl (not recoverable from joint efforts)")
+    verdict = ("model does not explain the data" if result.model_residual[-1] > residual.THRESHOLD
+               else "the model explains the data")
+    print(f"model residual (median one-step prediction error / step): {result.model_residual[-1]:.3g} "
+          f"({verdict}; threshold {residual.THRESHOLD:g})")
     print(f"wrote {out / 'spectrum.csv'}, {out / 'spectrum.json'}, {out / 'spectrum.png'}")
     return 0

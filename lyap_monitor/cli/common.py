@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
 from typing import Any
 
 import numpy as np
@@ -15,6 +16,26 @@ from lyap_monitor.cli import UsageError
 def load_system(name: str) -> systems.System:
     """The registered system ``name``; raises `systems.UnknownSystemError` listing the known names."""
     return systems.get(name)
+
+
+def add_model_arguments(parser) -> None:
+    """``--model``, ``--controller`` and ``--keyframe``: a user's robot instead of a registered one."""
+    parser.add_argument("--model", default=None,
+                        help="the robot's MJCF (.xml) or URDF file, instead of a registered system")
+    parser.add_argument("--controller", default=None,
+                        help="controller spec (YAML) for --model; without it the model's own actuators "
+                             "are the controller")
+    parser.add_argument("--keyframe", default=None,
+                        help="--model: start keyframe (default 'home' if the model has one, else qpos0)")
+
+
+def system_from_args(args) -> systems.System:
+    """The `System` of ``--model``/``--controller``/``--keyframe``; prints the model's notes to stderr."""
+    from lyap_monitor.systems import closed_loop
+    system = closed_loop.load(args.model, args.controller, keyframe=args.keyframe)
+    for note in system.robot.notes:
+        print(f"lyap {args.command}: note: {note}", file=sys.stderr)
+    return system
 
 
 def load_params(system: systems.System, path: str | None) -> dict[str, np.ndarray]:

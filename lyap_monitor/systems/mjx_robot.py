@@ -8,19 +8,23 @@ timesteps.  With the controller folded in, one period is the autonomous map
 
 State layout
 ------------
-``x = concat(qpos (nq,), qvel (nv,)[, t])`` in float64.  The optional last
-entry ``t`` [s] is a gait clock (quadruped): ``step`` advances it by ``dt``.
-The map is autonomous on (x, t); t's trivial direction (exponent 0) is
-excluded from the tangent space: ``retract`` leaves it unchanged and
-``difference`` ignores it.  None of the robots here has actuator activations
-(na = 0), so the tangent space has dimension ``2 nv``.
+``x = concat(qpos (nq,), qvel (nv,), act (na,), held (n_held,)[, t])`` in
+float64.  ``act`` are MuJoCo's actuator activations (stateful actuators;
+empty for most robots).  ``held`` are controls carried by the state and held
+by ``step`` (the setpoints of servo actuators that are their own controller,
+see `lyap_monitor.systems.closed_loop`).  The optional last entry ``t`` [s]
+is a gait clock (quadruped): ``step`` advances it by ``dt``.  The map is
+autonomous on (x, held, t); the trivial directions of ``held`` and ``t``
+(exponent 0) are excluded from the tangent space: ``retract`` leaves them
+unchanged and ``difference`` ignores them.  The tangent space has dimension
+``2 nv + na``, the size of ``mjd_transitionFD``'s A matrix.
 
 Tangent space
 -------------
 As MuJoCo's ``mj_integratePos`` / ``mj_differentiatePos``: hinge and slide
 coordinates add; a free joint's position adds in the world frame and its
-quaternion is perturbed on the right, ``q ⊗ exp(δθ)`` with ``δθ`` in the body
-frame.  This is the coordinate system of ``mjd_transitionFD``'s A matrix.
+quaternion (and a ball joint's) is perturbed on the right, ``q ⊗ exp(δθ)``
+with ``δθ`` in the body frame.  This is the coordinate system of ``mjd_transitionFD``'s A matrix.
 
 Free joint at rest (GUIDE §2)
 -----------------------------
@@ -33,7 +37,14 @@ zero; the value is MJX's to rounding and the derivative is right everywhere.
 Solver warm start
 -----------------
 Each control period starts from ``qacc_warmstart = 0`` (MJX and the C twin
-alike), so Φ depends on (qpos, qvel[, t]) only.
+alike), so Φ depends on the state x only.
+
+MJX is built lazily
+-------------------
+``System.step`` builds its ``mjx.Model`` on first use, so a model that only
+MuJoCo C can step (implicit integrator, collision pairs MJX lacks, ...) works
+with every MuJoCo C path (the ``fd`` Jacobians, the C twin); the MJX path
+then fails with `MjxUnsupportedError` naming the feature.
 """
 from __future__ import annotations
 
@@ -48,11 +59,7 @@ import numpy as np
 from lyap_monitor._mjx import mjx
 
 from lyap_monitor.errors import UserError
-from lyap_monitor.systems.base import ParamSpec, System, Task
-
-
-class UnsupportedModelError(UserError):
-    """The MuJoCo model uses a feature outside this state layout (ball joints, actuator activations)."""
+from lyap_monitor.systems.base import ParamSpec, System
 
 
 _SMALL_ANGLE2 = 1e-12  # squared angle [rad²] below which series expansions are used
@@ -116,13 +123,16 @@ def quat_integrate(q: jax.Array, omega: jax.Array, h: float) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class TangentLayout:
-    """Where the free joints sit in qpos/qvel; everything else is Euclidean.
+    """Where the free and ball joints sit in qpos/qvel (everything else is Euclidean) and the state's tail.
 
     Attributes:
       nq, nv: MuJoCo sizes.
       free_qpos: qpos addresses of free joints (7 entries each: pos, quat).
       free_dof: dof addresses of free joints (6 entries each: lin, ang).
       has_clock: whether ``x`` ends with the gait clock ``t``.
+      na: actuator activations in ``x`` (tangent directions).
+      ball_qpos, ball_dof: addresses of ball joints (4 qpos, 3 dofs each).
+      n_held: held controls in ``x`` (not tangent directions).
     """
 
     nq: int
@@ -130,69 +140,82 @@ class TangentLayout:
     free_qpos: tuple[int, ...]
     free_dof: tuple[int, ...]
     has_clock: bool
+    na: int = 0
+    ball_qpos: tuple[int, ...] = ()
+    ball_dof: tuple[int, ...] = ()
+    n_held: int = 0
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel, has_clock: bool) -> "TangentLayout":
+    def from_model(cls, model: mujoco.MjModel, has_clock: bool, n_held: int = 0) -> "TangentLayout":
         types = np.asarray(model.jnt_type)
-        if np.any(types == mujoco.mjtJoint.mjJNT_BALL):
-            raise UnsupportedModelError("ball joints are not supported by this tangent layout")
         free = np.flatnonzero(types == mujoco.mjtJoint.mjJNT_FREE)
+        ball = np.flatnonzero(types == mujoco.mjtJoint.mjJNT_BALL)
         return cls(int(model.nq), int(model.nv),
                    tuple(int(model.jnt_qposadr[j]) for j in free),
-                   tuple(int(model.jnt_dofadr[j]) for j in free), has_clock)
+                   tuple(int(model.jnt_dofadr[j]) for j in free), has_clock, int(model.na),
+                   tuple(int(model.jnt_qposadr[j]) for j in ball),
+                   tuple(int(model.jnt_dofadr[j]) for j in ball), int(n_held))
 
     @property
     def tangent_dim(self) -> int:
-        return 2 * self.nv
+        return 2 * self.nv + self.na
 
     @property
     def state_dim(self) -> int:
-        return self.nq + self.nv + int(self.has_clock)
+        return self.nq + self.nv + self.na + self.n_held + int(self.has_clock)
+
+    def euclidean(self) -> tuple[np.ndarray, np.ndarray]:
+        """qpos and dof indices of the hinge and slide coordinates (those that simply add)."""
+        hinge_q = np.ones(self.nq, bool)
+        hinge_v = np.ones(self.nv, bool)
+        for qa, va in zip(self.free_qpos, self.free_dof):
+            hinge_q[qa:qa + 7] = False
+            hinge_v[va:va + 6] = False
+        for qa, va in zip(self.ball_qpos, self.ball_dof):
+            hinge_q[qa:qa + 4] = False
+            hinge_v[va:va + 3] = False
+        return np.flatnonzero(hinge_q), np.flatnonzero(hinge_v)
 
 
 def integrate_pos(layout: TangentLayout, qpos: jax.Array, dq: jax.Array) -> jax.Array:
     """``qpos ⊕ dq`` with ``dq`` (nv,) a position-tangent vector (``mj_integratePos`` with h=1)."""
-    hinge_q = np.ones(layout.nq, bool)
-    hinge_v = np.ones(layout.nv, bool)
-    for qa, va in zip(layout.free_qpos, layout.free_dof):
-        hinge_q[qa:qa + 7] = False
-        hinge_v[va:va + 6] = False
-    out = qpos.at[np.flatnonzero(hinge_q)].add(dq[np.flatnonzero(hinge_v)])
+    hinge_q, hinge_v = layout.euclidean()
+    out = qpos.at[hinge_q].add(dq[hinge_v])
     for qa, va in zip(layout.free_qpos, layout.free_dof):
         out = out.at[qa:qa + 3].add(dq[va:va + 3])
         out = out.at[qa + 3:qa + 7].set(quat_integrate(qpos[qa + 3:qa + 7], dq[va + 3:va + 6], 1.0))
+    for qa, va in zip(layout.ball_qpos, layout.ball_dof):
+        out = out.at[qa:qa + 4].set(quat_integrate(qpos[qa:qa + 4], dq[va:va + 3], 1.0))
     return out
 
 
 def differentiate_pos(layout: TangentLayout, qpos_a: jax.Array, qpos_b: jax.Array) -> jax.Array:
     """``dq`` (nv,) with ``qpos_b ⊕ dq = qpos_a`` (``mj_differentiatePos`` with h=1)."""
-    hinge_q = np.ones(layout.nq, bool)
-    hinge_v = np.ones(layout.nv, bool)
-    for qa, va in zip(layout.free_qpos, layout.free_dof):
-        hinge_q[qa:qa + 7] = False
-        hinge_v[va:va + 6] = False
+    hinge_q, hinge_v = layout.euclidean()
     out = jnp.zeros(layout.nv, dtype=qpos_a.dtype)
-    out = out.at[np.flatnonzero(hinge_v)].set(qpos_a[np.flatnonzero(hinge_q)]
-                                              - qpos_b[np.flatnonzero(hinge_q)])
+    out = out.at[hinge_v].set(qpos_a[hinge_q] - qpos_b[hinge_q])
     for qa, va in zip(layout.free_qpos, layout.free_dof):
         out = out.at[va:va + 3].set(qpos_a[qa:qa + 3] - qpos_b[qa:qa + 3])
         q_rel = quat_mul(quat_conj(qpos_b[qa + 3:qa + 7]), qpos_a[qa + 3:qa + 7])
         out = out.at[va + 3:va + 6].set(quat_log(q_rel))
+    for qa, va in zip(layout.ball_qpos, layout.ball_dof):
+        out = out.at[va:va + 3].set(quat_log(quat_mul(quat_conj(qpos_b[qa:qa + 4]), qpos_a[qa:qa + 4])))
     return out
 
 
 def make_tangent_ops(layout: TangentLayout):
-    """``(retract, difference)`` for states ``x = (qpos, qvel[, t])`` (see module docstring)."""
-    nq, nv = layout.nq, layout.nv
+    """``(retract, difference)`` for states ``x = (qpos, qvel, act, held[, t])`` (see module docstring)."""
+    nq, nv, na = layout.nq, layout.nv, layout.na
+    n = nq + nv + na
 
     def retract(x: jax.Array, delta: jax.Array) -> jax.Array:
         qpos = integrate_pos(layout, x[:nq], delta[:nv])
-        qvel = x[nq:nq + nv] + delta[nv:2 * nv]
-        return jnp.concatenate([qpos, qvel, x[nq + nv:]])
+        rest = x[nq:n] + delta[nv:2 * nv + na]
+        return jnp.concatenate([qpos, rest, x[n:]])
 
     def difference(x_a: jax.Array, x_b: jax.Array) -> jax.Array:
         dq = differentiate_pos(layout, x_a[:nq], x_b[:nq])
-        return jnp.concatenate([dq, x_a[nq:nq + nv] - x_b[nq:nq + nv]])
+        return jnp.concatenate([dq, x_a[nq:n] - x_b[nq:n]])
 
     return retract, difference
 
@@ -204,26 +227,47 @@ def make_tangent_ops(layout: TangentLayout):
 Controller = Callable[[jax.Array, Mapping[str, jax.Array]], jax.Array]
 
 
+class MjxUnsupportedError(UserError):
+    """The model uses a feature MJX does not implement; the MuJoCo C paths (``backend: fd``) still work."""
+
+
+def put_mjx_model(mj_model: mujoco.MjModel, name: str):
+    """``mjx.put_model(mj_model)``, or `MjxUnsupportedError` naming the feature MJX lacks."""
+    try:
+        with jax.ensure_compile_time_eval():
+            return mjx.put_model(mj_model)
+    except NotImplementedError as exc:
+        raise MjxUnsupportedError(
+            f"the mjx backend cannot run model {name!r}: MJX does not implement {exc}; "
+            "use backend fd (MuJoCo C, which steps every model MuJoCo can)") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class RobotInfo:
     """Robot-specific extras stored in ``System.robot``.
 
     Attributes:
       mj_model: nominal ``mujoco.MjModel`` (default parameters applied).
-      joint_names: measured/actuated hinge joints in qpos order (the names used
-        in ``sensor_msgs/JointState``).
-      floating_base: whether qpos starts with a free joint.
+      joint_names: the joints carried by ``sensor_msgs/JointState`` (hinge
+        and slide), in qpos order, as named in the model.
+      floating_base: whether the model has a free joint (the base, from odometry).
       base_body: name of the floating base body, or ``None``.
       nq, nv, na, nu: MuJoCo sizes.
       timestep: MuJoCo timestep [s]; substeps: timesteps per control period.
       has_clock: whether ``x`` ends with the gait clock ``t`` [s].
       layout: the `TangentLayout`.
-      controller: pure JAX ``(x (state_dim,), params) -> ctrl (nu,)`` [N·m].
+      controller: pure JAX ``(x (state_dim,), params) -> ctrl (nu,)`` (actuator units).
       mj_model_for: ``params -> mujoco.MjModel`` with the hardware parameters
         applied (a fresh compiled C model; numpy, not traced).
       mjx_model_for: ``params -> mjx.Model`` with the hardware parameters
         applied by traceable JAX (differentiable, no recompilation).
       hardware_keys: names of the hardware parameters (``kind == "hardware"``).
+      wire: how messages map onto the state (`lyap_monitor.systems.closed_loop.Wire`)
+        for a user's model; ``None`` for the built-in robots (names as in the model,
+        every non-free joint on the wire).
+      notes: one-line remarks for the user about the model (dropped meshes, ...).
+      regulation: a user model's PD posture (`lyap_monitor.systems.closed_loop.Regulation`),
+        the target of its optimisation task; ``None`` otherwise.
     """
 
     mj_model: mujoco.MjModel
@@ -240,8 +284,11 @@ class RobotInfo:
     layout: TangentLayout
     controller: Controller
     mj_model_for: Callable[[Mapping[str, Any]], mujoco.MjModel]
-    mjx_model_for: Callable[[Mapping[str, Any]], mjx.Model]
+    mjx_model_for: Callable[[Mapping[str, Any]], Any]
     hardware_keys: tuple[str, ...]
+    wire: Any = None
+    notes: tuple[str, ...] = ()
+    regulation: Any = None
     _controller_jit: Callable = dataclasses.field(repr=False, compare=False, default=None)
 
     @property
@@ -249,9 +296,17 @@ class RobotInfo:
         """Seconds per control period (= per step of Φ)."""
         return self.timestep * self.substeps
 
-    def pack_state(self, qpos, qvel, t: float = 0.0) -> np.ndarray:
-        """``x`` (state_dim,) from qpos (nq,), qvel (nv,) and the clock t [s] (kept only if used)."""
-        parts = [np.asarray(qpos, np.float64).reshape(self.nq), np.asarray(qvel, np.float64).reshape(self.nv)]
+    @property
+    def n_held(self) -> int:
+        """Held controls carried in the state (see the module docstring)."""
+        return self.layout.n_held
+
+    def pack_state(self, qpos, qvel, t: float = 0.0, act=None, held=None) -> np.ndarray:
+        """``x`` (state_dim,) from qpos (nq,), qvel (nv,), the clock t [s] (kept only if used),
+        act (na,) and the held controls (n_held,) (zeros when ``None``)."""
+        parts = [np.asarray(qpos, np.float64).reshape(self.nq), np.asarray(qvel, np.float64).reshape(self.nv),
+                 np.zeros(self.na) if act is None else np.asarray(act, np.float64).reshape(self.na),
+                 np.zeros(self.n_held) if held is None else np.asarray(held, np.float64).reshape(self.n_held)]
         if self.has_clock:
             parts.append(np.array([t], np.float64))
         return np.concatenate(parts)
@@ -259,18 +314,29 @@ class RobotInfo:
     def unpack_state(self, x) -> tuple[np.ndarray, np.ndarray, float]:
         """``(qpos (nq,), qvel (nv,), t [s])``; ``t = 0.0`` for robots without a clock."""
         x = np.asarray(x, np.float64)
-        t = float(x[self.nq + self.nv]) if self.has_clock else 0.0
+        t = float(x[-1]) if self.has_clock else 0.0
         return x[:self.nq].copy(), x[self.nq:self.nq + self.nv].copy(), t
+
+    def load_c(self, mj_data: mujoco.MjData, x) -> None:
+        """Write the state ``x`` (qpos, qvel, act) into ``mj_data`` and zero the solver warm start."""
+        x = np.asarray(x, np.float64)
+        nq, nv, na = self.nq, self.nv, self.na
+        mj_data.qpos[:] = x[:nq]
+        mj_data.qvel[:] = x[nq:nq + nv]
+        if na:
+            mj_data.act[:] = x[nq + nv:nq + nv + na]
+        mj_data.qacc_warmstart[:] = 0.0
 
     def ctrl_numpy(self, x, params) -> np.ndarray:
         """``controller(x, params)`` evaluated by a cached jit, as numpy (nu,)."""
         return np.asarray(self._controller_jit(jnp.asarray(x), params))
 
-    def step_c(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, x, params) -> np.ndarray:
+    def step_c(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, x, params, ctrl=None) -> np.ndarray:
         """One control period with MuJoCo C: the twin of ``System.step``.
 
         ``mj_model`` must be ``mj_model_for(params)`` (build it once per
-        parameter set).  ``mj_data`` is scratch space, overwritten.  The same
+        parameter set).  ``mj_data`` is scratch space, overwritten.  ``ctrl``
+        (nu,), if given, is ``controller(x, params)`` computed by the caller.  The same
         zero-order-hold control and zero warm start as the MJX step are used;
         from the same state the two agree to rounding (measured: arm 1e-11
         after 200 steps, spider 4e-15 and quadruped 1e-13 per step; see
@@ -281,14 +347,35 @@ class RobotInfo:
         Returns:
           ``x_next`` (state_dim,) numpy.
         """
-        qpos, qvel, t = self.unpack_state(x)
-        mj_data.qpos[:] = qpos
-        mj_data.qvel[:] = qvel
-        mj_data.qacc_warmstart[:] = 0.0
-        mj_data.ctrl[:] = self.ctrl_numpy(x, params)
+        x = np.asarray(x, np.float64)
+        self.load_c(mj_data, x)
+        mj_data.ctrl[:] = self.ctrl_numpy(x, params) if ctrl is None else ctrl
         for _ in range(self.substeps):
             mujoco.mj_step(mj_model, mj_data)
-        return self.pack_state(mj_data.qpos, mj_data.qvel, t + self.dt)
+        n = self.nq + self.nv + self.na
+        out = x.copy()
+        out[:self.nq], out[self.nq:self.nq + self.nv] = mj_data.qpos, mj_data.qvel
+        out[self.nq + self.nv:n] = mj_data.act
+        if self.has_clock:
+            out[-1] += self.dt
+        return out
+
+
+class LazyStep:
+    """``step(x, params) -> x_next`` whose MJX program is built on the first call (module docstring).
+
+    ``build()`` returns the step function; it may raise `MjxUnsupportedError`.
+    """
+
+    def __init__(self, build: Callable[[], Callable]):
+        self._build = build
+        self._fn: Callable | None = None
+
+    def __call__(self, x, params):
+        if self._fn is None:
+            with jax.ensure_compile_time_eval():  # the first call may come inside a trace
+                self._fn = self._build()
+        return self._fn(x, params)
 
 
 def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Controller,
@@ -302,23 +389,26 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
     substeps = int(substeps)
     h = float(timestep)
     dt = h * substeps
-    nq, nv = layout.nq, layout.nv
+    nq, nv, na = layout.nq, layout.nv, layout.na
     template = mjx.make_data(mj_model)
+    quats = ([(qa + 3, va + 3) for qa, va in zip(layout.free_qpos, layout.free_dof)]
+             + list(zip(layout.ball_qpos, layout.ball_dof)))
 
     def fix_quaternions(qpos_old, qpos_new, qvel_new):
-        for qa, va in zip(layout.free_qpos, layout.free_dof):
-            qpos_new = qpos_new.at[qa + 3:qa + 7].set(
-                quat_integrate(qpos_old[qa + 3:qa + 7], qvel_new[va + 3:va + 6], h))
+        for qa, va in quats:
+            qpos_new = qpos_new.at[qa:qa + 4].set(quat_integrate(qpos_old[qa:qa + 4], qvel_new[va:va + 3], h))
         return qpos_new
 
     def step(x: jax.Array, params) -> jax.Array:
         model = mjx_model_for(params)
         ctrl = controller(x, params)
         data = template.replace(qpos=x[:nq], qvel=x[nq:nq + nv], ctrl=ctrl)
+        if na:
+            data = data.replace(act=x[nq + nv:nq + nv + na])
 
         def substep(d, _):
             d_next = mjx.step(model, d)
-            if layout.free_qpos:
+            if quats:
                 d_next = d_next.replace(qpos=fix_quaternions(d.qpos, d_next.qpos, d_next.qvel))
             return d_next, None
 
@@ -326,8 +416,10 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
             data, _ = substep(data, None)
         else:
             data, _ = jax.lax.scan(substep, data, None, length=substeps)
-        tail = [x[nq + nv:] + dt] if layout.has_clock else []
-        return jnp.concatenate([data.qpos, data.qvel, *tail])
+        tail = x[nq + nv + na:]
+        if layout.has_clock:
+            tail = tail.at[-1].add(dt)
+        return jnp.concatenate([data.qpos, data.qvel, data.act if na else data.qvel[:0], tail])
 
     return step
 
@@ -335,11 +427,14 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
 def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_names: tuple[str, ...],
                 base_body: str | None, substeps: int, has_clock: bool, controller: Controller,
                 mj_model_for, mjx_model_for, x0: np.ndarray, params: dict, param_specs: dict[str, ParamSpec],
-                default_steps: int, default_transient: int = 0, task: Task | None = None) -> System:
-    """Assemble the `System` (with a `RobotInfo` in ``robot``, and its optimisation ``task``) of one MJX robot."""
-    if int(mj_model.na) != 0:
-        raise UnsupportedModelError("actuator activations are not part of this state layout")
-    layout = TangentLayout.from_model(mj_model, has_clock)
+                default_steps: int, default_transient: int = 0, n_held: int = 0, wire: Any = None,
+                notes: tuple[str, ...] = (), regulation: Any = None) -> System:
+    """Assemble the `System` (with a `RobotInfo` in ``robot``) of one robot.
+
+    The MJX step is built on its first call (`LazyStep`); ``mjx_model_for`` is
+    not called before.
+    """
+    layout = TangentLayout.from_model(mj_model, has_clock, n_held)
     timestep = float(mj_model.opt.timestep)
     info = RobotInfo(
         mj_model=mj_model, joint_names=tuple(joint_names), floating_base=bool(layout.free_qpos),
@@ -347,28 +442,35 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
         timestep=timestep, substeps=int(substeps), has_clock=has_clock, layout=layout,
         controller=controller, mj_model_for=mj_model_for, mjx_model_for=mjx_model_for,
         hardware_keys=tuple(k for k, s in param_specs.items() if s.kind == "hardware"),
-        _controller_jit=jax.jit(controller))
-    step = make_step(mj_model=mj_model, layout=layout, controller=controller,
-                     mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep)
+        wire=wire, notes=tuple(notes), regulation=regulation, _controller_jit=jax.jit(controller))
+    step = LazyStep(lambda: make_step(mj_model=mj_model, layout=layout, controller=controller,
+                                      mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep))
     retract, difference = make_tangent_ops(layout)
     labels = tangent_labels(mj_model)
     return System(
         name=name, summary=summary, dt=info.dt, step=step, x0=np.asarray(x0, np.float64),
         params={k: np.asarray(v, np.float64) for k, v in params.items()}, param_specs=param_specs,
         tangent_dim=layout.tangent_dim, default_steps=default_steps, default_transient=default_transient,
-        retract=retract, difference=difference, state_labels=labels, robot=info, task=task)
+        retract=retract, difference=difference, state_labels=labels, robot=info)
+
 
 
 def tangent_labels(model: mujoco.MjModel) -> tuple[str, ...]:
-    """Names of the 2 nv tangent coordinates: ``dq:<dof>`` then ``dv:<dof>``."""
+    """Names of the 2 nv + na tangent coordinates: ``dq:<dof>``, ``dv:<dof>``, then ``da:<actuator>``."""
     dof_names = []
     for j in range(model.njnt):
         name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
         if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
             dof_names += [f"{name}.{c}" for c in ("x", "y", "z", "wx", "wy", "wz")]
+        elif model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+            dof_names += [f"{name}.{c}" for c in ("wx", "wy", "wz")]
         else:
             dof_names.append(name)
-    return tuple(f"dq:{n}" for n in dof_names) + tuple(f"dv:{n}" for n in dof_names)
+    acts = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"actuator{a}"
+            for a in range(model.nu) if model.actuator_actadr[a] >= 0
+            for _ in range(model.actuator_actnum[a])]
+    return (tuple(f"dq:{n}" for n in dof_names) + tuple(f"dv:{n}" for n in dof_names)
+            + tuple(f"da:{n}" for n in acts))
 
 
 def asset_path(filename: str) -> str:
@@ -376,26 +478,28 @@ def asset_path(filename: str) -> str:
     return str(pathlib.Path(__file__).with_name("assets") / filename)
 
 
-@dataclasses.dataclass(frozen=True)
 class FixedHardware:
     """The models of a robot without hardware parameters, loaded once from its MJCF.
 
     ``mj_model_for(params)`` and ``mjx_model_for(params)`` ignore ``params``
-    (they fit `RobotInfo`'s fields); ``mj_model`` is the nominal MjModel.
+    (they fit `RobotInfo`'s fields); ``mj_model`` is the nominal MjModel.  The
+    mjx.Model is built on the first ``mjx_model_for`` call (`put_mjx_model`).
     """
 
-    mj_model: mujoco.MjModel
-    mjx_model: Any
+    def __init__(self, mj_model: mujoco.MjModel, name: str):
+        self.mj_model = mj_model
+        self._name = name
+        self._mjx_model = None
 
     def mj_model_for(self, params) -> mujoco.MjModel:  # noqa: ARG002 - RobotInfo signature
         return self.mj_model
 
     def mjx_model_for(self, params):  # noqa: ARG002 - RobotInfo signature
-        return self.mjx_model
+        if self._mjx_model is None:
+            self._mjx_model = put_mjx_model(self.mj_model, self._name)
+        return self._mjx_model
 
 
 def fixed_hardware(filename: str) -> FixedHardware:
-    """Load ``assets/<filename>`` as a `FixedHardware` (MjModel and its mjx.Model)."""
-    mj_model = mujoco.MjModel.from_xml_path(asset_path(filename))
-    with jax.ensure_compile_time_eval():
-        return FixedHardware(mj_model, mjx.put_model(mj_model))
+    """Load ``assets/<filename>`` as a `FixedHardware`."""
+    return FixedHardware(mujoco.MjModel.from_xml_path(asset_path(filename)), pathlib.Path(filename).stem)

@@ -1,0 +1,86 @@
+"""An independent reference for robot spectra, written only with MuJoCo C calls and numpy.
+
+It shares no code with ``lyap_monitor``: the closed loop is stepped with
+``mj_step`` (ctrl computed by the caller's ``ctrl_fn`` at the period's start and
+held for ``substeps`` timesteps, solver warm start zeroed at each period's
+start), the tangent Jacobian of one period is a centred finite difference in
+the coordinates of ``mj_integratePos`` / ``mj_differentiatePos`` (position
+tangent nv, velocity nv, activation na), and the spectrum is the QR (Benettin)
+method.  Tests compare the package's numbers against these.
+"""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+
+def period(model, data, qpos, qvel, act, ctrl, substeps):
+    """``(qpos, qvel, act)`` after one control period from the given state with ``ctrl`` held."""
+    data.qpos[:], data.qvel[:] = qpos, qvel
+    if model.na:
+        data.act[:] = act
+    data.qacc_warmstart[:] = 0.0
+    data.ctrl[:] = ctrl
+    for _ in range(substeps):
+        mujoco.mj_step(model, data)
+    return data.qpos.copy(), data.qvel.copy(), data.act.copy()
+
+
+def rollout(model, qpos0, qvel0, act0, ctrl_fn, substeps, n):
+    """States ``(qpos, qvel, act)`` of ``n`` periods (the first is the start), lists of arrays."""
+    data = mujoco.MjData(model)
+    out = []
+    qpos, qvel, act = np.array(qpos0, float), np.array(qvel0, float), np.array(act0, float)
+    for i in range(n):
+        out.append((qpos, qvel, act))
+        qpos, qvel, act = period(model, data, qpos, qvel, act, ctrl_fn(qpos, qvel, i), substeps)
+    return out
+
+
+def jacobian(model, data, state, ctrl_fn, i, substeps, eps=1e-6):
+    """Centred-FD tangent Jacobian ``(2nv+na, 2nv+na)`` of one period at ``state``.
+
+    ``ctrl_fn(qpos, qvel, i)`` is evaluated at every perturbed state, so a
+    state feedback is differentiated with the plant.
+    """
+    qpos, qvel, act = state
+    nv, na = model.nv, model.na
+    d = 2 * nv + na
+
+    def phi(delta):
+        qp = qpos.copy()
+        mujoco.mj_integratePos(model, qp, delta[:nv], 1.0)
+        qv = qvel + delta[nv:2 * nv]
+        ac = act + delta[2 * nv:]
+        return period(model, data, qp, qv, ac, ctrl_fn(qp, qv, i), substeps)
+
+    jac = np.empty((d, d))
+    for k in range(d):
+        e = np.zeros(d)
+        e[k] = eps
+        plus, minus = phi(e), phi(-e)
+        dq = np.empty(nv)
+        mujoco.mj_differentiatePos(model, dq, 1.0, minus[0], plus[0])
+        jac[:, k] = np.concatenate([dq, plus[1] - minus[1], plus[2] - minus[2]]) / (2 * eps)
+    return jac
+
+
+def jacobians(model, states, ctrl_fn, substeps, eps=1e-6):
+    """Jacobians ``(n, d, d)`` at every state of ``states`` (as returned by `rollout`)."""
+    data = mujoco.MjData(model)
+    return np.stack([jacobian(model, data, s, ctrl_fn, i, substeps, eps) for i, s in enumerate(states)])
+
+
+def qr_spectrum(jacs, dt, skip=0):
+    """Lyapunov exponents [1/s], descending, by QR over ``jacs`` (basis carried from the first),
+    averaged over the rows from ``skip`` on; and L_λ = mean log|det| / dt over the same rows."""
+    d = jacs.shape[1]
+    q = np.eye(d)
+    logs = []
+    for jac in jacs:
+        q, r = np.linalg.qr(jac @ q)
+        logs.append(np.log(np.abs(np.diag(r))))
+    logs = np.asarray(logs)[skip:]
+    lam = np.sort(logs.mean(axis=0))[::-1] / dt
+    robustness = float(np.mean([np.linalg.slogdet(j)[1] for j in jacs[skip:]]) / dt)
+    return lam, robustness
