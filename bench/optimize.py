@@ -57,7 +57,7 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None) -> dic
         "iterations": len(durations) - 1, "first_s": durations[0],
         "iter_min_s": per_iter[0], "iter_median_s": median,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "gradient": optimize._task_for(system).gradient, "status": result.status,
+        "gradient": optimize.task_of(system).gradient, "status": result.status,
         "device": __import__("jax").devices()[0].device_kind,
         "cost": [result.nominal.cost, result.optimized.cost],
         "robustness": [result.nominal.robustness, result.optimized.robustness],

@@ -4,7 +4,7 @@
 
 Each node loads ``share/lyap_monitor/config/<robot>.yaml``.  (``launch`` and
 ``launch_ros`` are not on PyPI, so this file is for real ROS installs; the
-tests and ``python -m lyap_monitor.demo`` start the executables directly.)
+tests and ``python -m lyap_monitor.nodes.demo`` start the executables directly.)
 """
 import os
 

@@ -3,4 +3,4 @@
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup_env.sh"
-exec "$repo/.venv/bin/python" -m lyap_monitor.demo "$@"
+exec "$repo/.venv/bin/python" -m lyap_monitor.nodes.demo "$@"

@@ -6,14 +6,15 @@ gradient against finite differences on a short manipulator rollout.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flags)
+from lyap_monitor import box_map
 from lyap_monitor import optimize as opt
 from lyap_monitor import systems
 from lyap_monitor.cli import main as lyap_main
@@ -39,11 +40,11 @@ def _within_bounds(system, params):
 
 def test_box_map_round_trip_and_strict_bounds(osc):
     params = {"omega": np.array(3.0), "zeta": np.array(0.2)}
-    u = opt.to_unconstrained(osc, params, ["omega", "zeta"])
-    back = opt.from_unconstrained(osc, {k: jnp.asarray(v) for k, v in u.items()})
+    u = box_map.to_unconstrained(osc, params, ["omega", "zeta"])
+    back = box_map.from_unconstrained(osc, {k: jnp.asarray(v) for k, v in u.items()})
     for key in params:
         np.testing.assert_allclose(back[key], params[key], rtol=1e-12)
-    extreme = opt.from_unconstrained(osc, {"omega": jnp.array(-50.0), "zeta": jnp.array(50.0)})
+    extreme = box_map.from_unconstrained(osc, {"omega": jnp.array(-50.0), "zeta": jnp.array(50.0)})
     assert 0.0 < float(extreme["omega"]) < 1e-15 * 1e3 + 1e-12
     assert float(extreme["zeta"]) <= 0.999
 
@@ -112,9 +113,9 @@ def test_short_optimisation_lowers_loss_and_stays_feasible(osc):
 def test_smoothed_fd_gradient_close_to_exact(osc):
     """gradient="fd" (central differences, step 0.05 in u) vs reverse mode at the same point: within 3 % (O(h²) truncation)."""
     keys = ("omega", "zeta")
-    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(osc, osc.params, keys).items()}
+    u0 = {k: jnp.asarray(v) for k, v in box_map.to_unconstrained(osc, osc.params, keys).items()}
     x0s = jnp.asarray(opt.initial_states(osc, 3, seed=1))
-    out = {mode: opt._compiled(opt._system_key(osc), OSC_HORIZON, keys, mode)[1](u0, {}, x0s, 0.1)
+    out = {mode: opt._compiled(osc, OSC_HORIZON, keys, mode)[1](u0, {}, x0s, 0.1)
            for mode in ("fd", "reverse")}
     assert float(out["fd"][0]) == pytest.approx(float(out["reverse"][0]), rel=1e-12)
     for key in keys:
@@ -163,7 +164,7 @@ def test_non_finite_step_is_rejected_and_not_applied(osc, what):
     assert h[2]["reason"] == f"rejected: {'gradient' if what == 'grad' else 'loss'} not finite"
     # Nothing was applied: the next proposal starts from iteration 1's point with
     # Adam's unchanged update halved, u3 - u1 = (u2 - u1) / 2 in the box-mapped space.
-    u = [opt.to_unconstrained(osc, h[i]["params"], ["omega", "zeta"]) for i in (1, 2, 3)]
+    u = [box_map.to_unconstrained(osc, h[i]["params"], ["omega", "zeta"]) for i in (1, 2, 3)]
     for key in ("omega", "zeta"):
         np.testing.assert_allclose(u[2][key] - u[0][key], 0.5 * (u[1][key] - u[0][key]), rtol=1e-7)
     assert np.isfinite(result.optimized.loss) and result.status == "improved"
@@ -180,10 +181,22 @@ def test_should_stop_ends_early(osc):
     assert len(result.history) == 1
 
 
+def test_tasks_live_with_their_systems(osc):
+    assert systems.task_names() == ["manipulator", "oscillator", "quadruped", "vanderpol"]
+    for name in systems.task_names():
+        system = systems.get(name)
+        assert system.task.start_spread.shape == (system.tangent_dim,)
+        assert opt.default_weight(system) == system.task.robustness_weight > 0
+    # identity equality and hash: compile caches keyed on a system never mix two systems
+    twin = dataclasses.replace(osc)
+    assert twin != osc and twin == twin and len({osc, twin, osc}) == 2
+
+
 def test_bad_arguments(osc):
     with pytest.raises(systems.ParameterError, match="keys"):
         opt.optimize(osc, iterations=1, learning_rate=0.1, keys=["nope"], horizon_steps=10)
-    with pytest.raises(ValueError, match="no optimisation task"):
+    with pytest.raises(opt.NoTaskError, match="no optimisation task for system 'lorenz'; systems with one: "
+                                            "manipulator, oscillator, quadruped, vanderpol"):
         opt.evaluate(systems.get("lorenz"))
 
 
@@ -219,23 +232,12 @@ def arm():
     return systems.get("manipulator")
 
 
-def test_arm_end_effector_matches_mujoco_site(arm):
-    params = {"L": np.array([0.8, 0.4]), "m": np.array([0.5, 0.5])}
-    model = arm.robot.mj_model_for({**arm.params, **params})
-    data = mujoco.MjData(model)
-    for q in ([0.3, -1.1], [2.0, 0.5], [-0.7, 2.9]):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        ee = opt.arm_end_effector(jnp.array([*q, 0.0, 0.0]), params)
-        np.testing.assert_allclose(ee, data.site("ee").xpos[:2], atol=1e-12)
-
-
 def test_arm_gradient_matches_central_differences(arm):
     """d loss / d u (all 10 box-mapped parameters) vs central differences, rel. err ≤ 1e-4."""
     keys = tuple(sorted(arm.params))
-    _, value_and_grad = opt._compiled(opt._system_key(arm), ARM_HORIZON, keys, "forward")
+    _, value_and_grad = opt._compiled(arm, ARM_HORIZON, keys, "forward")
     x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
-    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, arm.params, keys).items()}
+    u0 = {k: jnp.asarray(v) for k, v in box_map.to_unconstrained(arm, arm.params, keys).items()}
     weight = opt.default_weight(arm)
     loss, aux, grad = value_and_grad(u0, {}, x0s, weight)
     assert np.isfinite(float(loss)) and float(aux["robustness"]) < 0
@@ -265,8 +267,8 @@ def test_arm_short_codesign_improves_and_stays_feasible(arm):
 def test_arm_reverse_mode_matches_forward_mode(arm):
     keys = tuple(sorted(arm.params))
     x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
-    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, arm.params, keys).items()}
-    grads = [opt._compiled(opt._system_key(arm), ARM_HORIZON, keys, mode)[1](
+    u0 = {k: jnp.asarray(v) for k, v in box_map.to_unconstrained(arm, arm.params, keys).items()}
+    grads = [opt._compiled(arm, ARM_HORIZON, keys, mode)[1](
         u0, {}, x0s, opt.default_weight(arm))[2] for mode in ("forward", "reverse")]
     for key in keys:
         np.testing.assert_allclose(grads[1][key], grads[0][key], rtol=1e-8)

@@ -55,6 +55,22 @@ def test_arm_kinematics_round_trip():
                                atol=1e-12)
 
 
+def test_arm_end_effector_matches_mujoco_site():
+    """`end_effector` (the task's kinematics), one state and a batch, against MuJoCo's ``ee`` site."""
+    arm = systems.get("manipulator")
+    params = {"L": np.array([0.8, 0.4]), "m": np.array([0.5, 0.5])}
+    model = arm.robot.mj_model_for({**arm.params, **params})
+    data = mujoco.MjData(model)
+    qs = np.array([[0.3, -1.1], [2.0, 0.5], [-0.7, 2.9]])
+    batch = manipulator.end_effector(jnp.asarray(qs), params["L"])
+    for q, ee_batch in zip(qs, batch):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_allclose(manipulator.end_effector(jnp.asarray(q), params["L"]), data.site("ee").xpos[:2],
+                                   atol=1e-12)
+        np.testing.assert_allclose(ee_batch, data.site("ee").xpos[:2], atol=1e-12)
+
+
 def test_arm_controller_is_zero_at_target_posture():
     """At q = q_ref, v = 0 the end effector is at x_ref, so every term vanishes."""
     p = _jparams(manipulator.DEFAULT_PARAMS)

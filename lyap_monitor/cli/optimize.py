@@ -21,15 +21,6 @@ from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args, \
     to_jsonable
 
-# Per-system CLI defaults: iterations, Adam learning rate, starts.
-DEFAULTS = {
-    "manipulator": {"iterations": 30, "learning_rate": 0.2, "n_starts": 1},
-    "quadruped": {"iterations": 15, "learning_rate": 0.05, "n_starts": 1},
-    "oscillator": {"iterations": 30, "learning_rate": 0.1, "n_starts": 1},
-    "vanderpol": {"iterations": 30, "learning_rate": 0.1, "n_starts": 1},
-}
-# A user's robot (--model) under joint PD: the gains Kp, Kd regulating to the spec's posture.
-MODEL_DEFAULTS = {"iterations": 20, "learning_rate": 0.1, "n_starts": 1}
 N_FIGURE_TRAJECTORIES = 100
 
 
@@ -39,12 +30,12 @@ def add_parser(sub) -> None:
                                    "rollout (see lyap_monitor.optimize). The quadruped's full 10-s loss "
                                    "needs a GPU; on a small CPU pass a short --horizon-steps.")
     p.add_argument("system", nargs="?", default=None,
-                   help=f"one of: {', '.join(opt.TASKS)} (or --model with a joint-PD --controller)")
+                   help="a registered system with an optimisation task (System.task), or give --model")
     add_model_arguments(p)
-    p.add_argument("--iterations", type=int, default=None, help="Adam iterations (default: per system)")
-    p.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default: per system)")
+    p.add_argument("--iterations", type=int, default=None, help="Adam iterations (default: the task's)")
+    p.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default: the task's)")
     p.add_argument("--horizon-steps", type=int, default=None, help="rollout length (default: the system's)")
-    p.add_argument("--n-starts", type=int, default=None, help="initial states in the loss (x0 + random)")
+    p.add_argument("--n-starts", type=int, default=1, help="initial states in the loss (x0 + random)")
     p.add_argument("--robustness-weight", type=float, default=None,
                    help="w [s] in loss = cost + w * L_lambda[1/s] (default: the task's)")
     p.add_argument("--keys", default=None, help="comma-separated parameters to optimise (default: all)")
@@ -121,19 +112,16 @@ def run(args) -> int:
         raise UsageError("give either a system name or --model FILE --controller SPEC")
     if args.model is not None:
         system = system_from_args(args)
-        if system.robot.regulation is None:
+        if system.task is None:
             raise UsageError(f"optimising {system.name} needs a --controller spec with joint PD gains "
                              "(joints, posture, kp, kd): they are the parameters optimised")
-        defaults = MODEL_DEFAULTS
     else:
-        if args.system not in opt.TASKS:
-            raise UsageError(f"no optimisation task for {args.system!r}; choose one of {', '.join(opt.TASKS)}")
         system = load_system(args.system)
-        defaults = DEFAULTS[args.system]
+    task = opt.task_of(system)
     params0 = load_params(system, args.params)
-    iterations = defaults["iterations"] if args.iterations is None else args.iterations
-    lr = defaults["learning_rate"] if args.learning_rate is None else args.learning_rate
-    n_starts = defaults["n_starts"] if args.n_starts is None else args.n_starts
+    iterations = task.iterations if args.iterations is None else args.iterations
+    lr = task.learning_rate if args.learning_rate is None else args.learning_rate
+    n_starts = args.n_starts
     keys = None if args.keys is None else [k.strip() for k in args.keys.split(",") if k.strip()]
     if iterations < 0 or not lr > 0 or n_starts < 1:
         raise UsageError("need --iterations >= 0, --learning-rate > 0 and --n-starts >= 1")

@@ -20,6 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lyap_monitor import optimize as opt  # noqa: E402
+from lyap_monitor.systems import manipulator, quadruped  # noqa: E402
 
 # Half-widths of the random starts of the manipulator figures: joint angles
 # ±π/2 rad and joint velocities ±2 rad/s around system.x0.
@@ -74,10 +75,10 @@ def arm_figures(system, result, out: pathlib.Path, seed: int, n: int) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 5), sharex=True, sharey=True)
     for ax, (label, tr) in zip(axes, trajs.items()):
-        ee = np.asarray(opt.arm_end_effector(tr, evs[label].params))
+        ee = np.asarray(manipulator.end_effector(tr[..., :2], evs[label].params["L"]))
         ax.plot(ee[:, :, 0].T, ee[:, :, 1].T, color="C0", lw=0.4, alpha=0.5)
         ax.plot(ee[:, -1, 0], ee[:, -1, 1], "k.", ms=3)
-        ax.plot(*opt.MANIPULATOR_TARGET, "r*", ms=14, label="x_ref")
+        ax.plot(*manipulator.X_REF, "r*", ms=14, label="x_ref")
         ax.set_aspect("equal")
         ax.set_title(f"{label}: cost = {evs[label].cost:.3g} m²")
         ax.set_xlabel("x [m]")
@@ -95,10 +96,11 @@ def gait_figure(system, result, out: pathlib.Path) -> None:
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     for label, ev, color in (("nominal", result.nominal, "C0"), ("optimized", result.optimized, "C1")):
         tr = opt.simulate(system, ev.params, np.asarray(system.x0)[None], steps)[0]
-        ax1.plot(t, tr[:, 1], color=color, label=label)
-        ax2.plot(t, tr[:, 2], color=color, label=label)
-    ax1.plot(t, opt.QUADRUPED_SPEED * t + system.x0[1], "k:", label="0.4 m/s")
-    ax2.axhline(opt.QUADRUPED_HEIGHT, color="k", ls=":", label="0.3 m")
+        ax1.plot(t, tr[:, quadruped.BASE_Y], color=color, label=label)
+        ax2.plot(t, tr[:, quadruped.BASE_Z], color=color, label=label)
+    ax1.plot(t, quadruped.TARGET_SPEED * t + system.x0[quadruped.BASE_Y], "k:",
+             label=f"{quadruped.TARGET_SPEED:g} m/s")
+    ax2.axhline(quadruped.TARGET_HEIGHT, color="k", ls=":", label=f"{quadruped.TARGET_HEIGHT:g} m")
     ax1.set_ylabel("base y [m]")
     ax2.set_ylabel("base height z [m]")
     ax2.set_xlabel("t [s]")

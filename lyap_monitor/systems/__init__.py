@@ -10,7 +10,7 @@ import functools
 import importlib
 
 from lyap_monitor.errors import UserError
-from lyap_monitor.systems.base import ParameterError, ParamSpec, System, validate_params
+from lyap_monitor.systems.base import ParameterError, ParamSpec, System, Task, validate_params
 
 
 class UnknownSystemError(UserError):
@@ -43,6 +43,11 @@ def robot_names() -> list[str]:
     return sorted(n for n, (_, _, robot) in _REGISTRY.items() if robot)
 
 
+def task_names() -> list[str]:
+    """Names of the systems that define an optimisation `Task` (builds every system once)."""
+    return [n for n in names() if get(n).task is not None]
+
+
 @functools.cache
 def get(name: str) -> System:
     """The `System` registered as ``name`` (built once per process).
@@ -56,5 +61,5 @@ def get(name: str) -> System:
     return getattr(importlib.import_module(module), factory)()
 
 
-__all__ = ["System", "ParamSpec", "ParameterError", "UnknownSystemError", "validate_params",
-           "get", "names", "robot_names", "register"]
+__all__ = ["System", "ParamSpec", "ParameterError", "Task", "UnknownSystemError", "validate_params",
+           "get", "names", "robot_names", "task_names", "register"]

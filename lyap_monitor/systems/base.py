@@ -2,7 +2,9 @@
 
 Every built-in system, plain JAX or MJX robot, is one immutable `System`.
 The numerical core only needs `step`, `retract`, `difference`, `dt` and
-`tangent_dim`; the rest is metadata for the CLI, the nodes and the tests.
+`tangent_dim`; the rest is metadata for the CLI, the nodes and the tests,
+and an optional `Task` (what ``lyap optimize`` minimises for this system).
+A `System` compares and hashes by identity, so compile caches can key on it.
 
 State conventions
 -----------------
@@ -62,7 +64,45 @@ class ParamSpec:
     kind: str = "gain"
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
+class Task:
+    """The system-specific part of the co-optimisation loss (`lyap_monitor.optimize`).
+
+    Attributes:
+      cost: ``(x0 (n,), states (N, n) = x_1..x_N, params, dt) -> (cost, metrics)``,
+        a scalar and a dict of scalar diagnostics (e.g. mean velocity), for one
+        rollout; the loss averages both over the starts.  Pure JAX.
+      description: one line stating the cost and its unit.
+      robustness_weight: default ``w`` in seconds (loss = cost + w · L_λ[1/s]).
+      start_spread: ``(tangent_dim,)`` half-widths of the uniform tangent
+        perturbation of ``x0`` that gives the random initial states.
+      gradient: ``"reverse"``, ``"forward"`` or ``"fd"`` (see `lyap_monitor.optimize`).
+      iterations, learning_rate: the defaults of ``lyap optimize`` (Adam
+        iterations and step size on the box-mapped parameters).
+      horizon_steps: default rollout length (``None``: ``System.default_steps``).
+      batch: ``"vmap"``, ``"map"`` or ``"auto"`` over starts and FD
+        perturbations (`lyap_monitor.parallel.batch_mode`).
+      check_resolution: reject proposals with unresolved steps; off for
+        contact models, whose impacts are legitimately near-singular.
+      fd_step: central-difference step in the unconstrained variable for
+        ``gradient="fd"`` (about a relative change of the parameter near its
+        lower bound).
+    """
+
+    cost: Callable
+    description: str
+    robustness_weight: float
+    start_spread: np.ndarray
+    gradient: str
+    iterations: int
+    learning_rate: float
+    horizon_steps: int | None = None
+    batch: str = "vmap"
+    check_resolution: bool = True
+    fd_step: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class System:
     """An autonomous discrete-time system x_{i+1} = step(x_i, params).
 
@@ -84,6 +124,7 @@ class System:
       state_labels: optional names of the tangent coordinates, ``(tangent_dim,)``.
       robot: optional robot-specific extras (MuJoCo model, joint names, ...),
         defined by the robot modules; ``None`` for plain systems.
+      task: the optimisation `Task`, or ``None`` if the system has none.
     """
 
     name: str
@@ -100,6 +141,7 @@ class System:
     difference: Callable[[jax.Array, jax.Array], jax.Array] = euclidean_difference
     state_labels: tuple[str, ...] = ()
     robot: Any = None
+    task: Task | None = None
 
     @property
     def state_dim(self) -> int:

@@ -63,7 +63,7 @@ import yaml
 
 from lyap_monitor.errors import UserError
 from lyap_monitor.systems import mjx_robot, robot_model
-from lyap_monitor.systems.base import ParamSpec, System
+from lyap_monitor.systems.base import ParamSpec, System, Task
 
 SPEC_KEYS = ("joints", "posture", "kp", "kd", "gravity_compensation", "feedforward", "setpoint", "keyframe",
              "base_body", "substeps", "timestep", "hold", "ignore", "joint_prefix", "joint_map")
@@ -255,15 +255,6 @@ class Wire:
     held_start: int
     recovery: Recovery | None
     unrecovered: tuple[str, ...]
-
-
-@dataclasses.dataclass(frozen=True)
-class Regulation:
-    """The PD joints' posture: ``qpos_index (n,)``, ``dof_index (n,)`` (into qpos/qvel), ``posture (n,)``."""
-
-    qpos_index: np.ndarray
-    dof_index: np.ndarray
-    posture: np.ndarray
 
 
 # ---------------------------------------------------------------------------
@@ -491,8 +482,28 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
         joint_names=tuple(jname[j] for j in wire_joints), base_body=base_body, substeps=spec.substeps,
         has_clock=False, controller=controller, mj_model_for=hardware.mj_model_for,
         mjx_model_for=hardware.mjx_model_for, x0=x0, params=params, param_specs=specs, default_steps=1000,
-        n_held=layout.n_held, wire=wire, notes=tuple(notes),
-        regulation=Regulation(pd_qpos, pd_dof, np.array(spec.posture)) if spec.pd else None)
+        task=_posture_task(pd_qpos, pd_dof, spec.posture, nv, layout.tangent_dim) if spec.pd else None,
+        n_held=layout.n_held, wire=wire, notes=tuple(notes))
+
+
+def _posture_task(qpos_index, dof_index, posture, nv: int, tangent_dim: int) -> Task:
+    """Optimisation task of a PD spec: regulation of the PD joints to the posture (``lyap optimize --model``).
+
+    Cost: time-averaged ``Σ_j (q_j − posture_j)²`` [rad²]; default ``w = 1e-3`` s;
+    random starts ±0.05 rad, ±0.1 rad/s on the PD joints; forward-mode
+    gradient (few gains, any solver setting); no resolution check (contacts).
+    """
+    qpos_j, posture_j = jnp.asarray(qpos_index), jnp.asarray(posture)
+
+    def cost(x0, states, params, dt):
+        return jnp.mean(jnp.sum((states[:, qpos_j] - posture_j) ** 2, axis=1)), {}
+
+    spread = np.zeros(tangent_dim)
+    spread[dof_index] = 0.05
+    spread[nv + np.asarray(dof_index)] = 0.1
+    return Task(cost=cost, description="time-averaged squared distance of the PD joints to the posture [rad^2]",
+                robustness_weight=1e-3, start_spread=spread, gradient="forward", iterations=20,
+                learning_rate=0.1, batch="auto", check_resolution=False)
 
 
 def load(model: str | pathlib.Path, controller: str | pathlib.Path | None = None, *,

@@ -32,6 +32,13 @@ every field they change (see its docstring); `compile_model` builds the same
 model with MuJoCo's compiler (used for ``mj_model_for`` and in the tests).
 
 State x = (q1, q2, q̇1, q̇2); tangent_dim = 4.
+
+Optimisation task (`TASK`)
+--------------------------
+Cost: time-averaged squared end-effector distance to x_ref,
+``mean_{s,i=1..N} |x_ee(q_i) − x_ref|²`` [m²], with the current link lengths.
+Default ``w = dt = 1e-3`` s: the loss adds L_λ per step, the unit of the
+paper's Table.  Random starts: q and q̇ uniform within ±1 rad, ±1 rad/s.
 """
 from __future__ import annotations
 
@@ -44,7 +51,7 @@ import numpy as np
 from lyap_monitor._mjx import mjx
 
 from lyap_monitor.systems import mjx_robot
-from lyap_monitor.systems.base import ParamSpec, System
+from lyap_monitor.systems.base import ParamSpec, System, Task
 
 X_REF = (0.7, 0.7)  # Cartesian target [m]
 GYRATION_RADIUS = 0.01  # [m], regularising inertia m r² of each point mass
@@ -74,14 +81,24 @@ PARAM_SPECS = {
 UNUSED_DERIVED_FIELDS = ("body_invweight0", "dof_invweight0", "dof_M0", "actuator_acc0", "stat")
 
 
+def end_effector(q, L):
+    """End-effector position (..., 2) [m] of joint angles ``q (..., 2)`` [rad], link lengths ``L (2,)``.
+
+    ``(L1 cos q1 + L2 cos(q1+q2), L1 sin q1 + L2 sin(q1+q2))`` in the arm's
+    x-y plane (hinges about +z, q = 0 along +x, site ``ee`` at the end of link 2).
+    """
+    q1, q12 = q[..., 0], q[..., 0] + q[..., 1]
+    return jnp.stack([L[0] * jnp.cos(q1) + L[1] * jnp.cos(q12),
+                      L[0] * jnp.sin(q1) + L[1] * jnp.sin(q12)], axis=-1)
+
+
 def forward_kinematics(q, L):
     """End-effector position (2,) [m] and its Jacobian (2, 2) [m/rad]."""
     c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
     c12, s12 = jnp.cos(q[0] + q[1]), jnp.sin(q[0] + q[1])
-    x_ee = jnp.stack([L[0] * c1 + L[1] * c12, L[0] * s1 + L[1] * s12])
     jac = jnp.array([[-L[0] * s1 - L[1] * s12, -L[1] * s12],
                      [L[0] * c1 + L[1] * c12, L[1] * c12]])
-    return x_ee, jac
+    return end_effector(q, L), jac
 
 
 def inverse_kinematics(target, L):
@@ -102,6 +119,18 @@ def controller(x, params):
     x_ee, jac = forward_kinematics(q, L)
     return (-params["Kp"] * (q - q_ref) - params["Kd"] * v
             - jac.T @ (params["Kc"] * (x_ee - target)))
+
+
+def task_cost(x0, states, params, dt):
+    """``(mean squared distance to X_REF [m²], {"final_error": last distance [m]})`` of ``states (N, 4)``."""
+    err2 = jnp.sum((end_effector(states[:, :2], params["L"]) - jnp.asarray(X_REF)) ** 2, axis=1)
+    return jnp.mean(err2), {"final_error": jnp.sqrt(err2[-1])}
+
+
+TASK = Task(
+    cost=task_cost,
+    description=f"time-averaged squared end-effector distance to x_ref=({X_REF[0]:g}, {X_REF[1]:g}) m [m^2]",
+    robustness_weight=1e-3, start_spread=np.ones(4), gradient="reverse", iterations=30, learning_rate=0.2)
 
 
 @functools.cache
@@ -177,4 +206,4 @@ def make() -> System:
         summary="planar 2-link arm, joint PD + Cartesian stiffness to (0.7, 0.7) m, dt=1e-3 s",
         mj_model=mj_model, joint_names=("q1", "q2"), base_body=None, substeps=1, has_clock=False,
         controller=controller, mj_model_for=compile_model, mjx_model_for=mjx_model_for,
-        x0=np.zeros(4), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=2000)
+        x0=np.zeros(4), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=2000, task=TASK)

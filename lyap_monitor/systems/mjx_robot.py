@@ -59,7 +59,7 @@ import numpy as np
 from lyap_monitor._mjx import mjx
 
 from lyap_monitor.errors import UserError
-from lyap_monitor.systems.base import ParamSpec, System
+from lyap_monitor.systems.base import ParamSpec, System, Task
 
 
 _SMALL_ANGLE2 = 1e-12  # squared angle [rad²] below which series expansions are used
@@ -266,8 +266,6 @@ class RobotInfo:
         for a user's model; ``None`` for the built-in robots (names as in the model,
         every non-free joint on the wire).
       notes: one-line remarks for the user about the model (dropped meshes, ...).
-      regulation: a user model's PD posture (`lyap_monitor.systems.closed_loop.Regulation`),
-        the target of its optimisation task; ``None`` otherwise.
     """
 
     mj_model: mujoco.MjModel
@@ -288,7 +286,6 @@ class RobotInfo:
     hardware_keys: tuple[str, ...]
     wire: Any = None
     notes: tuple[str, ...] = ()
-    regulation: Any = None
     _controller_jit: Callable = dataclasses.field(repr=False, compare=False, default=None)
 
     @property
@@ -427,9 +424,9 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
 def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_names: tuple[str, ...],
                 base_body: str | None, substeps: int, has_clock: bool, controller: Controller,
                 mj_model_for, mjx_model_for, x0: np.ndarray, params: dict, param_specs: dict[str, ParamSpec],
-                default_steps: int, default_transient: int = 0, n_held: int = 0, wire: Any = None,
-                notes: tuple[str, ...] = (), regulation: Any = None) -> System:
-    """Assemble the `System` (with a `RobotInfo` in ``robot``) of one robot.
+                default_steps: int, default_transient: int = 0, task: Task | None = None, n_held: int = 0,
+                wire: Any = None, notes: tuple[str, ...] = ()) -> System:
+    """Assemble the `System` (with a `RobotInfo` in ``robot``, and its optimisation ``task``) of one robot.
 
     The MJX step is built on its first call (`LazyStep`); ``mjx_model_for`` is
     not called before.
@@ -442,7 +439,7 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
         timestep=timestep, substeps=int(substeps), has_clock=has_clock, layout=layout,
         controller=controller, mj_model_for=mj_model_for, mjx_model_for=mjx_model_for,
         hardware_keys=tuple(k for k, s in param_specs.items() if s.kind == "hardware"),
-        wire=wire, notes=tuple(notes), regulation=regulation, _controller_jit=jax.jit(controller))
+        wire=wire, notes=tuple(notes), _controller_jit=jax.jit(controller))
     step = LazyStep(lambda: make_step(mj_model=mj_model, layout=layout, controller=controller,
                                       mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep))
     retract, difference = make_tangent_ops(layout)
@@ -451,9 +448,7 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
         name=name, summary=summary, dt=info.dt, step=step, x0=np.asarray(x0, np.float64),
         params={k: np.asarray(v, np.float64) for k, v in params.items()}, param_specs=param_specs,
         tangent_dim=layout.tangent_dim, default_steps=default_steps, default_transient=default_transient,
-        retract=retract, difference=difference, state_labels=labels, robot=info)
-
-
+        retract=retract, difference=difference, state_labels=labels, robot=info, task=task)
 
 def tangent_labels(model: mujoco.MjModel) -> tuple[str, ...]:
     """Names of the 2 nv + na tangent coordinates: ``dq:<dof>``, ``dv:<dof>``, then ``da:<actuator>``."""

@@ -8,6 +8,10 @@ Each factory returns a `System` whose ``step(x, params)`` is a pure JAX map.
 | lorenz      | RK4, σ=10, ρ=28, β=8/3                | 0.01 s  | (0.9056, 0, −14.5723) s⁻¹      |
 | logistic    | x → r x (1 − x), r=4                  | 1 step  | ln 2 per step                  |
 | oscillator  | exact flow of ẍ + 2ζωẋ + ω²x = 0      | 0.01 s  | (−ζω, −ζω) s⁻¹ (underdamped)   |
+
+vanderpol and oscillator carry the optimisation task `REGULATION`: the
+time-averaged squared state norm ``mean_i |x_i|²`` (regulation to the
+origin), default ``w = 0.1`` s, random starts within ±0.5 of x0.
 """
 from __future__ import annotations
 
@@ -15,11 +19,21 @@ import jax.numpy as jnp
 import jax.scipy.linalg
 import numpy as np
 
-from lyap_monitor.systems.base import ParamSpec, System
+from lyap_monitor.systems.base import ParamSpec, System, Task
 
 
 def _scalar(value: float) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
+
+
+def regulation_cost(x0, states, params, dt):
+    """``(mean_i |x_i|², {})`` of ``states (N, n)``: regulation to the origin."""
+    return jnp.mean(jnp.sum(states ** 2, axis=1)), {}
+
+
+REGULATION = Task(
+    cost=regulation_cost, description="time-averaged squared state norm |x|^2 (regulation to the origin)",
+    robustness_weight=0.1, start_spread=np.full(2, 0.5), gradient="reverse", iterations=30, learning_rate=0.1)
 
 
 def vanderpol_step(x, params, dt: float = 1e-3):
@@ -42,6 +56,7 @@ def vanderpol() -> System:
         tangent_dim=2,
         default_steps=100_000,
         state_labels=("q", "qdot"),
+        task=REGULATION,
     )
 
 
@@ -133,4 +148,5 @@ def damped_oscillator() -> System:
         tangent_dim=2,
         default_steps=100_000,
         state_labels=("q", "qdot"),
+        task=REGULATION,
     )

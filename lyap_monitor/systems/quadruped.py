@@ -32,6 +32,17 @@ kp = 60 N·m/rad, kd = 1.5 N·m·s/rad.  Measured over the default 10 s: it
 crawls forward along +y at 0.177 m/s (between 2 s and 10 s) with the base at
 0.344 m on average and 0.18 m of sideways drift (test/test_robots.py).
 Initial state: base at 0.36 m, joints at the nominal posture, at rest, t = 0.
+
+Optimisation task (`make_task`)
+-------------------------------
+Cost ``100 · [(v̄_y − 0.4)² + mean_i (z_i − 0.3)²]`` with ``v̄_y`` the mean
+forward velocity over the rollout (base displacement along +y / duration,
+m/s) and ``z_i`` the base height [m]: the squared errors in units of 0.1 m/s
+and 0.1 m (dimensionless).  Default ``w = dt = 0.01`` s: L_λ per step, as
+for the arm.  (With unit weights and L_λ per second, −700 s⁻¹ at the
+baseline, the task terms, ~0.08, would not count.)  Smoothed finite-difference
+gradient (docs/design.md#smoothed-gradients-over-contact); random starts
+within ±0.05 rad and ±0.1 rad/s on the joints, the base untouched.
 """
 from __future__ import annotations
 
@@ -41,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lyap_monitor.systems import mjx_robot
-from lyap_monitor.systems.base import ParamSpec, System
+from lyap_monitor.systems.base import ParamSpec, System, Task
 
 ASSET = "quadruped.xml"
 LEGS = ("FL", "FR", "RL", "RR")
@@ -52,6 +63,18 @@ Q_NOM = np.tile([HFE_NOM, KFE_NOM], 4)
 DELTA_MASK = np.repeat([1.0, 0.0, 0.0, 1.0], 2)
 HFE_MASK = np.tile([1.0, 0.0], 4)
 BASE_HEIGHT0 = 0.36  # [m]
+SUBSTEPS = 5  # MuJoCo timesteps per control period
+
+# State layout, free joint first: x = (qpos (NQ,), qvel (NV,), t).
+NQ, NV = 15, 14
+BASE_Y, BASE_Z = 1, 2                # base position along +y and height, entries of qpos [m]
+JOINT_QPOS = slice(7, NQ)            # joint angles in x [rad], JOINT_NAMES order
+JOINT_DOF = slice(6, NV)             # joint dofs in qvel (and in each half of the tangent space)
+JOINT_QVEL = slice(NQ + JOINT_DOF.start, NQ + JOINT_DOF.stop)  # joint velocities in x [rad/s]
+
+TARGET_SPEED = 0.4   # m/s along +y
+TARGET_HEIGHT = 0.3  # m
+COST_SCALE = 100.0   # 1 / (0.1 m/s)², 1 / (0.1 m)²
 
 DEFAULT_PARAMS = {
     "A0": np.asarray(0.3), "A1": np.asarray(0.3),
@@ -86,9 +109,36 @@ def reference(t, params):
 
 def controller(x, params):
     """Joint torques (8,) [N·m]: PD tracking of `reference` at the clock x[-1]."""
-    q, v, t = x[7:15], x[15 + 6:15 + 14], x[-1]
+    q, v, t = x[JOINT_QPOS], x[JOINT_QVEL], x[-1]
     q_ref, v_ref = reference(t, params)
     return params["kp"] * (q_ref - q) + params["kd"] * (v_ref - v)
+
+
+def task_cost(x0, states, params, dt):
+    """The task cost (module docstring) of a rollout ``states (N, NQ + NV + 1)`` from ``x0``, and its metrics."""
+    duration = states.shape[0] * dt
+    speed = (states[-1, BASE_Y] - x0[BASE_Y]) / duration
+    height = states[:, BASE_Z]
+    cost = COST_SCALE * ((speed - TARGET_SPEED) ** 2 + jnp.mean((height - TARGET_HEIGHT) ** 2))
+    return cost, {"mean_velocity": speed, "mean_height": jnp.mean(height), "min_height": jnp.min(height)}
+
+
+def start_spread() -> np.ndarray:
+    """``(2 NV,)`` half-widths: ±0.05 rad on the joint angles, ±0.1 rad/s on their velocities, base 0."""
+    spread = np.zeros(2 * NV)
+    spread[JOINT_DOF] = 0.05
+    spread[NV + JOINT_DOF.start:NV + JOINT_DOF.stop] = 0.1
+    return spread
+
+
+def make_task(dt: float) -> Task:
+    """The quadruped's `Task` (module docstring) for ``dt`` seconds per step."""
+    return Task(
+        cost=task_cost,
+        description="100 * [(mean forward velocity - 0.4 m/s)^2 + mean (base height - 0.3 m)^2]"
+                    " (errors in units of 0.1 m/s and 0.1 m)",
+        robustness_weight=dt, start_spread=start_spread(), gradient="fd", iterations=15, learning_rate=0.05,
+        batch="auto", check_resolution=False)
 
 
 @functools.cache
@@ -100,14 +150,17 @@ def _models() -> mjx_robot.FixedHardware:
 def initial_state() -> np.ndarray:
     """x0 (30,): base at ``BASE_HEIGHT0``, upright, joints at ``Q_NOM``, at rest, t = 0."""
     qpos = np.concatenate([[0.0, 0.0, BASE_HEIGHT0, 1.0, 0.0, 0.0, 0.0], Q_NOM])
-    return np.concatenate([qpos, np.zeros(14), [0.0]])
+    return np.concatenate([qpos, np.zeros(NV), [0.0]])
 
 
 def make() -> System:
     """The quadruped `System` (see the module docstring)."""
+    mj_model = _models().mj_model
+    assert (mj_model.nq, mj_model.nv) == (NQ, NV), "the state layout constants do not match the MJCF"
     return mjx_robot.build_robot(
         name="quadruped",
         summary="quadruped (8 joints + free base), sinusoidal trot along +y, dt=10 ms (2 ms x 5)",
-        mj_model=_models().mj_model, joint_names=JOINT_NAMES, base_body="base", substeps=5, has_clock=True,
+        mj_model=mj_model, joint_names=JOINT_NAMES, base_body="base", substeps=SUBSTEPS, has_clock=True,
         controller=controller, mj_model_for=_models().mj_model_for, mjx_model_for=_models().mjx_model_for,
-        x0=initial_state(), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=1000)
+        x0=initial_state(), params=DEFAULT_PARAMS, param_specs=PARAM_SPECS, default_steps=1000,
+        task=make_task(float(mj_model.opt.timestep) * SUBSTEPS))
