@@ -24,7 +24,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 LINE = re.compile(r"^(?:\[ *[0-9.]+ s\] )?spectrum \[1/s\] \[(?P<values>[^\]]*)\]  L_lambda (?P<sum>[-+0-9.e]+) 1/s  "
                   r"(?P<level>OK|WARN|ERROR|STALE): ", re.M)
 STAGES = ["baseline", "push", "Kd x2", "Kd x0.01", "NaN refused", "nominal"]
-CONFIG = yaml.safe_load((REPO / "config" / "manipulator.yaml").read_text())["monitor"]["ros__parameters"]
+CONFIG = next(v["ros__parameters"] for k, v in yaml.safe_load((REPO / "config" / "manipulator.yaml").read_text()).items()
+              if k.split("/")[-1] == "monitor")  # the key may carry a namespace pattern (/**/monitor)
 WINDOW_S = CONFIG["window"] * 1e-3  # the arm's dt is 1 ms
 # A stage's window is "settled" when it ends 1.5 windows after the stage's event: one window to hold
 # only states after the change, half a window for the monitor to adopt the simulator's new gains
