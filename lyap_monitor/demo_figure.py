@@ -124,6 +124,7 @@ def plot(path: pathlib.Path, record: Record) -> None:
     windows = record.windows
     t = np.array([w.t for w in windows])
     L = np.array([w.robustness for w in windows])
+
     th = record.thresholds
     t_end = float(t[-1]) if t.size else 1.0
     fig, (ax_st, ax_l, ax_lev, ax_s) = plt.subplots(
@@ -152,7 +153,7 @@ def plot(path: pathlib.Path, record: Record) -> None:
     lo = min(float(L.min()) if L.size else -1.0, th["warn_robustness"])
     span = max(th["error_robustness"], float(L.max()) if L.size else 0.0) - lo
     top = max(th["error_robustness"], float(L.max()) if L.size else 0.0) + 0.12 * span
-    ax_l.plot(t, L, color="black", lw=1.8, label="window $L_\\lambda$", zorder=3)
+    ax_l.plot(*_broken(t, L), color="black", lw=1.8, label="window $L_\\lambda$", zorder=3)
     ax_l.axhspan(th["error_robustness"], top, color=LEVEL_COLOURS["ERROR"], alpha=0.15, lw=0)
     ax_l.axhspan(th["warn_robustness"], th["error_robustness"], color=LEVEL_COLOURS["WARN"], alpha=0.35, lw=0)
     ax_l.axhline(th["warn_robustness"], color=LEVEL_COLOURS["WARN"], ls="--", lw=1.2,
@@ -164,8 +165,9 @@ def plot(path: pathlib.Path, record: Record) -> None:
     ax_l.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
 
     # The level /diagnostics reported for each window.
-    for i, w in enumerate(windows):
-        end = windows[i + 1].t if i + 1 < len(windows) else w.t
+    spacing = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    for i, w in enumerate(windows):  # up to the next window, or 3 spacings into a gap
+        end = min(windows[i + 1].t, w.t + 3 * spacing) if i + 1 < len(windows) else w.t
         ax_lev.axvspan(w.t, end, color=LEVEL_COLOURS.get(w.level, "white"), lw=0)
     ax_lev.set_yticks([])
     ax_lev.set_ylabel("level", rotation=0, ha="right", va="center")
@@ -179,7 +181,7 @@ def plot(path: pathlib.Path, record: Record) -> None:
     spectra = np.array([list(w.spectrum) + [np.nan] * (d - len(w.spectrum)) for w in windows]).reshape(-1, d)
     colours = plt.cm.viridis(np.linspace(0.0, 0.85, max(d, 1)))
     for i in range(d):
-        ax_s.plot(t, spectra[:, i], color=colours[i], lw=1.8 if i == 0 else 1.1,
+        ax_s.plot(*_broken(t, spectra[:, i]), color=colours[i], lw=1.8 if i == 0 else 1.1,
                   label=f"$\\lambda_{{{i + 1}}}$" if d <= 8 or i in (0, d - 1) else None)
     ax_s.axhline(th["warn_lambda1"], color=LEVEL_COLOURS["WARN"], ls="--", lw=1.2,
                  label=f"$\\lambda_1$ WARN above {th['warn_lambda1']:g}")
@@ -193,6 +195,18 @@ def plot(path: pathlib.Path, record: Record) -> None:
     fig.subplots_adjust(left=0.09, right=0.84, top=0.94, bottom=0.07)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _broken(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` with a NaN point inside every gap over 3 median spacings, so no line crosses it.
+
+    Such a gap means the monitor published no window for a while (it restarted its window).
+    """
+    steps = np.diff(t)
+    if steps.size == 0:
+        return t, y
+    at = np.flatnonzero(steps > 3 * np.median(steps)) + 1
+    return np.insert(t.astype(float), at, np.nan), np.insert(y.astype(float), at, np.nan)
 
 
 def _band_lines(record: Record, stage: str, summary: StageSummary) -> list[str]:

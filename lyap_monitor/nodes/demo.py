@@ -28,6 +28,7 @@ environment.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import math
 import os
@@ -163,9 +164,12 @@ class Viewer:
     """The demo's node: window rows from the monitor's topics, the simulation time, service calls.
 
     The monitor publishes a window's ``~/window_stamp`` (stamp: its last
-    state), then its ``~/spectrum``, then ``/diagnostics``; a row is made
-    when the diagnostics follow a new spectrum, at the window's end in
-    simulation time [s] since the first full window.  Rows are appended to
+    state), then its ``~/spectrum``, then its ``/diagnostics`` (with a new
+    ``windows_computed``; its 1 Hz repeats are skipped).  Stamps and spectra
+    are paired first in, first out, and each new diagnostics takes the oldest
+    pair, so a backlog in this process's executor (which takes one message per
+    topic in turn) cannot pair a level with a later window.  A row is the
+    window at its end in simulation time [s] since the first full window.  Rows are appended to
     ``rows`` under ``cond``; ``on_row`` prints.  `sim_now` reads the latest
     ``/clock`` on demand (a subscription of depth 1 outside the executor, so
     the 1 kHz clock costs no callbacks).
@@ -180,8 +184,9 @@ class Viewer:
         self.rows: list[demo_figure.Window] = []
         self.stages: list[tuple[float, str]] = [(-math.inf, stage)]  # (start [s], name), by start
         self.t0: float | None = None  # simulation time [s] of the first full window's end
-        self._pending = None
-        self._stamp = None
+        self._stamps: collections.deque[float] = collections.deque(maxlen=100)
+        self._pairs: collections.deque[tuple[float | None, tuple[float, ...]]] = collections.deque(maxlen=100)
+        self._windows_seen = -1
         self.node.create_subscription(Header, "/monitor/window_stamp", self._on_window_stamp, 10)
         self.node.create_subscription(Float64MultiArray, "/monitor/spectrum", self._on_spectrum, 10)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
@@ -223,31 +228,32 @@ class Viewer:
             time.sleep(0.002)
 
     def _on_window_stamp(self, msg) -> None:
-        self._stamp = msg.stamp.sec + msg.stamp.nanosec * 1e-9
+        self._stamps.append(msg.stamp.sec + msg.stamp.nanosec * 1e-9)
 
     def _on_spectrum(self, msg) -> None:
-        self._pending = (self._stamp, tuple(float(v) for v in msg.data))
+        stamp = self._stamps.popleft() if self._stamps else None
+        self._pairs.append((stamp, tuple(float(v) for v in msg.data)))
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
-            if not status.name.startswith("lyap_monitor") or self._pending is None:
+            if not status.name.startswith("lyap_monitor"):
                 continue
+            values = {kv.key: kv.value for kv in status.values}
+            windows = int(values.get("windows_computed", self._windows_seen + 1))
+            if windows <= self._windows_seen or not self._pairs:
+                continue  # the 1 Hz repeat of a status already seen, or no window yet
+            self._windows_seen = windows
+            stamp, spectrum = self._pairs.popleft()
             level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
                 else int(status.level)
             level_name = LEVELS.get(level, "?")
-            if level_name == "STALE":  # a partial window: not an estimate yet
-                self._pending = None
-                continue
-            stamp, spectrum = self._pending
-            if stamp is None:  # no ~/window_stamp heard before this spectrum yet
-                self._pending = None
+            if level_name == "STALE" or stamp is None:  # a partial window, or its stamp was missed
                 continue
             with self.cond:
                 if self.t0 is None:
                     self.t0 = stamp
                 t = stamp - self.t0
                 row = demo_figure.Window(t, self.stage_at(t), spectrum, level_name, status.message)
-                self._pending = None
                 self.rows.append(row)
                 self.cond.notify_all()
             self.on_row(row)
