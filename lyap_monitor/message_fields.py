@@ -181,6 +181,27 @@ def joint_efforts(ctrl: np.ndarray, layout: MessageLayout) -> np.ndarray:
     return layout.effort_matrix @ np.asarray(ctrl, dtype=np.float64)
 
 
+def actuator_efforts(model: mujoco.MjModel, data: mujoco.MjData, x: np.ndarray, ctrl: np.ndarray,
+                     layout: MessageLayout) -> np.ndarray:
+    """Joint efforts ``(n_joints,)`` [N·m or N] the actuators apply at state ``x`` with ``ctrl (nu,)``.
+
+    ``qfrc_actuator`` at each joint's dof, from MuJoCo C (``data`` is scratch):
+    what a simulator should publish as ``JointState.effort`` for servo
+    actuators, whose ``ctrl`` is a setpoint (`joint_efforts` is gear·ctrl,
+    right for motors only).  Inverted by the closed loop's effort recovery.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    nq, nv, na = layout.nq, layout.nv, int(model.na)
+    data.qpos[:], data.qvel[:] = x[:nq], x[nq:nq + nv]
+    if na:
+        data.act[:] = x[nq + nv:nq + nv + na]
+    data.ctrl[:] = ctrl
+    mujoco.mj_fwdPosition(model, data)
+    mujoco.mj_fwdVelocity(model, data)
+    mujoco.mj_fwdActuation(model, data)
+    return data.qfrc_actuator[layout.qvel_index].copy()
+
+
 def odometry_fields(x: np.ndarray, layout: MessageLayout):
     """Base pose and twist of ``x`` in the ROS Odometry convention (module docstring).
 

@@ -329,3 +329,22 @@ def test_prefix_hold_and_ignore_map_messages_onto_the_state(tmp_path):
     assert np.all(x[16:18] == 0) and x[18] == 128.0  # fingers at rest; the gripper's held ctrl
     assert stream.add_joint_state(0, 10**6, names[:-1] + ["other"], list(q) + [0], list(v) + [0]) is None
     assert stream.counters()["rejected_names"] == 1
+
+
+def test_published_actuator_efforts_recover_the_servo_setpoints():
+    """`message_fields.actuator_efforts` (what a simulator publishes) -> the stream recovers ctrl exactly."""
+    from lyap_monitor import message_fields, samples
+    from lyap_monitor.systems import closed_loop
+    system = closed_loop.load(MODELS / "arm6_servo.xml")
+    robot, layout = system.robot, message_fields.layout_for(system)
+    data = mujoco.MjData(robot.mj_model)
+    stream = samples.SampleStream(layout, dt=system.dt, hop=1)
+    rng = np.random.default_rng(1)
+    for k in range(5):
+        x = robot.pack_state(robot.mj_model.key_qpos[0] + rng.normal(0, 0.3, 6), rng.normal(0, 1, 6),
+                             held=rng.normal(0, 1, 6))
+        ctrl = robot.ctrl_numpy(x, system.params)
+        efforts = message_fields.actuator_efforts(robot.mj_model, data, x, ctrl, layout)
+        q, v = message_fields.joint_fields(x, layout)
+        block = stream.add_joint_state(0, k * 2_000_000, layout.wire_names, q, v, efforts)
+        np.testing.assert_allclose(block.states[0], x, rtol=1e-12, atol=1e-12)
