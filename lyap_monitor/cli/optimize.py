@@ -115,6 +115,7 @@ def run(args) -> int:
         if system.task is None:
             raise UsageError(f"optimising {system.name} needs a --controller spec with joint PD gains "
                              "(joints, posture, kp, kd): they are the parameters optimised")
+        system.robot.mjx_model_for(system.params)  # the loss runs on MJX: a model it cannot run stops here
     else:
         system = load_system(args.system)
     task = opt.task_of(system)
