@@ -73,7 +73,7 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     t = result.stamps_ns * 1e-9
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5), layout="constrained")
     d = result.exponents.shape[1]
     if d <= 8:
         ax1.plot(t, result.exponents, lw=1, label=[f"λ{j} (sorted)" for j in range(1, d + 1)])
@@ -82,8 +82,8 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
         cmap = plt.get_cmap("viridis")
         for j in range(d):
             ax1.plot(t, result.exponents[:, j], lw=0.8, color=cmap(j / (d - 1)))
-        bar = fig.colorbar(matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(1, d), cmap), ax=ax1,
-                           pad=0.01)
+        bar = fig.colorbar(matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(1, d), cmap),
+                           ax=(ax1, ax2), pad=0.01, shrink=0.5, anchor=(0.0, 1.0))  # both axes keep one width
         bar.set_label("j (λ_j sorted)", fontsize=8)
     ax1.set_ylabel("window λ_j [1/s]")
     ax1.set_title(title)
@@ -95,7 +95,6 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     for restart in t[1:][np.diff(result.generations) != 0]:
         for ax in (ax1, ax2):
             ax.axvline(restart, color="r", ls=":", lw=0.8)
-    fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

@@ -50,8 +50,9 @@ def add_parser(sub) -> None:
 class ProgressBar:
     """``[#####.....] 5/10 loss=... L=... 1/s`` on one rewritten stderr line."""
 
-    def __init__(self, total: int, stream=sys.stderr, width: int = 30):
-        self.total, self.stream, self.width = total, stream, width
+    def __init__(self, total: int, stream=None, width: int = 30):
+        # sys.stderr read per bar, not bound at import (a replaced or closed stream would be kept)
+        self.total, self.stream, self.width = total, sys.stderr if stream is None else stream, width
         self.start = time.monotonic()
 
     def __call__(self, entry: dict) -> None:
