@@ -128,6 +128,8 @@ def test_analyze_matches_independent_fd(name, tmp_path, capsys):
                                       model.opt.timestep * case["substeps"])
     assert out["tangent_dim"] == 2 * model.nv + model.na
     assert out["sum"] == pytest.approx(robustness, rel=1e-6)
+    print(f"{name}: L_lambda analyze {out['sum']:.9g} vs independent {robustness:.9g} "
+          f"(rel {abs(out['sum'] / robustness - 1):.1e})")
     # single exponents of near-degenerate pairs are not converged after 200 steps; the leading one is
     assert out["exponents"][0] == pytest.approx(lam[0], rel=1e-4, abs=1e-6 * np.abs(lam).max())
 
