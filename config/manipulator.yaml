@@ -1,15 +1,16 @@
 # lyap_monitor settings for the planar 2-link manipulator (dt = 1 ms per step).
-# Load with:  simulator --ros-args --params-file config/manipulator.yaml   (same for monitor, optimizer)
+# Load with:  simulator --ros-args --params-file config/manipulator.yaml   (same for monitor, optimizer;
+# the /**/ keys match the nodes in any namespace)
 # The robot's gains/hardware (L, m, Kp, Kd, Kc) default to the model's nominal values;
 # add them under simulator.ros__parameters as double arrays to override (e.g. Kd: [8.0, 8.0]).
-simulator:
+/**/simulator:
   ros__parameters:
     robot: manipulator
     backend: mjx          # or mujoco (MuJoCo C, same dynamics)
     realtime: true
     rate_hz: 1000.0       # = 1/dt: real time
     perturb_scale: 0.5    # rad/s, std. dev. of a ~/perturb push
-monitor:
+/**/monitor:
   ros__parameters:
     robot: manipulator
     window: 1000          # steps (1 s)
@@ -23,7 +24,7 @@ monitor:
     error_robustness: 0.0
     warn_lambda1: 0.0     # 1/s; nominal arm: about -2.4 at rest
     error_lambda1: 1.0
-optimizer:
+/**/optimizer:
   ros__parameters:
     iterations: 20
     horizon_s: 1.0

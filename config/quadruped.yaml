@@ -1,14 +1,14 @@
 # lyap_monitor settings for the quadruped (floating base, 8 joints, sinusoidal gait, dt = 10 ms).
 # Load with --ros-args --params-file config/quadruped.yaml.  The gait (A0, A1, F0, F1, P0, P1,
 # delta, kp, kd) defaults to the model's baseline; override under simulator.ros__parameters.
-simulator:
+/**/simulator:
   ros__parameters:
     robot: quadruped
     backend: mujoco
     realtime: true
     rate_hz: 100.0        # = 1/dt
     perturb_scale: 0.2
-monitor:
+/**/monitor:
   ros__parameters:
     robot: quadruped
     window: 500           # steps (5 s, several gait cycles)
@@ -24,7 +24,7 @@ monitor:
     error_robustness: 0.0
     warn_lambda1: 1.0     # a gait is a limit cycle: lambda1 near 0 is expected
     error_lambda1: 5.0
-optimizer:
+/**/optimizer:
   ros__parameters:
     iterations: 10
     horizon_s: 2.0

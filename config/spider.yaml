@@ -1,13 +1,13 @@
 # lyap_monitor settings for the spider (floating torso, 16 hinges, plane contact).
 # Load with --ros-args --params-file config/spider.yaml.  θ (kp, kd) defaults to the model's
 # nominal values; override them under simulator.ros__parameters (doubles).
-simulator:
+/**/simulator:
   ros__parameters:
     robot: spider
     backend: mujoco       # MuJoCo C is several times faster than MJX for one contact step on a CPU
     realtime: true
     perturb_scale: 0.2
-monitor:
+/**/monitor:
   ros__parameters:
     robot: spider
     window: 1000
@@ -23,7 +23,7 @@ monitor:
     error_robustness: 0.0
     warn_lambda1: 0.5
     error_lambda1: 5.0
-optimizer:
+/**/optimizer:
   ros__parameters:
     iterations: 10
     horizon_s: 0.5

@@ -24,6 +24,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from lyap_monitor import jacobians, message_fields, residual, samples
 from lyap_monitor.errors import UserError
+from lyap_monitor.monitor_settings import MonitorSettings
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -98,25 +99,22 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
         raise BagError(f"{path}: cannot read recording ({type(exc).__name__}: {exc})") from None
 
 
-def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_topic: str = "/odom",
-            window_steps: int = 1000, hop: int = 100, transient: int = 200, max_gap_periods: float = 1.5,
-            backend: str = "fd", fd_differences: str = "centred", method: str = "qr") -> Analysis:
+def analyse(path, system, *, theta, settings: MonitorSettings = MonitorSettings(backend="fd"),
+            joint_topic: str = "/joint_states", odom_topic: str = "/odom") -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 
     Args:
       path: rosbag2 directory or a storage file in it.
       system: the robot `System` whose joints the recording carries.
       theta: parameter values for the Jacobians.
+      settings: window, hop, transient [steps], max_gap_periods [periods],
+        backend, fd_differences, fd_threads, method: the monitor's settings.
       joint_topic, odom_topic: topic names (odometry only for a floating base).
-      window_steps, hop, transient [steps], max_gap_periods [periods], backend, fd_differences, method:
-        as the monitor's parameters.
 
     Raises:
       BagError: missing topic, unreadable recording, joint names of another
         robot, or too few valid states for one window.
     """
-    if hop > window_steps:
-        raise BagError(f"hop {hop} must not exceed window {window_steps}")
     layout = message_fields.layout_for(system)
     topics = {joint_topic: JOINT_STATE}
     why = {}
@@ -124,11 +122,13 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
         topics[odom_topic] = ODOMETRY
         why[odom_topic] = (f"robot {system.name!r} has a floating base (body {layout.base_frame!r}), whose state "
                            f"comes from nav_msgs/Odometry (give --odom TOPIC)")
-    stream = samples.SampleStream(layout, dt=system.dt, hop=hop, transient=transient,
-                                  max_gap_periods=max_gap_periods)
-    jac_fn = jacobians.make_jacobian_fn(system, backend, centred=fd_differences == "centred")
+    s = settings
+    stream = samples.SampleStream(layout, dt=system.dt, hop=s.hop, transient=s.transient,
+                                  max_gap_periods=s.max_gap_periods)
+    jac_fn = jacobians.make_jacobian_fn(system, s.backend, centred=s.fd_differences == "centred",
+                                        threads=s.fd_threads)
     est = samples.EMPTY_WINDOW
-    tracker = residual.Residuals(system, theta, window_steps)
+    tracker = residual.Residuals(system, theta, s.window)
     rows, non_finite = [], 0
     for topic, msg in messages(resolve(path), topics, why):
         block = (stream.add_joint_state_message(msg) if topic == joint_topic
@@ -136,7 +136,7 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
         if block is None:
             continue
         est, result, bad = samples.feed(est, block.generation, block.states, jac_fn, theta,
-                                        method=method, window=window_steps, dt=system.dt)
+                                        method=s.method, window=s.window, dt=system.dt)
         non_finite += bad
         rows.append((int(block.stamps[-1]), block.generation, np.sort(result.exponents)[::-1],
                      result.sum, np.sort(result.cumulative)[::-1], result.n_window,
@@ -151,8 +151,8 @@ def analyse(path, system, *, theta, joint_topic: str = "/joint_states", odom_top
                            f"{system.name!r}'s servo actuators are recovered; give them as 'setpoint' in a "
                            f"controller spec")
         raise BagError(f"{joint_topic}: no complete window: {counters['received']} messages, "
-                       f"{counters['accepted']} states accepted after a transient of {transient}, "
-                       f"need {hop} per window")
+                       f"{counters['accepted']} states accepted after a transient of {s.transient}, "
+                       f"need {s.hop} per window")
     stamps, gens, exps, sums, cums, nwin, resid = zip(*rows)
     return Analysis(np.asarray(stamps, np.int64), np.asarray(gens), np.stack(exps), np.asarray(sums),
                     np.stack(cums), np.asarray(nwin), counters, non_finite, np.asarray(resid))

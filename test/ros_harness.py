@@ -1,5 +1,8 @@
 """Helpers for tests over real DDS: private domains, node processes, a probe node.
 
+* Every node started from here uses one fresh JAX persistent compilation
+  cache directory per test session (``LYAP_MONITOR_COMPILE_CACHE``), never
+  the user's: the first node of a kind compiles, later ones load.
 * `private_domain` picks a ``ROS_DOMAIN_ID`` in 1–101 for this test process
   and sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so runs stay isolated.
 * `NodeProcess` starts a node executable as its own process group
@@ -30,6 +33,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 
 BIN = pathlib.Path(sys.executable).parent
+COMPILE_CACHE = tempfile.mkdtemp(prefix="lyap-test-jax-cache-")
+os.environ["LYAP_MONITOR_COMPILE_CACHE"] = COMPILE_CACHE
 
 
 def private_domain(seed: int | None = None) -> int:

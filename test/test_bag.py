@@ -13,6 +13,7 @@ import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import bag, jacobians, lyapunov, message_fields, systems
+from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.cli import main
 
 SYSTEM = systems.get("manipulator")
@@ -198,8 +199,8 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
     values = [m.data for t, m in recorded if t == "/monitor/spectrum"]
     live = [(int(h.stamp.sec) * 10**9 + h.stamp.nanosec, h.frame_id, np.asarray(v)) for h, v in zip(heads, values)]
     live = [w for w in live if w[1] == gen_label]
-    offline = bag.analyse(tmp_path / "run", SYSTEM, theta=SYSTEM.params, window_steps=WINDOW, hop=HOP,
-                          transient=TRANSIENT, backend="fd")
+    offline = bag.analyse(tmp_path / "run", SYSTEM, theta=SYSTEM.params,
+                          settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
     by_stamp = {int(s): (g, e) for s, g, e in zip(offline.stamps_ns, offline.generations, offline.exponents)}
     compared = 0
     for stamp, _, exps in live:
@@ -234,7 +235,8 @@ def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage):
             simulator.stop()
         assert recorder.stop() == 0, recorder.log()
     assert "closed:" in recorder.log()
-    result = bag.analyse(out, SYSTEM, theta=SYSTEM.params, window_steps=WINDOW, hop=HOP, transient=TRANSIENT)
+    result = bag.analyse(out, SYSTEM, theta=SYSTEM.params,
+                         settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
     c = result.counters
     assert c["received"] >= 1000 and len(result.stamps_ns) >= (c["received"] - TRANSIENT) // HOP - 1
     assert sum(v for k, v in c.items() if k.startswith("rejected_")) == 0

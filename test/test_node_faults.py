@@ -180,7 +180,8 @@ def optimize_report(probe, node: str, timeout: float = 30.0):
 
 def test_optimize_while_compiling_is_busy_and_applies_nothing(ros):
     probe, _, box = ros
-    opt = NodeProcess("optimizer", "-r", "__node:=compiling", params=dict(horizon_s=0.3))
+    # no persistent cache: programs another test compiled must not make this warm-up quick
+    opt = NodeProcess("optimizer", "-r", "__node:=compiling", params=dict(horizon_s=0.3, compile_cache_dir=""))
     try:
         opt.wait_for_log("services up", 60.0)
         before = probe.get_parameters("simulator", GAINS)
@@ -190,11 +191,11 @@ def test_optimize_while_compiling_is_busy_and_applies_nothing(ros):
 
         def optimizer_status():
             found = [s for m in list(box["diagnostics"]) for s in m.status
-                     if s.name == "optimizer" and values_of(s)["busy_refusals"] == "1"]
+                     if s.hardware_id == "/compiling" and values_of(s)["busy_refusals"] == "1"]
             return found[-1] if found else None
         probe.wait_for(lambda: optimizer_status() is not None, 5.0, "optimizer diagnostics")
         assert values_of(optimizer_status())["state"] == "compiling"
-        assert "optimize refused: the start-up compile is still running" in opt.log()
+        assert "optimize refused: the warm-up compile is still running" in opt.log()
         after = probe.get_parameters("simulator", GAINS)
         for k in GAINS:
             np.testing.assert_array_equal(np.asarray(after[k]), np.asarray(before[k]))
@@ -207,18 +208,20 @@ def test_optimizer_rejects_invalid_settings(ros):
     opt = NodeProcess("optimizer", "-r", "__node:=settings", params=dict(warm_up_robot=""))
     try:
         opt.wait_for_log("ready", 60.0)
-        names = ["robustness_weight", "iterations", "learning_rate", "horizon_s", "simulator_node"]
+        names = ["robustness_weight", "iterations", "learning_rate", "horizon_s", "simulator_node",
+                 "allow_robustness_loss"]
         before = probe.get_parameters("settings", names)
-        for values, fragment in [({"robustness_weight": math.nan}, "finite"),
-                                 ({"robustness_weight": -1.0}, ">= 0"),
+        for values, fragment in [({"robustness_weight": math.nan}, "range"),
+                                 ({"robustness_weight": -2.0}, "range"),
                                  ({"iterations": -1}, "range"), ({"learning_rate": 0.0}, "range"),
-                                 ({"horizon_s": math.inf}, "range"), ({"simulator_node": "other"}, "fixed")]:
+                                 ({"horizon_s": math.inf}, "range"), ({"simulator_node": "other"}, "read-only"),
+                                 ({"allow_robustness_loss": 1}, "type")]:
             result = probe.set_parameters("settings", values)[0]
             assert not result.successful and fragment in result.reason, (values, result.reason)
         # atomically: a valid entry next to an invalid one is not applied either
         request = SetParametersAtomically.Request(parameters=[
             Parameter("iterations", value=3).to_parameter_msg(),
-            Parameter("robustness_weight", value=-2.0).to_parameter_msg()])
+            Parameter("robustness_weight", value=math.nan).to_parameter_msg()])
         assert not probe.call(SetParametersAtomically, "/settings/set_parameters_atomically",
                               request).result.successful
         assert probe.get_parameters("settings", names) == before

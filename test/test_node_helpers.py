@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import math
+import pathlib
+import re
 
 import mujoco
 import numpy as np
@@ -263,7 +265,152 @@ def test_config_files_parse_as_ros_params_files(robot):
     finally:
         rclpy.try_shutdown(context=context)
     assert values["simulator"]["robot"] == robot and values["monitor"]["robot"] == robot
-    assert values["monitor"]["backend"] in ("mjx", "fd") and values["monitor"]["hop"] <= values["monitor"]["window"]
-    assert values["monitor"].get("fd_differences", "centred") in ("centred", "forward")
-    assert 1 <= values["monitor"].get("fd_threads", 1) <= 64
     assert values["optimizer"]["simulator_node"] == "simulator"
+    # every entry is a setting of its node, and the node's tables accept the values
+    from lyap_monitor import settings
+    from lyap_monitor.monitor_settings import MonitorSettings
+    from lyap_monitor.nodes.monitor import NodeSettings
+    from lyap_monitor.nodes.optimizer import OptimizerSettings
+    from lyap_monitor.nodes.simulator import SimulatorSettings
+    system = systems.get(robot)
+    tables = {"simulator": (SimulatorSettings,), "monitor": (MonitorSettings, NodeSettings),
+              "optimizer": (OptimizerSettings,)}
+    for node, classes in tables.items():
+        given = {k: v for k, v in values[node].items() if k not in ("use_sim_time", "start_type_description_service")}
+        for cls in classes:
+            cls(**{k: v for k, v in given.items() if k in settings.specs(cls)})
+        known = set().union(*(settings.specs(c) for c in classes)) | set(system.param_specs)
+        assert set(given) <= known, (node, set(given) - known)
+
+
+# --- settings tables, status board, the optimizer's choice ------------------------------------
+
+def test_settings_tables_validate_type_range_choices_and_cross_checks():
+    from lyap_monitor.monitor_settings import MonitorSettings
+    assert MonitorSettings().window == 1000
+    assert MonitorSettings(max_gap_periods=2).max_gap_periods == 2.0  # int accepted for a float, as float
+    assert isinstance(MonitorSettings(max_gap_periods=2).max_gap_periods, float)
+    for values, fragment in [(dict(window=1), "outside [2, 10000000]"), (dict(hop=2.5), "must be an integer"),
+                             (dict(backend="jax"), "'jax' is not one of ['mjx', 'fd']"),
+                             (dict(max_gap_periods=math.nan), "finite"),
+                             (dict(window=100, hop=200), "hop 200 must not exceed window 100"),
+                             (dict(method=True), "must be a str")]:
+        with pytest.raises(systems.ParameterError, match=re.escape(fragment)):
+            MonitorSettings(**values)
+
+
+def test_node_tables_declare_every_setting_with_a_typed_value():
+    """Each field has a default of a ROS-declarable type and a descriptor with its limits."""
+    from lyap_monitor import settings
+    from lyap_monitor.monitor_settings import MonitorSettings
+    from lyap_monitor.nodes.monitor import NodeSettings
+    from lyap_monitor.nodes.optimizer import OptimizerSettings
+    from lyap_monitor.nodes.simulator import SimulatorSettings
+    for cls in (MonitorSettings, NodeSettings, SimulatorSettings, OptimizerSettings):
+        cls()  # the defaults are valid
+        for name, (default, spec) in settings.specs(cls).items():
+            assert type(default) in (int, float, bool, str, tuple), (cls, name)
+            descriptor = params.settings_descriptor(spec, default)
+            assert descriptor.description and descriptor.read_only == spec.read_only
+            if spec.lower is not None and isinstance(default, int) and not isinstance(default, bool):
+                assert descriptor.integer_range[0].from_value == spec.lower
+    d = params.settings_descriptor(*reversed(settings.specs(MonitorSettings)["max_gap_periods"]))
+    assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (1.01, 1e6)
+    assert "one of mjx, fd" in settings.specs(MonitorSettings)["backend"][1].text()
+
+
+def test_updated_settings_is_all_or_nothing():
+    from lyap_monitor.nodes.monitor import NodeSettings
+    current = NodeSettings()
+    new = params.updated_settings(current, [Parameter("warn_robustness", value=-3.0),
+                                            Parameter("Kp", value=[1.0, 1.0])])
+    assert new.warn_robustness == -3.0 and current.warn_robustness == -1.0
+    with pytest.raises(systems.ParameterError, match="finite"):
+        params.updated_settings(current, [Parameter("error_lambda1", value=math.inf)])
+
+
+def test_one_text_form_for_parameter_values():
+    import array
+    assert params.show(array.array("d", [20.0, 20.5])) == "[20.0, 20.5]"
+    assert params.show([20.0, 20.5]) == params.show(np.array([20.0, 20.5])) == "[20.0, 20.5]"
+    assert (params.show(1.5), params.show(3), params.show(True), params.show("mjx")) == ("1.5", "3", "true", "'mjx'")
+
+
+def test_status_board_keeps_each_condition():
+    from lyap_monitor.nodes import status
+    board = status.StatusBoard("lyap_monitor: arm", "/monitor")
+    board.set("estimate", status.STALE, "window filling: 100/1000 steps")
+    assert board.status({}).level == status.STALE
+    board.set("robot", status.ERROR, "simulator runs 'spider'")
+    board.set("estimate", status.OK, "robust")  # the worker's new estimate cannot hide the ERROR
+    s = board.status({"windows_computed": "3"})
+    assert (s.level, s.message, s.hardware_id) == (status.ERROR, "simulator runs 'spider'", "/monitor")
+    values = {kv.key: kv.value for kv in s.values}
+    assert values == {"windows_computed": "3", "condition/estimate": "OK: robust",
+                      "condition/robot": "ERROR: simulator runs 'spider'"}
+    board.clear("robot")
+    assert board.status({}).level == status.OK and board.status({}).message == "robust"
+    board.set("estimate", status.WARN, "a")
+    board.set("joint_names", status.WARN, "b")
+    assert board.status({}).message == "a; b"
+
+
+def entry(iteration, loss, robustness, accepted=True):
+    return {"iteration": iteration, "loss": loss, "cost": loss, "robustness": robustness, "accepted": accepted}
+
+
+def test_constrained_best_never_trades_robustness_unless_allowed():
+    from lyap_monitor.nodes.optimizer import constrained_best
+    history = [entry(0, 1.0, -20.0), entry(1, 0.5, -18.0), entry(2, 0.8, -21.0), entry(3, 0.7, -22.0),
+               entry(4, 0.1, -30.0, accepted=False)]
+    assert constrained_best(history, False)["iteration"] == 3  # lowest loss with L_lambda <= -20
+    assert constrained_best(history, True)["iteration"] == 1  # lowest loss overall (accepted)
+    assert constrained_best(history[:2], False) is None  # only a less robust iterate: no improvement
+    assert constrained_best([entry(0, 1.0, -20.0), entry(1, 1.0, -25.0)], False) is None  # loss not lower
+
+
+# --- package files ----------------------------------------------------------------------------
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_package_xml_declares_what_the_package_uses():
+    import xml.etree.ElementTree as ET
+    root = ET.parse(ROOT / "package.xml").getroot()
+    exec_deps = {e.text for e in root.iter("exec_depend")}
+    test_deps = {e.text for e in root.iter("test_depend")}
+    assert {"launch", "launch_ros", "ament_index_python", "python3-matplotlib", "rclpy"} <= exec_deps
+    assert {"python3-pytest", "python3-hypothesis"} <= test_deps
+
+
+def launch_arguments() -> dict:
+    """``{name: {keyword: literal}}`` of the DeclareLaunchArgument calls in launch/monitor.launch.py."""
+    import ast
+    tree = ast.parse((ROOT / "launch" / "monitor.launch.py").read_text())
+    constants = {n.targets[0].id: ast.literal_eval(n.value) for n in tree.body
+                 if isinstance(n, ast.Assign) and isinstance(n.targets[0], ast.Name)}
+    found = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "DeclareLaunchArgument":
+            found[ast.literal_eval(node.args[0])] = {
+                k.arg: constants[k.value.id] if isinstance(k.value, ast.Name) else ast.literal_eval(k.value)
+                for k in node.keywords}
+    return found
+
+
+def test_launch_file_declares_robot_choices_optimizer_and_namespace():
+    compile((ROOT / "launch" / "monitor.launch.py").read_text(), "monitor.launch.py", "exec")
+    args = launch_arguments()
+    assert set(args) == {"robot", "optimizer", "namespace"}
+    assert args["robot"]["default_value"] == "manipulator" and args["robot"]["choices"] == systems.robot_names()
+    assert args["optimizer"]["default_value"] == "false" and args["optimizer"]["choices"] == ["true", "false"]
+    assert args["namespace"]["default_value"] == ""
+    for arg in args.values():
+        assert arg["description"]
+
+
+def test_every_robot_has_a_params_file_for_any_namespace():
+    for robot in systems.robot_names():
+        text = (ROOT / "config" / f"{robot}.yaml").read_text()
+        for node in ("simulator", "monitor", "optimizer"):
+            assert f"\n/**/{node}:\n" in text, (robot, node)

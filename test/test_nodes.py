@@ -14,15 +14,16 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParametersAtomically
+from rcl_interfaces.srv import ListParameters, SetParametersAtomically
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, String
+from std_msgs.msg import Float64, Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
 from ros_harness import NodeProcess, Probe, private_domain
@@ -30,6 +31,9 @@ from ros_harness import NodeProcess, Probe, private_domain
 pytestmark = pytest.mark.ros
 
 STARTUP_TIMEOUT = 300.0  # s; three JIT compiles share two cores with other test runs
+# s from the optimizer's start; its warm-up (loss and gradient at horizon_s 0.3) took > 300 s with a
+# load average of 16 on 2 cores (08:30 UTC, five suites at once); a later process loads it from the cache
+OPTIMIZER_READY_TIMEOUT = 900.0
 MONITOR = dict(window=500, hop=100, transient=100)
 # w = 1 s: the loss is dominated by L_lambda, so the gains must become more robust
 OPTIMIZER = dict(horizon_s=0.3, iterations=4, learning_rate=0.2, timeout_s=10.0, robustness_weight=1.0)
@@ -53,6 +57,7 @@ def ros():
         "spectrum": probe.collect(Float64MultiArray, "/monitor/spectrum"),
         "cumulative": probe.collect(Float64MultiArray, "/monitor/spectrum_cumulative"),
         "robustness": probe.collect(Float64, "/monitor/robustness"),
+        "stamps": probe.collect(Header, "/monitor/window_stamp"),
         "diagnostics": probe.collect(DiagnosticArray, "/diagnostics"),
         "progress": probe.collect(String, "/optimizer/progress"),
     }
@@ -208,9 +213,67 @@ def test_invalid_parameters_are_rejected(ros):
     probe.sample(JointState, "/joint_states", 100, 10.0, qos_profile_sensor_data)
 
 
+def all_parameters(probe, node: str) -> dict:
+    """One ``get_parameters`` with every name ``list_parameters`` gives, as ``ros2 param dump`` does."""
+    names = probe.call(ListParameters, f"/{node}/list_parameters", ListParameters.Request()).result.names
+    values = probe.get_parameters(node, names)
+    assert len(names) > 5 and list(values) == list(names)
+    return values
+
+
+def test_every_parameter_has_a_value_and_a_dump_loads_back(ros, tmp_path):
+    """Each node answers one get_parameters for all its names; the dump restarts a node with the same settings."""
+    probe, procs, _ = ros
+    assert probe.set_parameters("simulator", {"perturb_scale": 0.25})[0].successful  # a changed setting
+    dumps = {}
+    for node in ("simulator", "monitor", "optimizer", "orphan"):
+        values = all_parameters(probe, node)
+        missing = [k for k, v in values.items() if v is None]
+        assert not missing, f"{node}: no value for {missing}"
+        dumps[node] = values
+    assert dumps["simulator"]["initial_state"] == [0.0, 0.0, 0.0, 0.0]
+    assert dumps["optimizer"]["robustness_weight"] == OPTIMIZER["robustness_weight"]
+    assert dumps["orphan"]["robustness_weight"] == -1.0  # the documented "task default" value
+    # ros2 param dump's file, keyed for the copies' namespace; each copy starts from it alone
+    # (the optimizer's copy is the orphan's: a copy of "optimizer" would compile beside it)
+    copies = {}
+    try:
+        for node, executable in (("simulator", "simulator"), ("monitor", "monitor"), ("orphan", "optimizer")):
+            path = tmp_path / f"{node}.yaml"
+            path.write_text(yaml.safe_dump({f"/roundtrip/{node}": {"ros__parameters": dumps[node]}}))
+            copies[node] = NodeProcess(executable, "-r", "__ns:=/roundtrip", "-r", f"__node:={node}",
+                                       params_file=str(path))
+        for node, proc in copies.items():
+            print(f"\n{node} copy ready after {proc.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
+            assert all_parameters(probe, f"roundtrip/{node}") == dumps[node], node
+    finally:
+        for proc in copies.values():
+            assert proc.stop() == 0, proc.log()
+
+
+def test_only_full_windows_are_published(ros):
+    """~/spectrum, ~/robustness and ~/window_stamp start once the window holds W steps; progress comes before."""
+    probe, _, box = ros
+    probe.wait_for(lambda: len(box["stamps"]) >= 3, 60.0, "window stamps")
+    window_ns = (MONITOR["window"] - 1) * 1_000_000  # W steps of 1 ms span W-1 periods
+    for header in list(box["stamps"]):
+        first_ns = int(header.frame_id.split("first_stamp_ns=")[1])
+        last_ns = header.stamp.sec * 10**9 + header.stamp.nanosec
+        assert last_ns - first_ns >= window_ns, header.frame_id
+    # the cumulative spectrum reported the filling window first: at least W/hop - 1 blocks before
+    assert len(box["cumulative"]) >= len(box["spectrum"]) + MONITOR["window"] // MONITOR["hop"] - 1
+
+
+def optimizer_state(box, name: str = "optimizer") -> str | None:
+    found = [s for m in list(box["diagnostics"]) for s in m.status
+             if s.name == "optimizer" and s.hardware_id == f"/{name}"]
+    return values_of(found[-1])["state"] if found else None
+
+
 def test_optimize_applies_better_gains(ros):
     probe, procs, box = ros
-    print(f"\noptimizer start-up incl. JIT compile: {procs['optimizer'].wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
+    print(f"\noptimizer start-up incl. JIT compile: {procs['optimizer'].wait_for_log('ready', OPTIMIZER_READY_TIMEOUT):.1f} s")
+    probe.wait_for(lambda: optimizer_state(box) == "ready", 10.0, "optimizer diagnostics: ready")
     probe.wait_for(lambda: len(box["robustness"]) >= 5, 60.0, "robustness")
     before_gains = probe.get_parameters("simulator", GAINS)
     before = float(np.median([r.data for r in list(box["robustness"])[-5:]]))
@@ -230,6 +293,8 @@ def test_optimize_applies_better_gains(ros):
     assert report["status"] == "applied"
     assert report["after"]["loss"] < report["before"]["loss"]
     assert report["after"]["robustness"] < report["before"]["robustness"]
+    # the warm-up compiled exactly what this first call needed
+    assert report["compiled_during_call"] == {"traces": 0, "xla_compiles": 0, "cache_hits": 0}, report
     assert len(box["progress"]) >= 1 and "loss" in json.loads(box["progress"][-1].data)
     applied = probe.get_parameters("simulator", GAINS)
     for k in GAINS:
@@ -246,7 +311,7 @@ def test_optimize_applies_better_gains(ros):
 def test_optimize_without_improvement_applies_nothing(ros):
     """With 0 iterations the best point is the start: status no_improvement, gains untouched."""
     probe, procs, _ = ros
-    procs["optimizer"].wait_for_log("ready", STARTUP_TIMEOUT)
+    procs["optimizer"].wait_for_log("ready", OPTIMIZER_READY_TIMEOUT)
     assert all(r.successful for r in probe.set_parameters("optimizer", {"iterations": 0}))
     before = probe.get_parameters("simulator", GAINS)
     try:
@@ -340,3 +405,78 @@ def test_quadruped_floating_base_over_dds():
     finally:
         probe.close()
         assert [p.stop() for p in procs] == [0, 0]
+
+
+def test_two_robots_in_two_namespaces_do_not_cross_talk():
+    """simulator + monitor in /arm1 and in /arm2 on one domain: each monitor hears only its simulator."""
+    private_domain()
+    procs = {}
+    for ns, rate in (("arm1", 1000.0), ("arm2", 500.0)):
+        procs[f"{ns}/simulator"] = NodeProcess("simulator", "-r", f"__ns:=/{ns}",
+                                               params=dict(backend="mujoco", rate_hz=rate))
+        procs[f"{ns}/monitor"] = NodeProcess("monitor", "-r", f"__ns:=/{ns}",
+                                             params=dict(backend="fd", window=200, hop=50, transient=50))
+    probe = Probe()
+    spectra = {ns: probe.collect(Float64MultiArray, f"/{ns}/monitor/spectrum") for ns in ("arm1", "arm2")}
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
+    root = probe.collect(JointState, "/joint_states", qos_profile_sensor_data)
+
+    def status(name):
+        found = [s for m in list(diagnostics) for s in m.status if s.name == name]
+        return found[-1] if found else None
+    try:
+        print(f"\nnamespaced start-up [s]: {wait_all_ready(procs, STARTUP_TIMEOUT)}")
+        probe.wait_for(lambda: all(len(s) >= 3 for s in spectra.values()), 60.0, "spectra in both namespaces")
+        # a gain change in /arm2 reaches /arm2's monitor only
+        assert probe.set_parameters("arm2/simulator", {"Kd": [8.0, 8.0]})[0].successful
+        procs["arm2/monitor"].wait_for_log("following simulator parameters: Kd=[8.0, 8.0]", 10.0)
+        time.sleep(2.0)
+        assert "Kd=[8.0, 8.0]" not in procs["arm1/monitor"].log()
+        for ns in ("arm1", "arm2"):
+            probe.wait_for(lambda: status(f"/{ns}/lyap_monitor: manipulator") is not None
+                           and status(f"/{ns}/simulator: manipulator") is not None, 10.0, f"{ns} diagnostics")
+            mon = status(f"/{ns}/lyap_monitor: manipulator")
+            assert mon.hardware_id == f"/{ns}/monitor"
+            assert status(f"/{ns}/simulator: manipulator").hardware_id == f"/{ns}/simulator"
+            vals = values_of(mon)
+            # two streams with the same stamps would restart the window all the time
+            assert int(vals["restart_stamp_backwards"]) == 0 and int(vals["restart_stamp_repeat"]) == 0, vals
+            assert int(vals["windows_published"]) >= 3
+        assert root == [], "nothing on the global /joint_states"
+    finally:
+        probe.close()
+        assert [p.stop() for p in procs.values()] == [0] * 4
+
+
+@pytest.mark.slow
+def test_optimize_with_the_node_defaults_never_makes_the_arm_less_robust():
+    """The issue's case: the task's default weight lets the cost win; the node must not sell that as robust."""
+    private_domain()
+    procs = {"simulator": NodeProcess("simulator"), "optimizer": NodeProcess("optimizer")}
+    probe = Probe()
+    try:
+        procs["simulator"].wait_for_log("ready", STARTUP_TIMEOUT)
+        print(f"\noptimizer ready after {procs['optimizer'].wait_for_log('ready', 900.0):.1f} s")
+        before = probe.get_parameters("simulator", GAINS)
+        response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=900.0)
+        report = json.loads(response.message)
+        print(f"defaults: {report}")
+        assert report["status"] in ("applied", "no_improvement"), report
+        assert report["after"]["robustness"] <= report["before"]["robustness"], report
+        assert report["compiled_during_call"]["traces"] == 0, report
+        after = probe.get_parameters("simulator", GAINS)
+        if report["status"] == "applied":
+            assert report["after"]["loss"] < report["before"]["loss"]
+            for k in GAINS:
+                np.testing.assert_array_equal(np.asarray(after[k]), report["params"][k])
+        else:
+            for k in GAINS:
+                np.testing.assert_array_equal(np.asarray(after[k]), np.asarray(before[k]))
+        # allowing the trade: the call may now return the cheaper, less robust gains it found
+        assert probe.set_parameters("optimizer", {"allow_robustness_loss": True})[0].successful
+        traded = json.loads(probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=900.0).message)
+        print(f"allow_robustness_loss: {traded}")
+        assert traded["status"] in ("applied", "no_improvement"), traded
+    finally:
+        probe.close()
+        assert [p.stop() for p in procs.values()] == [0, 0]

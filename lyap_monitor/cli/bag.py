@@ -19,12 +19,14 @@ model does not explain the data).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, jacobians, lyapunov, systems
+from lyap_monitor import bag, settings, systems
+from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.cli import UsageError
 from lyap_monitor import residual
 from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args, \
@@ -40,16 +42,7 @@ def add_parser(sub) -> None:
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
     p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
-    p.add_argument("--window", type=int, default=1000, help="window length [steps]")
-    p.add_argument("--hop", type=int, default=100, help="states per window update [steps]")
-    p.add_argument("--transient", type=int, default=200, help="states skipped at the start and after a restart")
-    p.add_argument("--max-gap-periods", type=float, default=1.5,
-                   help="largest stamp advance without a restart [periods]")
-    p.add_argument("--backend", choices=jacobians.BACKENDS, default="fd", help="Jacobian backend")
-    p.add_argument("--fd-differences", choices=jacobians.FD_DIFFERENCES, default="centred",
-                   help="finite differences of the fd backend (as the monitor's fd_differences)")
-    p.add_argument("--method", choices=lyapunov.METHODS, default="qr",
-                   help="qr: Lyapunov exponents; svd: paper's per-step estimator (only the sum is exact)")
+    settings.add_arguments(p, MonitorSettings, defaults={"backend": "fd"})
     p.add_argument("--out", default="bag_out", help="directory for spectrum.csv/.json/.png")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=run)
@@ -105,20 +98,15 @@ def run(args) -> int:
     system = system_from_args(args) if args.model is not None else load_system(args.robot)
     if system.robot is None:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
-    if args.window < 2 or args.hop < 1 or args.transient < 0 or not args.max_gap_periods > 1:
-        raise UsageError("need --window >= 2, --hop >= 1, --transient >= 0, --max-gap-periods > 1")
+    monitor = settings.from_arguments(MonitorSettings, args)  # a ParameterError is a UserError: one line
     theta = load_params(system, args.params)
-    result = bag.analyse(args.recording, system, theta=theta, joint_topic=args.joint_states,
-                         odom_topic=args.odom, window_steps=args.window, hop=args.hop,
-                         transient=args.transient, max_gap_periods=args.max_gap_periods,
-                         backend=args.backend, fd_differences=args.fd_differences, method=args.method)
+    result = bag.analyse(args.recording, system, theta=theta, settings=monitor,
+                         joint_topic=args.joint_states, odom_topic=args.odom)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))
     summary = {
-        "robot": system.name, "backend": args.backend, "fd_differences": args.fd_differences,
-        "method": args.method, "window": args.window,
-        "hop": args.hop, "transient": args.transient, "dt": system.dt, "windows": int(result.stamps_ns.shape[0]),
+        "robot": system.name, **dataclasses.asdict(monitor), "dt": system.dt, "windows": int(result.stamps_ns.shape[0]),
         "final_window_exponents": result.exponents[-1], "final_robustness": float(result.robustness[-1]),
         "final_cumulative": result.cumulative[-1], "counters": result.counters,
         "non_finite_jacobians": result.non_finite_jacobians,
@@ -136,7 +124,7 @@ def run(args) -> int:
     c = result.counters
     rejected = {k[9:]: v for k, v in c.items() if k.startswith("rejected_") and v}
     restarts = {k[8:]: v for k, v in c.items() if k.startswith("restart_") and v}
-    print(f"{system.name}: {summary['windows']} windows of {args.window} steps (hop {args.hop}), "
+    print(f"{system.name}: {summary['windows']} windows of {monitor.window} steps (hop {monitor.hop}), "
           f"{c['received']} joint states, {c['accepted']} states used; rejected {rejected or 'none'}; "
           f"restarts {restarts or 'none'}")
     print(f"last window: L_lambda = {summary['final_robustness']:.6g} 1/s, lambda = "

@@ -2,8 +2,9 @@
 
 Pipeline
 --------
-``/joint_states`` (best effort, so it hears reliable publishers too) and, for
-a floating base, ``/odom`` with the identical stamp go field by field into a
+``joint_states`` (best effort, so it hears reliable publishers too) and, for
+a floating base, ``odom`` with the identical stamp (both relative names: a
+``__ns`` remap moves a whole robot) go field by field into a
 `lyap_monitor.samples.SampleStream` (decoding by joint name, rejection of
 invalid messages, stamp checks, transient skip, blocks of ``hop`` states, all
 counters — the same code ``lyap bag`` runs offline).  Every completed block is
@@ -30,33 +31,39 @@ ERROR naming the expected and the received joints and report ERROR on
 /diagnostics (the robot parameter does not match the publisher); it keeps
 listening and recovers as soon as matching messages arrive.
 
-Parameters (read-only unless noted)
------------------------------------
-robot, window [steps], hop [steps], backend (mjx|fd), fd_differences
-(centred|forward, for fd), fd_threads (for fd), method (qr|svd: svd is
-the paper's per-step estimator, only its sum meaningful), transient [steps],
-param_source (simulator|own), simulator_node, queue_depth (subscription depth),
-max_backlog [blocks], max_gap_periods [periods], names_error_after [messages];
-thresholds, settable: warn_robustness, error_robustness,
-warn_lambda1, error_lambda1 [1/s].
+Parameters
+----------
+Two tables: `lyap_monitor.monitor_settings.MonitorSettings` (window, hop,
+transient, max_gap_periods, backend, fd_differences, fd_threads, method; the
+same table ``lyap bag`` uses) and `NodeSettings` (robot, param_source,
+simulator_node, queue_depth, max_backlog, names_error_after, and the four
+settable thresholds [1/s]); plus ``compile_cache_dir``
+(`lyap_monitor.compile_cache`) and, with ``param_source: own``, the robot's θ.
 
 Outputs (all exponents per second)
 ----------------------------------
-``~/spectrum`` (Float64MultiArray, window exponents, descending; one dimension
-labelled ``exponent_per_second``, size = stride = d), ``~/window_stamp``
-(std_msgs/Header published just before each ``~/spectrum``: stamp = the
-window's last state, frame_id = ``generation=<g> first_stamp_ns=<ns>``, the
-stamp where that run of the window began — how ``lyap bag`` results are
-aligned with the live ones), ``~/spectrum_cumulative``
-(same since the start or the last restart), ``~/robustness`` (Float64: window
-L_λ = Σλ), ``/diagnostics`` (one status ``lyap_monitor: <robot>``; level
-ERROR if L_λ > error_robustness or λ1 > error_lambda1 or the estimate is not
-finite, WARN if above the warn thresholds, STALE until the window holds W
-valid steps;
-values listed in `Monitor._diagnostics`).
+Only a full window (``window`` valid steps since the start or the last
+restart) is an estimate: ``~/window_stamp``, ``~/spectrum`` and
+``~/robustness`` are published once per ``hop`` from then on, nothing while
+the window fills.  ``~/spectrum`` (Float64MultiArray, window exponents,
+descending; one dimension labelled ``exponent_per_second``, size = stride =
+d), ``~/window_stamp`` (std_msgs/Header published just before each
+``~/spectrum``: stamp = the window's last state, frame_id =
+``generation=<g> first_stamp_ns=<ns>``, the stamp where that run of the
+window began — how ``lyap bag`` results are aligned with the live ones),
+``~/robustness`` (Float64: window L_λ = Σλ), ``~/spectrum_cumulative``
+(every hop, also while the window fills: the spectrum since the start or the
+last restart), ``/diagnostics`` (one status ``lyap_monitor: <robot>``,
+prefixed by the namespace outside ``/``; one condition each for the window
+estimate — ERROR if L_λ > error_robustness or λ1 > error_lambda1 or not
+finite, WARN above the warn thresholds, STALE while the window fills —, the
+simulator's robot and the start-up joint names, combined by
+`lyap_monitor.nodes.status.StatusBoard`; values listed in
+`Monitor._diagnostics`).
 """
 from __future__ import annotations
 
+import dataclasses
 import queue
 import sys
 import threading
@@ -65,20 +72,21 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterEvent, SetParametersResult
-from rcl_interfaces.srv import GetParameters
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
-from rclpy.parameter import Parameter, parameter_value_to_python
-from rclpy.qos import QoSProfile, qos_profile_parameter_events, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
 from lyap_monitor import jacobians, lyapunov, message_fields, samples, systems
-from lyap_monitor.nodes import params, shutdown
+from lyap_monitor.monitor_settings import MonitorSettings
+from lyap_monitor.nodes import params, shutdown, status
+from lyap_monitor.nodes.follow import SimulatorTheta
+from lyap_monitor.nodes.status import StatusBoard, status_name
+from lyap_monitor.settings import check, setting
 
 DEFAULT_ROBOT = "manipulator"
-BACKENDS = ("mjx", "fd")
 PARAM_SOURCES = ("simulator", "own")
 DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
@@ -108,86 +116,67 @@ def diagnostic_level(robustness: float, lambda1: float, thresholds: dict) -> tup
     return DiagnosticStatus.OK, f"robust: L_lambda {robustness:.4g} 1/s"
 
 
+@dataclasses.dataclass(frozen=True)
+class NodeSettings:
+    """The monitor node's own settings (the estimator's are `MonitorSettings`); thresholds are settable."""
+
+    robot: str = setting(DEFAULT_ROBOT, "robot whose states arrive", choices=tuple(systems.robot_names()))
+    param_source: str = setting("simulator", "simulator: follow the simulator's θ (initial get_parameters, "
+                                "then /parameter_events); own: this node's θ parameters",
+                                choices=PARAM_SOURCES)
+    simulator_node: str = setting("simulator", "simulator node whose θ is followed (relative: in this "
+                                  "node's namespace)")
+    queue_depth: int = setting(1000, "depth of the best-effort joint_states/odom subscriptions",
+                               unit="messages", lower=1, upper=100_000)
+    max_backlog: int = setting(50, "blocks queued for the worker before the newest is dropped (restart)",
+                               unit="blocks", lower=1, upper=100_000)
+    names_error_after: int = setting(10, "JointStates with foreign joint names, before any valid one, that "
+                                     "raise the start-up ERROR", unit="messages", lower=1, upper=1_000_000)
+    warn_robustness: float = setting(-1.0, "WARN when the window L_lambda exceeds this", unit="1/s",
+                                     read_only=False)
+    error_robustness: float = setting(0.0, "ERROR when the window L_lambda exceeds this", unit="1/s",
+                                      read_only=False)
+    warn_lambda1: float = setting(0.0, "WARN when the window lambda1 exceeds this", unit="1/s",
+                                  read_only=False)
+    error_lambda1: float = setting(1.0, "ERROR when the window lambda1 exceeds this", unit="1/s",
+                                   read_only=False)
+
+    def __post_init__(self):
+        check(self)
+
+    @property
+    def thresholds(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in ("warn_robustness", "error_robustness",
+                                              "warn_lambda1", "error_lambda1")}
+
+
 class Monitor(Node):
     """See the module docstring."""
 
     def __init__(self, **kwargs):
         super().__init__("monitor", **kwargs)
-        declare = self.declare_parameter
-        robot = declare("robot", DEFAULT_ROBOT, params.setting(
-            f"robot whose states arrive, one of {systems.robot_names()}", read_only=True)).value
-        if robot not in systems.robot_names():
-            raise systems.ParameterError(f"robot {robot!r} is not one of {systems.robot_names()}")
-        self.system = systems.get(robot)
+        params.declare_compile_cache(self)
+        self.node_settings = params.declare_settings(self, NodeSettings)
+        self.settings = s = params.declare_settings(self, MonitorSettings)
+        self.system = systems.get(self.node_settings.robot)
         self.layout = message_fields.layout_for(self.system)
-        self.window = declare("window", 1000, params.setting(
-            "window length [steps]", read_only=True, lower=2, upper=10_000_000, integer=True)).value
-        self.hop = declare("hop", 100, params.setting(
-            "states per estimator update and publication [steps]", read_only=True,
-            lower=1, upper=1_000_000, integer=True)).value
-        self.backend = declare("backend", "mjx", params.setting(
-            f"Jacobian backend, one of {BACKENDS}", read_only=True)).value
-        self.fd_differences = declare("fd_differences", "centred", params.setting(
-            f"finite differences of the fd backend, one of {jacobians.FD_DIFFERENCES} "
-            "(forward: about half the cost, less accurate)", read_only=True)).value
-        self.fd_threads = declare("fd_threads", 1, params.setting(
-            "threads sharing the fd backend's Jacobians of a block (MuJoCo releases the GIL)",
-            read_only=True, lower=1, upper=64, integer=True)).value
-        self.method = declare("method", "qr", params.setting(
-            "qr (Lyapunov exponents) or svd (paper's per-step estimator; only the sum is meaningful)",
-            read_only=True)).value
-        self.transient = declare("transient", 200, params.setting(
-            "states ignored at the start and after every restart [steps]", read_only=True,
-            lower=0, upper=10_000_000, integer=True)).value
-        self.param_source = declare("param_source", "simulator", params.setting(
-            "simulator: follow the simulator's θ via /parameter_events; own: this node's θ parameters",
-            read_only=True)).value
-        self.simulator_node = declare("simulator_node", "simulator", params.setting(
-            "name of the simulator node whose parameters are followed", read_only=True)).value
-        depth = declare("queue_depth", 1000, params.setting(
-            "depth of the best-effort /joint_states subscription", read_only=True,
-            lower=1, upper=100_000, integer=True)).value
-        self.max_backlog = declare("max_backlog", 50, params.setting(
-            "blocks queued for the worker before the oldest data is dropped (restart)", read_only=True,
-            lower=1, upper=100_000, integer=True)).value
-        max_gap = declare("max_gap_periods", 1.5, params.setting(
-            "largest stamp advance accepted without a restart [periods dt]", read_only=True,
-            lower=1.01, upper=1e6)).value
-        self.names_error_after = declare("names_error_after", 10, params.setting(
-            "JointStates with foreign joint names, before any valid one, that raise the start-up ERROR",
-            read_only=True, lower=1, upper=1_000_000, integer=True)).value
-        self.thresholds = {
-            "warn_robustness": declare("warn_robustness", -1.0, params.setting(
-                "WARN when the window L_lambda [1/s] exceeds this")).value,
-            "error_robustness": declare("error_robustness", 0.0, params.setting(
-                "ERROR when the window L_lambda [1/s] exceeds this")).value,
-            "warn_lambda1": declare("warn_lambda1", 0.0, params.setting(
-                "WARN when the window lambda1 [1/s] exceeds this")).value,
-            "error_lambda1": declare("error_lambda1", 1.0, params.setting(
-                "ERROR when the window lambda1 [1/s] exceeds this")).value,
-        }
-        for name, choices in (("backend", BACKENDS), ("fd_differences", jacobians.FD_DIFFERENCES),
-                              ("method", lyapunov.METHODS),
-                              ("param_source", PARAM_SOURCES)):
-            if getattr(self, name) not in choices:
-                raise systems.ParameterError(f"{name} {getattr(self, name)!r} is not one of {choices}")
-        if self.hop > self.window:
-            raise systems.ParameterError(f"hop {self.hop} must not exceed window {self.window}")
-        self.theta = ({k: np.asarray(v) for k, v in self.system.params.items()}
-                      if self.param_source == "simulator" else params.declare_robot_params(self, self.system))
-        self._theta_from_events = False
+        self.theta = (params.declare_robot_params(self, self.system) if self.node_settings.param_source == "own"
+                      else {k: np.asarray(v) for k, v in self.system.params.items()})
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.board = StatusBoard(status_name(self, f"lyap_monitor: {self.system.name}"),
+                                 self.get_fully_qualified_name())
+        self.board.set("estimate", status.STALE, "waiting for joint states")
 
         # Receiving side (executor thread only).
-        self.stream = samples.SampleStream(self.layout, dt=self.system.dt, hop=self.hop,
-                                           transient=self.transient, max_gap_periods=max_gap)
-        self._names_error = False
+        self.stream = samples.SampleStream(self.layout, dt=self.system.dt, hop=s.hop,
+                                           transient=s.transient, max_gap_periods=s.max_gap_periods)
         self._names_checked = False  # the start-up name check has run (or a state was accepted)
+        self._blocks = 0  # blocks queued for the worker so far
 
         # Worker side.
-        self._jacobians = jacobians.make_jacobian_fn(self.system, self.backend,
-                                                     centred=self.fd_differences == "centred",
-                                                     threads=self.fd_threads)
+        self._jacobians = jacobians.make_jacobian_fn(self.system, s.backend,
+                                                     centred=s.fd_differences == "centred",
+                                                     threads=s.fd_threads)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._windows = 0
@@ -198,99 +187,67 @@ class Monitor(Node):
         self._compute_ms = float("nan")
         self._estimate = None
         self._lambda1 = float("nan")
-        self._status = (DiagnosticStatus.STALE, "waiting for joint states")
+        self._full_windows = 0
+        self._started_restart_logged = False
 
         self._pub_stamp = self.create_publisher(Header, "~/window_stamp", 10)
         self._pub_spec = self.create_publisher(Float64MultiArray, "~/spectrum", 10)
         self._pub_cum = self.create_publisher(Float64MultiArray, "~/spectrum_cumulative", 10)
         self._pub_rob = self.create_publisher(Float64, "~/robustness", 10)
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        sensor = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
+        sensor = QoSProfile(depth=self.node_settings.queue_depth, reliability=qos_profile_sensor_data.reliability,
                             durability=qos_profile_sensor_data.durability,
                             history=qos_profile_sensor_data.history)
         # (subscription, the SampleStream method that takes its messages)
-        self._sources = [(self.create_subscription(JointState, "/joint_states", self._on_joint_state, sensor),
+        self._sources = [(self.create_subscription(JointState, "joint_states", self._on_joint_state, sensor),
                           self.stream.add_joint_state_message)]
         if self.layout.floating_base:
-            self._sources.append((self.create_subscription(Odometry, "/odom", self._on_odom, sensor),
+            self._sources.append((self.create_subscription(Odometry, "odom", self._on_odom, sensor),
                                   self.stream.add_odometry_message))
         self._warned_at: dict[str, float] = {}
-        if self.param_source == "simulator":
-            self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event,
-                                     qos_profile_parameter_events)
-            self._get_client = self.create_client(GetParameters, f"/{self.simulator_node}/get_parameters")
-            self._get_future = None
-            self._get_timer = self.create_timer(0.5, self._request_simulator_params)
+        if self.node_settings.param_source == "simulator":
+            self.follower = SimulatorTheta(self, self.system, self.node_settings.simulator_node, self.theta,
+                                           self._on_simulator_theta, self._on_simulator_robot)
         self.create_timer(1.0, self._publish_diagnostics)
 
         start = time.perf_counter()
         self._warm_up()
         self.get_logger().info(
-            f"ready: robot={robot} d={self.system.tangent_dim} window={self.window} hop={self.hop} "
-            f"backend={self.backend} method={self.method} (compile {time.perf_counter() - start:.1f} s)")
+            f"ready: robot={self.system.name} d={self.system.tangent_dim} window={s.window} hop={s.hop} "
+            f"backend={s.backend} method={s.method} (compile {time.perf_counter() - start:.1f} s)")
         self._worker = threading.Thread(target=self._work, name="estimator", daemon=True)
         self._worker.start()
 
     # --- start-up ---------------------------------------------------------
     def _warm_up(self) -> None:
         """Compile the Jacobians and the estimator update for ``hop`` states once."""
-        states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.hop, axis=0)
-        samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=self.method,
-                     window=self.window, dt=self.system.dt)
+        states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.settings.hop, axis=0)
+        samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=self.settings.method,
+                    window=self.settings.window, dt=self.system.dt)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
             new_theta = (params.robot_updates(self.system, parameters, self.theta)
-                         if self.param_source == "own" else self.theta)
+                         if self.node_settings.param_source == "own" else self.theta)
+            new_settings = params.updated_settings(self.node_settings, parameters)
         except systems.ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        for p in parameters:
-            if p.name in self.thresholds:
-                self.thresholds[p.name] = float(p.value)
-        self.theta = new_theta
+        self.node_settings, self.theta = new_settings, new_theta
         return SetParametersResult(successful=True)
 
     # --- following the simulator's θ ------------------------------------------
-    def _request_simulator_params(self) -> None:
-        if self._get_future is not None and not self._get_future.done():
-            return
-        if self._get_future is not None:
-            response = self._get_future.result()
-            self._get_timer.cancel()
-            names = ["robot", *self.system.param_specs]
-            values = [Parameter(n, value=parameter_value_to_python(v))
-                      for n, v in zip(names, response.values)]
-            self._adopt_simulator_params(values, initial=True)
-            return
-        if self._get_client.service_is_ready():
-            request = GetParameters.Request(names=["robot", *self.system.param_specs])
-            self._get_future = self._get_client.call_async(request)
-
-    def _adopt_simulator_params(self, parameters, initial: bool = False) -> None:
-        robot = [p.value for p in parameters if p.name == "robot"]
-        if robot and robot[0] != self.system.name:
-            self._status = (DiagnosticStatus.ERROR,
-                            f"simulator runs {robot[0]!r}, monitor is set up for {self.system.name!r}")
-            return
-        if initial and self._theta_from_events:
-            return  # a parameter event already brought newer values
-        relevant = [p for p in parameters if p.name in self.system.param_specs]
-        if not relevant:
-            return
-        try:
-            self.theta = params.robot_updates(self.system, relevant, self.theta)
-        except systems.ParameterError as exc:
-            self.get_logger().warning(f"ignoring simulator parameters: {exc}")
-            return
-        self._theta_from_events |= not initial
+    def _on_simulator_theta(self, theta: dict, changed: list) -> None:
+        self.theta = theta
         self.get_logger().info("following simulator parameters: " + ", ".join(
-            f"{p.name}={p.value!r}" for p in relevant))
+            f"{p.name}={params.show(p.value)}" for p in changed))
 
-    def _on_parameter_event(self, event: ParameterEvent) -> None:
-        if event.node.lstrip("/") != self.simulator_node.lstrip("/"):
-            return
-        msgs = list(event.new_parameters) + list(event.changed_parameters)
-        self._adopt_simulator_params([Parameter.from_parameter_msg(m) for m in msgs])
+    def _on_simulator_robot(self, mismatch: str | None) -> None:
+        if mismatch is None:
+            self.board.clear("robot")
+        else:
+            if self.board.get("robot") is None:
+                self.get_logger().error(mismatch)
+            self.board.set("robot", status.ERROR, mismatch)
 
     # --- receiving ----------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
@@ -350,8 +307,14 @@ class Monitor(Node):
         """Log a rejection or restart the last message caused (throttled; /diagnostics counts them all)."""
         stream = self.stream
         if stream.generation != generation:
-            self._warn("restart", 1.0, lambda: f"window restarted: {stream.last_restart_reason} "
-                                                f"(restarts by reason on /diagnostics)")
+            if self._blocks == 0 and not self._started_restart_logged:
+                # The first states after start-up follow the queued ones with a gap: expected, once.
+                self._started_restart_logged = True
+                self.get_logger().info(f"window restarted at start-up: {stream.last_restart_reason} "
+                                       f"(states queued while the node started; expected)")
+            else:
+                self._warn("restart", 1.0, lambda: f"window restarted: {stream.last_restart_reason} "
+                                                    f"(restarts by reason on /diagnostics)")
         if stream.n_rejected != rejected:
             self._warn("reject", 2.0, lambda: f"rejected input: {stream.last_reject_reason} "
                                                f"(rejections by reason on /diagnostics)")
@@ -364,32 +327,33 @@ class Monitor(Node):
         if counts["accepted"] + counts["skipped_transient"] + counts["pending_joint_states"] > 0:
             self._names_checked = True  # matching states arrived first: not a start-up mismatch
             return
-        if counts["rejected_names"] < self.names_error_after:
+        if counts["rejected_names"] < self.node_settings.names_error_after:
             return
-        self._names_error = self._names_checked = True
+        self._names_checked = True
         message = (f"joint names do not match robot {self.system.name!r}: expected "
                    f"{list(self.layout.joint_names)}, received {list(self.stream.last_rejected_names)}")
         self.get_logger().error(message)
-        self._status = (DiagnosticStatus.ERROR, message)
+        self.board.set("joint_names", status.ERROR, message)
 
     def _enqueue(self, block: samples.Block | None) -> None:
         if block is None:
             return
         self._names_checked = True
-        if self._names_error:  # matching names arrived: the start-up error is over
-            self._names_error = False
-            self._status = (DiagnosticStatus.STALE, "receiving joint states")
-        if self._queue.qsize() >= self.max_backlog:
+        if self.board.get("joint_names") is not None:  # matching names arrived: the start-up error is over
+            self.board.clear("joint_names")
+        if self._queue.qsize() >= self.node_settings.max_backlog:
             self.stream.restart("backlog")
             self._dropped_blocks += 1
             self._warn("backlog", 1.0, lambda: f"window restarted: backlog ({self._queue.qsize()} blocks "
                                                 f"waiting for the worker; dropped the newest)")
             return
+        self._blocks += 1
         self._queue.put((block, self.theta, time.perf_counter()))
 
     # --- estimating (worker thread) --------------------------------------------
     def _work(self) -> None:
         est = samples.EMPTY_WINDOW
+        s = self.settings
         while not self._stop.is_set():
             try:
                 block, theta, received = self._queue.get(timeout=0.2)
@@ -397,7 +361,7 @@ class Monitor(Node):
                 continue
             start = time.perf_counter()
             est, result, non_finite = samples.feed(est, block.generation, block.states, self._jacobians, theta,
-                                                   method=self.method, window=self.window, dt=self.system.dt)
+                                                  method=s.method, window=s.window, dt=self.system.dt)
             done = time.perf_counter()
             self._dropped += result.n_dropped_update
             self._non_finite += non_finite
@@ -407,31 +371,37 @@ class Monitor(Node):
             self._latency_ms = (time.perf_counter() - received) * 1e3
 
     def _publish(self, est: lyapunov.WindowEstimate, block: samples.Block) -> None:
-        # The core keeps Lyapunov index order (a short window may be out of order);
-        # the topics carry the values sorted descending, so λ1 is the largest.
-        window_desc = np.sort(est.exponents)[::-1]
+        """Publish the cumulative spectrum; the window's only once it holds ``window`` valid steps."""
         self._estimate = est
+        self._pub_cum.publish(spectrum_message(np.sort(est.cumulative)[::-1]))
+        if est.n_window < self.settings.window:  # a partial window is no estimate: progress only
+            self.board.set("estimate", status.STALE,
+                           f"window filling: {est.n_window}/{self.settings.window} steps")
+            self._publish_diagnostics()
+            return
+        # The core keeps Lyapunov index order; the topics carry the values descending, so λ1 is first.
+        window_desc = np.sort(est.exponents)[::-1]
         self._lambda1 = float(window_desc[0])
         stamp = Header(frame_id=f"generation={block.generation} first_stamp_ns={block.first_ns}")
         stamp.stamp.sec, stamp.stamp.nanosec = divmod(int(block.stamps[-1]), 1_000_000_000)
         self._pub_stamp.publish(stamp)
         self._pub_spec.publish(spectrum_message(window_desc))
-        self._pub_cum.publish(spectrum_message(np.sort(est.cumulative)[::-1]))
         self._pub_rob.publish(Float64(data=float(est.sum)))
-        if est.n_window < self.window:  # finite-time values of a partial window are not judged
-            self._status = (DiagnosticStatus.STALE, f"window filling: {est.n_window}/{self.window} steps")
-        else:
-            self._status = diagnostic_level(float(est.sum), self._lambda1, self.thresholds)
+        self._full_windows += 1
+        self.board.set("estimate", *diagnostic_level(float(est.sum), self._lambda1,
+                                                     self.node_settings.thresholds))
         self._publish_diagnostics()
 
     def _diagnostics(self) -> DiagnosticStatus:
         est = self._estimate
-        level, message = self._status
+        full = self._full_windows > 0 and est is not None and est.n_window >= self.settings.window
         values = {
-            "robustness": f"{est.sum:.6g}" if est else "nan",
-            "lambda1": f"{self._lambda1:.6g}" if est else "nan",
+            "robustness": f"{est.sum:.6g}" if full else "nan",
+            "lambda1": f"{self._lambda1:.6g}" if full else "nan",
             "cumulative_robustness": f"{est.cumulative_sum:.6g}" if est else "nan",
+            "window_steps": str(est.n_window if est else 0),
             "windows_computed": str(self._windows),
+            "windows_published": str(self._full_windows),
             **{("samples_received" if k == "received" else k): str(n)
                for k, n in self.stream.counters().items()},
             "dropped_blocks_backlog": str(self._dropped_blocks),
@@ -440,12 +410,10 @@ class Monitor(Node):
             "compute_latency_ms": f"{self._compute_ms:.3f}",
             "publish_latency_ms": f"{self._latency_ms:.3f}",
             "backlog_blocks": str(self._queue.qsize()),
-            "backend": self.backend,
-            "method": self.method,
+            "backend": self.settings.backend,
+            "method": self.settings.method,
         }
-        return DiagnosticStatus(level=level, name=f"lyap_monitor: {self.system.name}", message=message,
-                                hardware_id=self.system.name,
-                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        return self.board.status(values)
 
     def _publish_diagnostics(self) -> None:
         msg = DiagnosticArray(status=[self._diagnostics()])

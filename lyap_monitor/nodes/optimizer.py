@@ -2,19 +2,26 @@
 
 Service ``~/optimize`` (std_srvs/Trigger):
 
-1. reads ``robot`` and θ from ``/<simulator_node>/get_parameters``;
+1. reads ``robot`` and θ from ``<simulator_node>/get_parameters``;
 2. runs `lyap_monitor.optimize.optimize` on that robot over the controller
    gains only (``ParamSpec.kind == "gain"``; hardware stays as it is),
-   ``iterations`` Adam steps on rollouts of ``horizon_s`` seconds from x0;
-3. if the result is finite and better than the start (status ``improved``),
-   writes all new gains in one ``/<simulator_node>/set_parameters_atomically``
-   request, so the simulator takes all of them or none;
+   ``iterations`` Adam steps on rollouts of ``horizon_s`` seconds from x0,
+   minimising ``cost + w·L_λ``;
+3. picks the accepted iterate of lowest loss among those whose L_λ is not
+   above the start's (`constrained_best`; ``allow_robustness_loss: true``
+   drops that condition), so a call never makes the robot less robust unless
+   asked to; if there is one, writes all its gains in one
+   ``<simulator_node>/set_parameters_atomically`` request, so the simulator
+   takes all of them or none;
 4. answers with ``message`` = a JSON object: ``status`` (``applied``,
    ``no_improvement``, ``failed``, ``busy``), ``reason``, ``robot``,
-   ``before``/``after`` = ``{loss, cost, robustness [1/s], robustness_per_step}``
-   and ``params`` = the gains applied (or proposed).
+   ``robustness_weight`` [s], ``before``/``after`` = ``{loss, cost,
+   robustness [1/s], robustness_per_step}``, ``params`` = the gains applied
+   (or, without improvement, the unchanged ones), and
+   ``compiled_during_call`` (jaxpr traces and XLA compiles the call caused:
+   zero after the warm-up).
 
-A second call while one runs, or while the start-up compile runs, is refused
+A second call while one runs, or while the warm-up compile runs, is refused
 (``busy``, the reason says which).  A simulator that does not answer within
 ``timeout_s`` fails the call cleanly, as does a rollout whose loss or gradient
 is not finite (``reason`` = the optimiser's, e.g. ``failed: nominal loss not
@@ -22,34 +29,40 @@ finite``); nothing is written to the simulator then.  The optimisation runs in
 the service callback on a ``ReentrantCallbackGroup`` of a
 ``MultiThreadedExecutor``, so the node keeps answering meanwhile.
 
-Start-up: the services come up at once; the warm-up compile of
-``warm_up_robot`` (at the node's ``horizon_s``) runs in a background thread and
-"ready" is logged when it is done.
+Start-up: the services come up at once; the warm-up runs in a background
+thread one iteration of exactly what a call with the current settings runs
+for ``warm_up_robot`` (loss-and-gradient program at ``horizon_s``, the Adam
+update), and "ready" is logged when it is done; a change of ``horizon_s``
+runs it again.  With the persistent compilation cache
+(`lyap_monitor.compile_cache`) a second start loads these programs.
 
-``/diagnostics`` (1 Hz, status ``optimizer``): OK, or WARN while the last call
-failed; values ``state`` (``compiling``, ``idle``, ``optimizing``), ``calls``,
-``applied``, ``failed``, ``busy_refusals``, ``last_status``, ``last_reason``.
+``/diagnostics`` (1 Hz, status ``optimizer``, prefixed by the namespace
+outside ``/``): OK, or WARN while the last call failed; message and value
+``state``: ``compiling``, ``ready`` or ``optimizing (i/N)``; values
+``simulator``, ``calls``, ``applied``, ``no_improvement``, ``failed``,
+``busy_refusals``, ``last_status``, ``last_reason``, ``jax_traces``,
+``jax_xla_compiles``, ``jax_cache_hits``.
 
 Topic ``~/progress`` (std_msgs/String): one JSON object per iteration with
 ``iteration, loss, cost, robustness [1/s], robustness_per_step, grad_norm,
 accepted, reason, params``.
 
-Parameters: iterations, horizon_s [s], learning_rate (Adam step on the
-box-mapped gains), robustness_weight (w [s] of ``cost + w·L_λ``; unset = the
-task's default), simulator_node, timeout_s [s], warm_up_robot (robot whose
-optimisation is compiled at start-up, "" for none).
+Parameters: `OptimizerSettings` (iterations, horizon_s [s], learning_rate,
+robustness_weight [s] (negative = the task's default),
+allow_robustness_loss, simulator_node, timeout_s [s], warm_up_robot) and
+``compile_cache_dir``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
-import math
 import sys
 import threading
 import time
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import SetParametersResult
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
@@ -58,8 +71,10 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from lyap_monitor import optimize, systems
+from lyap_monitor import compile_cache, optimize, systems
 from lyap_monitor.nodes import params, shutdown
+from lyap_monitor.nodes.status import status_name
+from lyap_monitor.settings import check, setting
 
 DEFAULT_ROBOT = "manipulator"
 
@@ -79,121 +94,153 @@ def evaluation_summary(ev: optimize.Evaluation) -> dict:
             "robustness_per_step": float(ev.robustness_per_step)}
 
 
+@dataclasses.dataclass(frozen=True)
+class OptimizerSettings:
+    """The optimizer's settings; all but simulator_node and warm_up_robot can change between calls."""
+
+    iterations: int = setting(20, "Adam iterations per call", lower=0, upper=100_000, read_only=False)
+    horizon_s: float = setting(1.0, "rollout horizon of the loss", unit="s", lower=1e-3, upper=1e4,
+                               read_only=False)
+    learning_rate: float = setting(0.05, "Adam step size on the box-mapped gains", lower=1e-6, upper=10.0,
+                                   read_only=False)
+    robustness_weight: float = setting(-1.0, "w in loss = cost + w·L_lambda; negative: the task's default "
+                                       "(lyap_monitor.optimize.default_weight)", unit="s",
+                                       lower=-1.0, upper=1e6, read_only=False)
+    allow_robustness_loss: bool = setting(False, "accept gains with a larger L_lambda than before when "
+                                          "they lower the loss (trade robustness for cost)", read_only=False)
+    simulator_node: str = setting("simulator", "node whose gains are read and written (relative: in this "
+                                  "node's namespace)")
+    timeout_s: float = setting(10.0, "how long to wait for the simulator's parameter services", unit="s",
+                               lower=0.1, upper=3600.0, read_only=False)
+    warm_up_robot: str = setting(DEFAULT_ROBOT, "robot whose optimisation is compiled at start-up and "
+                                 "after a horizon_s change ('' for none)", choices=("", *systems.robot_names()))
+
+    def __post_init__(self):
+        check(self)
+
+    def weight(self) -> float | None:
+        """``robustness_weight`` for `lyap_monitor.optimize.optimize` (``None``: the task's default)."""
+        return None if self.robustness_weight < 0 else self.robustness_weight
+
+
+def constrained_best(history: list[dict], allow_robustness_loss: bool) -> dict | None:
+    """The accepted iterate of lowest loss below the start's, with L_λ not above the start's.
+
+    ``history`` is `lyap_monitor.optimize.optimize`'s (entry 0 = the start);
+    with ``allow_robustness_loss`` the L_λ condition is dropped.  ``None``
+    when no iterate qualifies.
+    """
+    start = history[0]
+    candidates = [e for e in history[1:] if e["accepted"] and e["loss"] < start["loss"]
+                  and (allow_robustness_loss or e["robustness"] <= start["robustness"])]
+    return min(candidates, key=lambda e: e["loss"]) if candidates else None
+
+
 class Optimizer(Node):
     """See the module docstring."""
 
     def __init__(self, **kwargs):
         super().__init__("optimizer", **kwargs)
-        declare = self.declare_parameter
-        self._iterations = declare("iterations", 20, params.setting(
-            "Adam iterations per call", lower=0, upper=100_000, integer=True)).value
-        self._horizon_s = declare("horizon_s", 1.0, params.setting(
-            "rollout horizon of the loss [s]", lower=1e-3, upper=1e4)).value
-        self._learning_rate = declare("learning_rate", 0.05, params.setting(
-            "Adam step size on the box-mapped gains", lower=1e-6, upper=10.0)).value
-        self._simulator = declare("simulator_node", "simulator", params.setting(
-            "node whose gains are read and written")).value
-        self._timeout = declare("timeout_s", 10.0, params.setting(
-            "how long to wait for the simulator's parameter services [s]", lower=0.1, upper=3600.0)).value
-        self._weight = declare("robustness_weight", Parameter.Type.DOUBLE, params.setting(
-            "w [s] in loss = cost + w·L_lambda; unset = the task's default "
-            "(lyap_monitor.optimize.default_weight)")).value
-        if self._weight is not None and not (math.isfinite(self._weight) and self._weight >= 0):
-            raise systems.ParameterError(f"robustness_weight must be finite and >= 0 [s]; got {self._weight}")
-        warm = declare("warm_up_robot", DEFAULT_ROBOT, params.setting(
-            "robot whose optimisation is compiled at start-up ('' for none)", read_only=True)).value
+        params.declare_compile_cache(self)
+        self.compiles = compile_cache.CompileCounter()
+        self.settings = params.declare_settings(self, OptimizerSettings)
+        self._simulator = params.node_path(self, self.settings.simulator_node)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._busy = threading.Lock()
         self._stop = threading.Event()
         group = ReentrantCallbackGroup()
-        self._get = self.create_client(GetParameters, f"/{self._simulator}/get_parameters",
+        self._get = self.create_client(GetParameters, f"{self._simulator}/get_parameters",
                                        callback_group=group)
         self._set = self.create_client(SetParametersAtomically,
-                                       f"/{self._simulator}/set_parameters_atomically",
+                                       f"{self._simulator}/set_parameters_atomically",
                                        callback_group=group)
         self._progress = self.create_publisher(String, "~/progress", 10)
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._state = "compiling" if warm else "idle"
-        self._counts = {"calls": 0, "applied": 0, "failed": 0, "busy_refusals": 0}
+        self._status_name = status_name(self, "optimizer")
+        self._state = "ready"
+        self._counts = {"calls": 0, "applied": 0, "no_improvement": 0, "failed": 0, "busy_refusals": 0}
         self._last = {"status": "", "reason": ""}
         self.create_service(Trigger, "~/optimize", self._on_optimize, callback_group=group)
         self.create_timer(1.0, self._publish_diagnostics, callback_group=group)
-        if warm:
-            system = systems.get(warm)  # KeyError for an unknown robot, before any thread starts
-            self._busy.acquire()
-            self.get_logger().info(f"services up; compiling the optimisation of {warm} in the background")
-            threading.Thread(target=self._warm_up, args=(system,), name="warm-up", daemon=True).start()
+        if self.settings.warm_up_robot:
+            self.get_logger().info(f"services up; compiling the optimisation of {self.settings.warm_up_robot} "
+                                   "in the background")
+            self._start_warm_up()
         else:
             self._ready(0.0)
 
-    def _warm_up(self, system: systems.System) -> None:
-        """Compile ``system``'s optimisation (0 iterations), holding the busy lock."""
+    # --- warm-up ----------------------------------------------------------------
+    def _start_warm_up(self) -> None:
+        """Compile, in a background thread holding the busy lock, what a call with the current settings runs."""
+        if not self._busy.acquire(blocking=False):
+            return  # a call is running; it compiles what it needs itself
+        self._state = "compiling"
+        threading.Thread(target=self._warm_up, args=(systems.get(self.settings.warm_up_robot), self.settings),
+                         name="warm-up", daemon=True).start()
+
+    def _warm_up(self, system: systems.System, settings: OptimizerSettings) -> None:
+        """One Adam iteration from the robot's nominal θ: the programs of a call (loss and gradient, Adam update)."""
         start = time.perf_counter()
         try:
-            optimize.optimize(system, iterations=0, learning_rate=self._learning_rate,
-                              horizon_steps=self._horizon_steps(system), keys=gain_keys(system))
+            optimize.optimize(system, iterations=min(1, settings.iterations),
+                              learning_rate=settings.learning_rate,
+                              horizon_steps=self._horizon_steps(system, settings), keys=gain_keys(system),
+                              robustness_weight=settings.weight(), should_stop=self._stop.is_set)
         except Exception as exc:  # noqa: BLE001 - reported, and the node keeps serving
             self.get_logger().error(f"warm-up compile of {system.name} failed: {type(exc).__name__}: {exc}")
         finally:
-            self._state = "idle"
+            self._state = "ready"
             self._busy.release()
         if not self._stop.is_set():
             self._ready(time.perf_counter() - start)
 
     def _ready(self, compile_s: float) -> None:
-        self.get_logger().info(
-            f"ready: iterations={self._iterations} horizon_s={self._horizon_s:g} (compile {compile_s:.1f} s)")
+        s = self.settings
+        self.get_logger().info(f"ready: iterations={s.iterations} horizon_s={s.horizon_s:g} "
+                               f"(compile {compile_s:.1f} s)")
 
-    def _horizon_steps(self, system: systems.System) -> int:
-        return max(1, int(round(self._horizon_s / system.dt)))
+    @staticmethod
+    def _horizon_steps(system: systems.System, settings: OptimizerSettings) -> int:
+        return max(1, int(round(settings.horizon_s / system.dt)))
 
     def _on_set_parameters(self, parameters):
-        """Validate the whole batch first, then apply it (ranges are checked by rclpy)."""
-        for p in parameters:
-            if p.name == "simulator_node":
-                return SetParametersResult(successful=False, reason="simulator_node is fixed at start-up")
-            if p.name == "robustness_weight" and p.value is not None and not (
-                    isinstance(p.value, (int, float)) and math.isfinite(p.value) and p.value >= 0):
-                return SetParametersResult(
-                    successful=False, reason=f"robustness_weight must be finite and >= 0 [s]; got {p.value!r}")
-        for p in parameters:
-            if p.name == "iterations":
-                self._iterations = int(p.value)
-            elif p.name == "horizon_s":
-                self._horizon_s = float(p.value)
-            elif p.name == "learning_rate":
-                self._learning_rate = float(p.value)
-            elif p.name == "timeout_s":
-                self._timeout = float(p.value)
-            elif p.name == "robustness_weight":
-                self._weight = None if p.value is None else float(p.value)
+        """Validate the whole batch, then apply it; a new horizon_s re-runs the warm-up (if idle)."""
+        try:
+            new = params.updated_settings(self.settings, parameters)
+        except systems.ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        horizon_changed = new.horizon_s != self.settings.horizon_s
+        self.settings = new
+        if horizon_changed and new.warm_up_robot and self._state == "ready":
+            self._start_warm_up()
         return SetParametersResult(successful=True)
 
     # --- talking to the simulator -------------------------------------------
     def _wait(self, future, service: str):
         """Block until ``future`` is done; ``service`` is the simulator's service name, for the error."""
-        deadline = time.monotonic() + self._timeout
+        timeout = self.settings.timeout_s
+        deadline = time.monotonic() + timeout
         while not future.done():
             if time.monotonic() > deadline or self._stop.is_set():
                 future.cancel()
-                raise SimulatorUnavailable(
-                    f"/{self._simulator}/{service}: no answer within {self._timeout:g} s")
+                raise SimulatorUnavailable(f"{self._simulator}/{service}: no answer within {timeout:g} s")
             time.sleep(0.01)
         return future.result()
 
     def _read_simulator(self, names: list[str]) -> dict:
-        if not self._get.wait_for_service(timeout_sec=self._timeout):
-            raise SimulatorUnavailable(
-                f"/{self._simulator}/get_parameters not available within {self._timeout:g} s")
+        timeout = self.settings.timeout_s
+        if not self._get.wait_for_service(timeout_sec=timeout):
+            raise SimulatorUnavailable(f"{self._simulator}/get_parameters not available within {timeout:g} s")
         response = self._wait(self._get.call_async(GetParameters.Request(names=names)), "get_parameters")
         return {n: parameter_value_to_python(v) for n, v in zip(names, response.values)}
 
     def _write_simulator(self, values: dict) -> str:
         """Set all ``values`` atomically; returns the simulator's reason if it refused ("" if not)."""
-        if not self._set.wait_for_service(timeout_sec=self._timeout):
+        timeout = self.settings.timeout_s
+        if not self._set.wait_for_service(timeout_sec=timeout):
             raise SimulatorUnavailable(
-                f"/{self._simulator}/set_parameters_atomically not available within {self._timeout:g} s")
+                f"{self._simulator}/set_parameters_atomically not available within {timeout:g} s")
         request = SetParametersAtomically.Request(
             parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
         result = self._wait(self._set.call_async(request), "set_parameters_atomically").result
@@ -204,24 +251,28 @@ class Optimizer(Node):
         self._counts["calls"] += 1
         if not self._busy.acquire(blocking=False):
             self._counts["busy_refusals"] += 1
-            reason = ("the start-up compile is still running" if self._state == "compiling"
+            reason = ("the warm-up compile is still running" if self._state == "compiling"
                       else "an optimisation is already running")
             response.success = False
             response.message = json.dumps({"status": "busy", "reason": reason})
             self.get_logger().warning(f"optimize refused: {reason}")
             return response
-        self._state = "optimizing"
+        settings = self.settings
+        self._state = f"optimizing (0/{settings.iterations})"
+        before = self.compiles.snapshot()
         try:
-            report = self._optimize()
+            report = self._optimize(settings)
         except SimulatorUnavailable as exc:
             report = {"status": "failed", "reason": str(exc)}
         except Exception as exc:  # noqa: BLE001 - any failure is an answer, not a dead node
             report = {"status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
         finally:
-            self._state = "idle"
+            self._state = "ready"
             self._busy.release()
+        after = self.compiles.snapshot()
+        report["compiled_during_call"] = {k: after[k] - before[k] for k in after}
         status = report["status"]
-        if status in ("applied", "failed"):
+        if status in self._counts:
             self._counts[status] += 1
         self._last = {"status": status, "reason": str(report.get("reason", ""))}
         response.success = status == "applied"
@@ -233,18 +284,20 @@ class Optimizer(Node):
         return response
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(name="optimizer", hardware_id=self._simulator)
+        status = DiagnosticStatus(name=self._status_name, hardware_id=self.get_fully_qualified_name())
         status.level = DiagnosticStatus.WARN if self._last["status"] == "failed" else DiagnosticStatus.OK
         status.message = (f"{self._state}; last call {self._last['status']}: {self._last['reason']}"
                           if self._last["status"] else self._state)
-        status.values = ([KeyValue(key="state", value=self._state)]
+        status.values = ([KeyValue(key="state", value=self._state),
+                          KeyValue(key="simulator", value=self._simulator)]
                          + [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
-                         + [KeyValue(key=f"last_{k}", value=v) for k, v in self._last.items()])
+                         + [KeyValue(key=f"last_{k}", value=v) for k, v in self._last.items()]
+                         + [KeyValue(key=f"jax_{k}", value=str(v)) for k, v in self.compiles.snapshot().items()])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._pub_diag.publish(msg)
 
-    def _optimize(self) -> dict:
+    def _optimize(self, settings: OptimizerSettings) -> dict:
         robot = self._read_simulator(["robot"])["robot"]
         if robot not in systems.robot_names():
             return {"status": "failed", "reason": f"simulator reports robot {robot!r}, not a known robot"}
@@ -256,29 +309,40 @@ class Optimizer(Node):
         keys = gain_keys(system)
 
         def progress(entry: dict) -> None:
+            self._state = f"optimizing ({entry['iteration']}/{settings.iterations})"
             self._progress.publish(String(data=json.dumps(entry)))
 
-        result = optimize.optimize(system, theta0, iterations=self._iterations,
-                                   learning_rate=self._learning_rate,
-                                   horizon_steps=self._horizon_steps(system), keys=keys,
-                                   robustness_weight=self._weight,
+        result = optimize.optimize(system, theta0, iterations=settings.iterations,
+                                   learning_rate=settings.learning_rate,
+                                   horizon_steps=self._horizon_steps(system, settings), keys=keys,
+                                   robustness_weight=settings.weight(),
                                    callback=progress, should_stop=self._stop.is_set)
-        gains = {k: params.ros_value(result.optimized.params[k], system.param_specs[k]) for k in keys}
-        report = {"robot": robot, "before": evaluation_summary(result.nominal),
-                  "after": evaluation_summary(result.optimized), "params": gains,
-                  "iterations": len(result.history) - 1}
-        finite = all(np.isfinite(v) for v in report["after"].values()) and all(
-            np.isfinite(np.asarray(g)).all() for g in gains.values())
+        unchanged = {k: params.ros_value(theta0[k], system.param_specs[k]) for k in keys}
+        weight = optimize.default_weight(system) if settings.weight() is None else settings.weight()
+        report = {"robot": robot, "robustness_weight": weight,
+                  "before": evaluation_summary(result.nominal), "iterations": len(result.history) - 1}
         if result.status.startswith("failed"):
-            return {**report, "status": "failed", "reason": result.status}
-        if not finite:
+            return {**report, "after": report["before"], "params": unchanged, "status": "failed",
+                    "reason": result.status}
+        best = constrained_best(result.history, settings.allow_robustness_loss)
+        if best is None:
+            why = ("no accepted iterate lowered the loss" if settings.allow_robustness_loss else
+                   "no accepted iterate lowered the loss without raising L_lambda "
+                   "(allow_robustness_loss: false)")
+            return {**report, "after": report["before"], "params": unchanged, "status": "no_improvement",
+                    "reason": why}
+        gains = {k: params.ros_value(np.asarray(best["params"][k]), system.param_specs[k]) for k in keys}
+        after = {k: float(best[k]) for k in ("loss", "cost", "robustness", "robustness_per_step")}
+        report = {**report, "after": after, "params": gains, "best_iteration": best["iteration"]}
+        if not (all(np.isfinite(list(after.values())))
+                and all(np.isfinite(np.asarray(g)).all() for g in gains.values())):
             return {**report, "status": "failed", "reason": "result not finite"}
-        if result.status != "improved":
-            return {**report, "status": "no_improvement", "reason": result.status}
         refused = self._write_simulator(gains)
         if refused:
             return {**report, "status": "failed", "reason": "simulator rejected the gains: " + refused}
-        return {**report, "status": "applied", "reason": result.status}
+        return {**report, "status": "applied", "reason": f"iteration {best['iteration']}: loss "
+                f"{report['before']['loss']:.6g} -> {after['loss']:.6g}, L_lambda "
+                f"{report['before']['robustness']:.6g} -> {after['robustness']:.6g} 1/s"}
 
     def stop(self) -> None:
         """Ask a running optimisation to stop at its next iteration."""

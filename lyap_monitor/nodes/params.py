@@ -8,17 +8,25 @@ the description for arrays, since ROS ranges only apply to scalars).
 
 `robot_updates` turns a batch of ``rclpy.parameter.Parameter`` into a
 validated θ with `lyap_monitor.systems.validate_params`, all or nothing.
+
+A node's own settings come from a settings table (`lyap_monitor.settings`):
+`declare_settings` declares one parameter per field and returns the
+validated, frozen settings object; `updated_settings` applies a batch of
+changes to it, all or nothing.  `show` is the one text form of a parameter
+value in the logs.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Iterable, Mapping
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 
-from lyap_monitor import systems
+from lyap_monitor import compile_cache, settings, systems
 
 
 def robot_descriptor(name: str, spec: systems.ParamSpec) -> ParameterDescriptor:
@@ -34,6 +42,17 @@ def robot_descriptor(name: str, spec: systems.ParamSpec) -> ParameterDescriptor:
         descriptor.floating_point_range = [FloatingPointRange(from_value=float(spec.lower),
                                                               to_value=float(spec.upper), step=0.0)]
     return descriptor
+
+
+def show(value) -> str:
+    """One text form of a parameter value for the logs: ``20.0``, ``[20.0, 20.0]``, ``'mjx'``."""
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, (bool, int)):
+        return str(value).lower() if isinstance(value, bool) else str(value)
+    if isinstance(value, float):
+        return repr(value)
+    return "[" + ", ".join(show(v.item() if hasattr(v, "item") else v) for v in np.asarray(value).ravel()) + "]"
 
 
 def ros_value(value: np.ndarray, spec: systems.ParamSpec):
@@ -99,14 +118,70 @@ def robot_updates(system: systems.System, parameters: Iterable[Parameter],
     return systems.validate_params(system, {**current, **_shaped(system, values)})
 
 
-def setting(description: str, *, read_only: bool = False, lower=None, upper=None,
-            integer: bool = False) -> ParameterDescriptor:
-    """Descriptor of a node setting, with an optional inclusive range for a scalar."""
-    descriptor = ParameterDescriptor(description=description, read_only=read_only)
-    if lower is not None:
-        if integer:
-            descriptor.integer_range = [IntegerRange(from_value=int(lower), to_value=int(upper), step=0)]
+def settings_descriptor(spec: settings.Spec, default) -> ParameterDescriptor:
+    """ROS descriptor of a settings field: description, read-only, range of a number, choices."""
+    descriptor = ParameterDescriptor(description=spec.text(), read_only=spec.read_only)
+    if spec.choices:
+        descriptor.additional_constraints = f"one of {list(spec.choices)}"
+    if spec.lower is not None and spec.upper is not None and not isinstance(default, (bool, str, tuple)):
+        if isinstance(default, int):
+            descriptor.integer_range = [IntegerRange(from_value=int(spec.lower), to_value=int(spec.upper), step=0)]
         else:
-            descriptor.floating_point_range = [FloatingPointRange(from_value=float(lower),
-                                                                  to_value=float(upper), step=0.0)]
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(spec.lower),
+                                                                  to_value=float(spec.upper), step=0.0)]
     return descriptor
+
+
+def declare_settings(node, cls, **defaults):
+    """Declare one parameter per field of the settings class ``cls``; return the validated instance.
+
+    ``defaults`` replaces class defaults; a callable default is called with
+    the values declared before it (``rate_hz=lambda v: 1 / dt(v["robot"])``).
+    Overrides (``-p``, ``--params-file``) are validated by rclpy (type,
+    range) and by ``cls`` (choices, cross-checks).
+
+    Raises:
+      systems.ParameterError: for an invalid override, with the reason.
+    """
+    values = {}
+    for name, (default, spec) in settings.specs(cls).items():
+        default = defaults.get(name, default)
+        if callable(default):
+            default = default(values)
+        try:
+            param = node.declare_parameter(name, list(default) if isinstance(default, tuple) else default,
+                                           settings_descriptor(spec, default))
+        except ParameterException as exc:
+            raise systems.ParameterError(f"parameter {name!r}: {exc}") from None
+        values[name] = param.value
+    return cls(**values)
+
+
+def updated_settings(current, parameters: Iterable[Parameter]):
+    """``current`` with the fields named in ``parameters`` replaced, validated (raises ParameterError)."""
+    fields = settings.specs(current)
+    changes = {p.name: p.value for p in parameters if p.name in fields}
+    return dataclasses.replace(current, **changes) if changes else current
+
+
+def node_path(node, name: str) -> str:
+    """Fully qualified name of node ``name`` as seen from ``node`` (relative names are in its namespace)."""
+    if name.startswith("/"):
+        return name
+    return node.get_namespace().rstrip("/") + "/" + name
+
+
+def declare_compile_cache(node) -> str:
+    """Declare ``compile_cache_dir`` and configure JAX's persistent cache with it; returns the path.
+
+    Call before the node compiles anything (`lyap_monitor.compile_cache`).
+    """
+    path = node.declare_parameter("compile_cache_dir", compile_cache.default_dir(), ParameterDescriptor(
+        description=("JAX persistent compilation cache directory ('' = none); default "
+                     f"${compile_cache.ENV}, else $ROS_HOME/lyap_monitor/jax_cache, "
+                     "else ~/.cache/lyap_monitor/jax"), read_only=True)).value
+    try:
+        compile_cache.configure(path)
+    except OSError as exc:
+        raise systems.ParameterError(f"compile_cache_dir {path!r}: {exc}") from None
+    return path

@@ -8,16 +8,20 @@ objects must stay in the thread that made them); the message definitions
 come from the ROS 2 Jazzy typestore of ``rosbags``.  Log time = this node's
 clock at reception [ns].
 
-Parameters (read-only)
-----------------------
+Parameters (read-only, `RecorderSettings`)
+------------------------------------------
 path (output directory, must not exist), storage (mcap|sqlite3),
-topics (names), monitor_outputs (also record ``/monitor/spectrum``,
-``/monitor/window_stamp`` and ``/monitor/robustness``), reliable (subscribe
+topics (names ending in ``joint_states`` or ``odom``; relative names resolve
+in the node's namespace), monitor_outputs (also record ``monitor/spectrum``,
+``monitor/window_stamp`` and ``monitor/robustness``), reliable (subscribe
 reliable instead of best effort; a reliable publisher then never drops for
-the recorder).  Stops and closes the bag on SIGINT/SIGTERM.
+the recorder).  The bag's topics are the resolved names (``/joint_states``
+in ``/``, ``/arm1/joint_states`` under ``__ns:=/arm1``).  Stops and closes
+the bag on SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import queue
 import sys
@@ -32,10 +36,32 @@ from std_msgs.msg import Float64, Float64MultiArray, Header
 
 from lyap_monitor import bag, systems
 from lyap_monitor.nodes import params, shutdown
+from lyap_monitor.settings import check, setting
 
-TOPIC_TYPES = {"/joint_states": JointState, "/odom": Odometry}
-MONITOR_TYPES = {"/monitor/spectrum": Float64MultiArray, "/monitor/window_stamp": Header,
-                 "/monitor/robustness": Float64}
+TOPIC_TYPES = {"joint_states": JointState, "odom": Odometry}  # by the last part of the name
+MONITOR_TYPES = {"monitor/spectrum": Float64MultiArray, "monitor/window_stamp": Header,
+                 "monitor/robustness": Float64}
+
+
+@dataclasses.dataclass(frozen=True)
+class RecorderSettings:
+    """What the recorder writes where (all read-only)."""
+
+    path: str = setting("", "output rosbag2 directory (required; must not exist)")
+    storage: str = setting("mcap", "storage plugin", choices=tuple(bag.STORAGES))
+    topics: tuple = setting(("joint_states", "odom"), f"topics to record, names ending in {sorted(TOPIC_TYPES)}")
+    monitor_outputs: bool = setting(True, "also record the monitor's spectrum, window stamps and robustness")
+    reliable: bool = setting(True, "subscribe reliable (true) or best effort (false)")
+
+    def __post_init__(self):
+        check(self)
+        if not self.path:
+            raise systems.ParameterError("parameter 'path' (output directory) is required")
+        if pathlib.Path(self.path).exists():
+            raise systems.ParameterError(f"path {self.path!r} exists; rosbag2 needs a new directory")
+        unknown = [t for t in self.topics if t.rstrip("/").split("/")[-1] not in TOPIC_TYPES]
+        if unknown:
+            raise systems.ParameterError(f"cannot record {unknown}: names must end in {sorted(TOPIC_TYPES)}")
 
 
 def type_name(msg_type) -> str:
@@ -49,25 +75,11 @@ class Recorder(Node):
 
     def __init__(self, **kwargs):
         super().__init__("recorder", **kwargs)
-        declare = self.declare_parameter
-        path = declare("path", "", params.setting("output rosbag2 directory (must not exist)", read_only=True)).value
-        storage = declare("storage", "mcap", params.setting("mcap or sqlite3", read_only=True)).value
-        topics = declare("topics", ["/joint_states", "/odom"], params.setting(
-            f"topics to record, of {sorted(TOPIC_TYPES)}", read_only=True)).value
-        with_monitor = declare("monitor_outputs", True, params.setting(
-            "also record the monitor's spectrum, window stamps and robustness", read_only=True)).value
-        reliable = declare("reliable", True, params.setting(
-            "subscribe reliable (true) or best effort", read_only=True)).value
-        if not path:
-            raise systems.ParameterError("parameter 'path' (output directory) is required")
-        if pathlib.Path(path).exists():
-            raise systems.ParameterError(f"path {path!r} exists; rosbag2 needs a new directory")
-        if storage not in bag.STORAGES:
-            raise systems.ParameterError(f"storage {storage!r} is not one of {tuple(bag.STORAGES)}")
-        unknown = [t for t in topics if t not in TOPIC_TYPES]
-        if unknown:
-            raise systems.ParameterError(f"cannot record {unknown}: known topics {sorted(TOPIC_TYPES)}")
-        wanted = {t: TOPIC_TYPES[t] for t in topics} | (MONITOR_TYPES if with_monitor else {})
+        s = params.declare_settings(self, RecorderSettings)
+        topics = {t: TOPIC_TYPES[t.rstrip("/").split("/")[-1]] for t in s.topics}
+        wanted = {self.resolve_topic_name(t): m
+                  for t, m in {**topics, **(MONITOR_TYPES if s.monitor_outputs else {})}.items()}
+        path, storage, reliable = s.path, s.storage, s.reliable
         self.counts = dict.fromkeys(wanted, 0)
         self._queue: queue.Queue = queue.Queue()
         self._closed = False

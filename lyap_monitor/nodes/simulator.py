@@ -7,16 +7,16 @@ clock entry ``t`` itself), also published on ``/clock``.
 
 Parameters
 ----------
-robot (read-only)         one of `lyap_monitor.systems.robot_names()`; default manipulator
-backend (read-only)       ``mjx`` (the jitted ``System.step`` the monitor differentiates)
-                          or ``mujoco`` (``RobotInfo.step_c``, MuJoCo C, same dynamics)
-rate_hz                   steps per wall-clock second when ``realtime`` (default 1/dt)
-realtime                  true: pace to ``rate_hz``; false: step as fast as possible
-initial_state (read-only) state vector x0 (state_dim,); empty = the system's default
-perturb_scale             standard deviation of a ``~/perturb`` push, added to every
-                          velocity entry (rad/s for hinges, m/s and rad/s for a free base)
-<θ entries>               the robot's gains and hardware parameters, named as in
-                          ``System.params`` (see `lyap_monitor.nodes.params`)
+`SimulatorSettings`: robot (read-only), backend (read-only: ``mjx``, the
+jitted ``System.step`` the monitor differentiates, or ``mujoco``,
+``RobotInfo.step_c``, same dynamics), rate_hz (default 1/dt), realtime,
+perturb_scale (standard deviation of a ``~/perturb`` push on every velocity
+entry: rad/s for hinges, m/s and rad/s for a free base); ``initial_state``
+(read-only, ``state_dim`` values, default the robot's ``x0``);
+``compile_cache_dir`` (`lyap_monitor.compile_cache`); and the robot's gains
+and hardware parameters θ, named as in ``System.params`` (see
+`lyap_monitor.nodes.params`).  Every parameter has a value, so
+``ros2 param dump`` shows them all and loads back with ``--params-file``.
 
 Parameter updates are validated all-or-nothing with
 `lyap_monitor.systems.validate_params`; an accepted update takes effect at the
@@ -28,18 +28,21 @@ there.  Every rejected update (unknown name, wrong type, out of range,
 non-finite, read-only) is logged as a warning with its reason and counted on
 ``/diagnostics`` (``rejected_parameter_updates``, ``last_rejection``).
 
-Topics: ``/joint_states`` (sensor_msgs/JointState, RELIABLE depth 10; effort =
-joint torque commanded for the step that follows, N·m), ``/odom``
-(nav_msgs/Odometry, floating bases only, same stamp; frames in
-`lyap_monitor.message_fields`), ``/clock``, ``/diagnostics`` (1 Hz, status
-``simulator: <robot>``: ERROR once the state went non-finite; stepping stops
-until ``~/reset``).
+Topics (relative names, so ``__ns`` moves a robot; ``/clock`` and
+``/diagnostics`` stay global): ``joint_states`` (sensor_msgs/JointState,
+RELIABLE depth 10; effort = joint torque commanded for the step that
+follows, N·m), ``odom`` (nav_msgs/Odometry, floating bases only, same stamp;
+frames in `lyap_monitor.message_fields`), ``/clock``, ``/diagnostics``
+(1 Hz, status ``simulator: <robot>``, prefixed by the namespace outside
+``/``: ERROR once the state went non-finite; stepping stops until
+``~/reset``).
 
 Services: ``~/reset`` (Trigger: back to ``initial_state``, time 0, clears an
 error), ``~/perturb`` (Trigger: velocities += N(0, perturb_scale²) per entry).
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -50,10 +53,9 @@ import mujoco
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterNotDeclaredException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -61,6 +63,8 @@ from std_srvs.srv import Trigger
 
 from lyap_monitor import message_fields, systems
 from lyap_monitor.nodes import params, shutdown
+from lyap_monitor.nodes.status import status_name
+from lyap_monitor.settings import check, setting
 
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("mjx", "mujoco")
@@ -95,41 +99,48 @@ class _MujocoStepper:
         return x_next, self._data.ctrl.copy()
 
 
+@dataclasses.dataclass(frozen=True)
+class SimulatorSettings:
+    """The simulator's settings (θ and ``initial_state`` are declared per robot)."""
+
+    robot: str = setting(DEFAULT_ROBOT, "robot to simulate", choices=tuple(systems.robot_names()))
+    backend: str = setting("mjx", "stepping backend (mjx: the jitted System.step the monitor differentiates; "
+                           "mujoco: MuJoCo C, same dynamics)", choices=BACKENDS)
+    rate_hz: float = setting(1000.0, "steps per wall-clock second when realtime (default 1/dt: real time)",
+                             unit="Hz", lower=1e-3, upper=1e6, read_only=False)
+    realtime: bool = setting(True, "pace to rate_hz (true) or step as fast as possible (false)",
+                             read_only=False)
+    perturb_scale: float = setting(0.1, "std. dev. of a ~/perturb push on every velocity entry",
+                                   unit="rad/s, m/s", lower=0.0, upper=1e3, read_only=False)
+
+    def __post_init__(self):
+        check(self)
+
+
+def _real_time_rate(values: dict) -> float:
+    """Default ``rate_hz``: 1/dt of the robot declared before it (a wrong robot is reported later)."""
+    robot = values["robot"]
+    return 1.0 / systems.get(robot).dt if robot in systems.robot_names() else 1000.0
+
+
 class Simulator(Node):
     """Steps Φ in a worker thread; see the module docstring."""
 
     def __init__(self, **kwargs):
         super().__init__("simulator", **kwargs)
-        robot = self.declare_parameter(
-            "robot", DEFAULT_ROBOT,
-            params.setting(f"robot to simulate, one of {systems.robot_names()}", read_only=True)).value
-        if robot not in systems.robot_names():
-            raise systems.ParameterError(f"robot {robot!r} is not one of {systems.robot_names()}")
-        self.system = systems.get(robot)
+        params.declare_compile_cache(self)
+        self.settings = params.declare_settings(self, SimulatorSettings, rate_hz=_real_time_rate)
+        self.system = systems.get(self.settings.robot)
         self.layout = message_fields.layout_for(self.system)
-        dt = self.system.dt
-        backend = self.declare_parameter(
-            "backend", "mjx", params.setting(f"stepping backend, one of {BACKENDS}", read_only=True)).value
-        if backend not in BACKENDS:
-            raise systems.ParameterError(f"backend {backend!r} is not one of {BACKENDS}")
-        self._rate = self.declare_parameter(
-            "rate_hz", 1.0 / dt,
-            params.setting("steps per wall-clock second when realtime (default 1/dt = real time)",
-                           lower=1e-3, upper=1e6)).value
-        self._realtime = self.declare_parameter(
-            "realtime", True, params.setting("pace to rate_hz (true) or step as fast as possible")).value
         x0 = self.declare_parameter(
-            "initial_state", Parameter.Type.DOUBLE_ARRAY,
-            params.setting(f"initial state x0 ({self.system.state_dim} values); unset = default",
-                           read_only=True)).value
+            "initial_state", [float(v) for v in np.asarray(self.system.x0, dtype=np.float64)],
+            ParameterDescriptor(description=f"initial state x0 ({self.system.state_dim} values; default: "
+                                "the robot's rest state); ~/reset returns to it", read_only=True)).value
         self._x_init = self._initial_state(x0)
-        self._perturb_scale = self.declare_parameter(
-            "perturb_scale", 0.1,
-            params.setting("std. dev. of a ~/perturb push on every velocity entry [rad/s, m/s]",
-                           lower=0.0, upper=1e3)).value
         self.theta = params.declare_robot_params(self, self.system)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
+        backend = self.settings.backend
         self._step = make_mjx_stepper(self.system) if backend == "mjx" else _MujocoStepper(self.system)
         self._backend = backend
         self._lock = threading.Lock()
@@ -144,11 +155,12 @@ class Simulator(Node):
         self._last_rejection = ""
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self._pub_js = self.create_publisher(JointState, "/joint_states", reliable)
-        self._pub_odom = (self.create_publisher(Odometry, "/odom", reliable)
+        self._pub_js = self.create_publisher(JointState, "joint_states", reliable)
+        self._pub_odom = (self.create_publisher(Odometry, "odom", reliable)
                           if self.layout.floating_base else None)
         self._pub_clock = self.create_publisher(Clock, "/clock", 10)
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._status_name = status_name(self, f"simulator: {self.system.name}")
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(Trigger, "~/perturb", self._on_perturb)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -156,19 +168,17 @@ class Simulator(Node):
         start = time.perf_counter()
         self._step(self._x_init, self._theta_for_backend(self.theta))  # compile once, before "ready"
         self.get_logger().info(
-            f"ready: robot={robot} backend={backend} dt={dt:g} s d={self.system.tangent_dim} "
-            f"(compile {time.perf_counter() - start:.1f} s)")
+            f"ready: robot={self.system.name} backend={backend} dt={self.system.dt:g} s "
+            f"d={self.system.tangent_dim} (compile {time.perf_counter() - start:.1f} s)")
         self._thread = threading.Thread(target=self._run, name="stepper", daemon=True)
         self._thread.start()
 
     # --- parameters -------------------------------------------------------
     def _initial_state(self, values) -> np.ndarray:
-        if values is None:
-            return np.asarray(self.system.x0, dtype=np.float64).copy()
         values = np.asarray(values, dtype=np.float64)
         if values.shape != (self.system.state_dim,) or not np.isfinite(values).all():
             raise systems.ParameterError(
-                f"initial_state must be {self.system.state_dim} finite values; got {values.tolist()}")
+                f"initial_state must be {self.system.state_dim} finite values; got {params.show(values)}")
         return values
 
     def _theta_for_backend(self, theta):
@@ -201,19 +211,14 @@ class Simulator(Node):
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
             new_theta = params.robot_updates(self.system, parameters, self.theta)
+            new_settings = params.updated_settings(self.settings, parameters)
         except systems.ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        settings = {p.name: p.value for p in parameters}
         if any(p.name in self.system.param_specs for p in parameters):
             self.theta = new_theta
             with self._lock:
                 self._pending_theta = self._theta_for_backend(new_theta)
-        if "rate_hz" in settings:
-            self._rate = float(settings["rate_hz"])
-        if "realtime" in settings:
-            self._realtime = bool(settings["realtime"])
-        if "perturb_scale" in settings:
-            self._perturb_scale = float(settings["perturb_scale"])
+        self.settings = new_settings
         return SetParametersResult(successful=True)
 
     # --- services ---------------------------------------------------------
@@ -225,11 +230,11 @@ class Simulator(Node):
         return response
 
     def _on_perturb(self, request, response):
-        push = self._rng.normal(0.0, self._perturb_scale, self.layout.nv)
+        push = self._rng.normal(0.0, self.settings.perturb_scale, self.layout.nv)
         with self._lock:
             self._pending_push = push if self._pending_push is None else self._pending_push + push
         response.success = not self._error
-        response.message = (f"velocity push, std {self._perturb_scale:g}: {np.round(push, 6).tolist()}"
+        response.message = (f"velocity push, std {self.settings.perturb_scale:g}: {np.round(push, 6).tolist()}"
                             if not self._error else f"not stepping: {self._error}")
         return response
 
@@ -268,8 +273,8 @@ class Simulator(Node):
                 continue
             x = x_next
             self._steps += 1
-            if self._realtime:
-                deadline += 1.0 / self._rate
+            if self.settings.realtime:
+                deadline += 1.0 / self.settings.rate_hz
                 lag = deadline - time.perf_counter()
                 if lag > 0:
                     time.sleep(lag)
@@ -303,7 +308,7 @@ class Simulator(Node):
         self._pub_clock.publish(clock)
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(name=f"simulator: {self.system.name}", hardware_id=self.system.name)
+        status = DiagnosticStatus(name=self._status_name, hardware_id=self.get_fully_qualified_name())
         status.level = DiagnosticStatus.ERROR if self._error else DiagnosticStatus.OK
         status.message = self._error or "stepping"
         status.values = [KeyValue(key="steps", value=str(self._steps)),

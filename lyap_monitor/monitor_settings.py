@@ -1,0 +1,40 @@
+"""How the monitor turns a stream of states into windowed spectra: one table for the node and ``lyap bag``.
+
+The live ``monitor`` node declares these fields as ROS parameters of the
+same names; ``lyap bag`` offers them as ``--window``, ``--hop``, ... options.
+Both build a `MonitorSettings`, which validates itself.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from lyap_monitor import jacobians, lyapunov
+from lyap_monitor.settings import check, setting
+from lyap_monitor.systems.base import ParameterError
+
+
+@dataclasses.dataclass(frozen=True)
+class MonitorSettings:
+    """Window, stream checks and Jacobian backend of the estimator (all read-only in the node)."""
+
+    window: int = setting(1000, "window length", unit="steps", lower=2, upper=10_000_000)
+    hop: int = setting(100, "states per estimator update and publication", unit="steps",
+                       lower=1, upper=1_000_000)
+    transient: int = setting(200, "states ignored at the start and after every restart", unit="steps",
+                             lower=0, upper=10_000_000)
+    max_gap_periods: float = setting(1.5, "largest stamp advance accepted without a restart",
+                                     unit="periods dt", lower=1.01, upper=1e6)
+    backend: str = setting("mjx", "Jacobian backend (mjx: jitted jacfwd of the MJX step; "
+                           "fd: MuJoCo C finite differences)", choices=jacobians.BACKENDS)
+    fd_differences: str = setting("centred", "finite differences of the fd backend "
+                                  "(forward: about half the cost, less accurate)",
+                                  choices=jacobians.FD_DIFFERENCES)
+    fd_threads: int = setting(1, "threads sharing the fd backend's Jacobians of a block "
+                              "(MuJoCo releases the GIL)", lower=1, upper=64)
+    method: str = setting("qr", "qr: Lyapunov exponents; svd: the paper's per-step estimator "
+                          "(only the sum is meaningful)", choices=lyapunov.METHODS)
+
+    def __post_init__(self):
+        check(self)
+        if self.hop > self.window:
+            raise ParameterError(f"hop {self.hop} must not exceed window {self.window}")

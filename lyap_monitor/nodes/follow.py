@@ -1,0 +1,78 @@
+"""Follow a running simulator's θ: one ``get_parameters`` at start-up, then ``/parameter_events``.
+
+`SimulatorTheta` asks the simulator node for ``robot`` and the robot's θ
+entries every 0.5 s until it answers once, and adopts every later change
+the simulator announces on ``/parameter_events`` (a newer event wins over a
+late initial answer).  Each accepted θ goes to ``on_theta``; the
+simulator's robot goes to ``on_robot`` (``None`` when it matches, else the
+message naming both robots).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+from rcl_interfaces.msg import ParameterEvent
+from rcl_interfaces.srv import GetParameters
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import qos_profile_parameter_events
+
+from lyap_monitor import systems
+from lyap_monitor.nodes import params
+
+
+class SimulatorTheta:
+    """θ of the simulator node ``simulator_node`` (relative names resolve in ``node``'s namespace)."""
+
+    def __init__(self, node, system: systems.System, simulator_node: str, theta: dict,
+                 on_theta: Callable[[dict, list], None], on_robot: Callable[[str | None], None]):
+        self._node = node
+        self._system = system
+        self.simulator = params.node_path(node, simulator_node)
+        self.theta = theta
+        self._on_theta = on_theta
+        self._on_robot = on_robot
+        self._from_events = False
+        self._names = ["robot", *system.param_specs]
+        node.create_subscription(ParameterEvent, "/parameter_events", self._on_event,
+                                 qos_profile_parameter_events)
+        self._client = node.create_client(GetParameters, f"{self.simulator}/get_parameters")
+        self._future = None
+        self._timer = node.create_timer(0.5, self._poll)
+
+    def _poll(self) -> None:
+        if self._future is None:
+            if self._client.service_is_ready():
+                self._future = self._client.call_async(GetParameters.Request(names=self._names))
+            return
+        if not self._future.done():
+            return
+        self._timer.cancel()
+        values = [Parameter(n, value=parameter_value_to_python(v))
+                  for n, v in zip(self._names, self._future.result().values)]
+        self._adopt(values, initial=True)
+
+    def _on_event(self, event: ParameterEvent) -> None:
+        if event.node != self.simulator:
+            return
+        msgs = list(event.new_parameters) + list(event.changed_parameters)
+        self._adopt([Parameter.from_parameter_msg(m) for m in msgs], initial=False)
+
+    def _adopt(self, parameters: list, initial: bool) -> None:
+        robot = [p.value for p in parameters if p.name == "robot"]
+        if robot:
+            self._on_robot(None if robot[0] == self._system.name else
+                           f"simulator runs {robot[0]!r}, monitor is set up for {self._system.name!r}")
+            if robot[0] != self._system.name:
+                return
+        if initial and self._from_events:
+            return  # a parameter event already brought newer values
+        relevant = [p for p in parameters if p.name in self._system.param_specs]
+        if not relevant:
+            return
+        try:
+            self.theta = params.robot_updates(self._system, relevant, self.theta)
+        except systems.ParameterError as exc:
+            self._node.get_logger().warning(f"ignoring simulator parameters: {exc}")
+            return
+        self._from_events |= not initial
+        self._on_theta(self.theta, relevant)
