@@ -375,7 +375,9 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient)
 
     def objective(u):
-        return value_and_grad(u, fixed, x0s, weight)
+        # As host arrays: Adam's proposals inherit the gradient's sharding, and a
+        # sharded argument would make jit trace and compile the program a second time.
+        return value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
     if wrap_objective is not None:
         objective = wrap_objective(objective)
 
