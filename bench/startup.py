@@ -65,6 +65,7 @@ def main() -> int:
     parser.add_argument("--robot", default="manipulator")
     parser.add_argument("--starts", type=int, default=2)
     parser.add_argument("--timeout", type=float, default=1800.0)
+    parser.add_argument("--skip-optimizer", action="store_true", help="measure the simulator and monitor only")
     parser.add_argument("--out", default=str(ROOT / "docs" / "bench_startup.md"))
     args = parser.parse_args()
     cache = tempfile.mkdtemp(prefix="lyap-startup-cache-")
@@ -73,12 +74,14 @@ def main() -> int:
     for i in range(args.starts):
         load = os.getloadavg()[0]
         row = {"start": i + 1, "load (1 min)": round(load, 1),
-               **monitor_start(args.robot, args.timeout), **optimizer_start(args.robot, args.timeout)}
+               **monitor_start(args.robot, args.timeout),
+               **({} if args.skip_optimizer else optimizer_start(args.robot, args.timeout))}
         rows.append({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()})
         print(rows[-1], flush=True)
     keys = list(rows[0])
     lines = [f"# Node start-up: first vs second start ({args.robot})", "",
-             f"`bench/startup.py --robot {args.robot} --starts {args.starts}`, "
+             f"`bench/startup.py --robot {args.robot} --starts {args.starts}"
+             f"{' --skip-optimizer' if args.skip_optimizer else ''}`, "
              f"{datetime.date.today()}, {os.cpu_count()} cores; start 1 with an empty persistent "
              "compilation cache, later starts with the cache start 1 filled. Node defaults "
              "(monitor: window 1000, hop 100, transient 200; optimizer: horizon_s 1.0, iterations 20).", "",

@@ -375,9 +375,10 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient)
 
     def objective(u):
-        # As host arrays: Adam's proposals inherit the gradient's sharding, and a
-        # sharded argument would make jit trace and compile the program a second time.
-        return value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
+        # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into
+        # Adam's state and proposals, and each new input sharding traces and compiles again.
+        loss, aux, grad = value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
+        return loss, aux, jax.tree_util.tree_map(np.asarray, grad)
     if wrap_objective is not None:
         objective = wrap_objective(objective)
 

@@ -30,7 +30,7 @@ the service callback on a ``ReentrantCallbackGroup`` of a
 ``MultiThreadedExecutor``, so the node keeps answering meanwhile.
 
 Start-up: the services come up at once; the warm-up runs in a background
-thread one iteration of exactly what a call with the current settings runs
+thread two iterations of exactly what a call with the current settings runs
 for ``warm_up_robot`` (loss-and-gradient program at ``horizon_s``, the Adam
 update), and "ready" is logged when it is done; a change of ``horizon_s``
 runs it again.  With the persistent compilation cache
@@ -180,10 +180,10 @@ class Optimizer(Node):
                          name="warm-up", daemon=True).start()
 
     def _warm_up(self, system: systems.System, settings: OptimizerSettings) -> None:
-        """One Adam iteration from the robot's nominal θ: the programs of a call (loss and gradient, Adam update)."""
+        """Two Adam iterations from the robot's nominal θ: the programs of a call (loss and gradient, Adam's first and later updates)."""
         start = time.perf_counter()
         try:
-            optimize.optimize(system, iterations=min(1, settings.iterations),
+            optimize.optimize(system, iterations=min(2, settings.iterations),
                               learning_rate=settings.learning_rate,
                               horizon_steps=self._horizon_steps(system, settings), keys=gain_keys(system),
                               robustness_weight=settings.weight(), should_stop=self._stop.is_set)
