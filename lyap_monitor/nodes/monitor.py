@@ -33,7 +33,9 @@ listening and recovers as soon as matching messages arrive.
 
 Parameters
 ----------
-Two tables: `lyap_monitor.monitor_settings.MonitorSettings` (window, hop,
+`lyap_monitor.nodes.robot_source.ModelSettings` (model, controller,
+robot_description: the user's own robot; its name is then the default of
+``robot``) and two tables: `lyap_monitor.monitor_settings.MonitorSettings` (window, hop,
 transient, max_gap_periods, backend, fd_differences, fd_threads, method; the
 same table ``lyap bag`` uses) and `NodeSettings` (robot, param_source,
 simulator_node, queue_depth, max_backlog, names_error_after, and the four
@@ -81,7 +83,7 @@ from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
 from lyap_monitor import jacobians, lyapunov, message_fields, samples, systems
 from lyap_monitor.monitor_settings import MonitorSettings
-from lyap_monitor.nodes import params, shutdown, status
+from lyap_monitor.nodes import params, robot_source, shutdown, status
 from lyap_monitor.nodes.follow import SimulatorTheta
 from lyap_monitor.nodes.status import StatusBoard, status_name
 from lyap_monitor.settings import check, setting
@@ -120,7 +122,8 @@ def diagnostic_level(robustness: float, lambda1: float, thresholds: dict) -> tup
 class NodeSettings:
     """The monitor node's own settings (the estimator's are `MonitorSettings`); thresholds are settable."""
 
-    robot: str = setting(DEFAULT_ROBOT, "robot whose states arrive", choices=tuple(systems.robot_names()))
+    robot: str = setting(DEFAULT_ROBOT, f"robot whose states arrive: one of {', '.join(systems.robot_names())}, "
+                         "or (the default with a model) the model's name")
     param_source: str = setting("simulator", "simulator: follow the simulator's θ (initial get_parameters, "
                                 "then /parameter_events); own: this node's θ parameters",
                                 choices=PARAM_SOURCES)
@@ -156,9 +159,11 @@ class Monitor(Node):
     def __init__(self, **kwargs):
         super().__init__("monitor", **kwargs)
         params.declare_compile_cache(self)
-        self.node_settings = params.declare_settings(self, NodeSettings)
+        self.model_settings = params.declare_settings(self, robot_source.ModelSettings)
+        user = robot_source.load_model(self.model_settings, self.get_logger())
+        self.node_settings = params.declare_settings(self, NodeSettings, **({"robot": user.name} if user else {}))
         self.settings = s = params.declare_settings(self, MonitorSettings)
-        self.system = systems.get(self.node_settings.robot)
+        self.system = robot_source.choose(self.node_settings.robot, user)
         self.layout = message_fields.layout_for(self.system)
         self.theta = (params.declare_robot_params(self, self.system) if self.node_settings.param_source == "own"
                       else {k: np.asarray(v) for k, v in self.system.params.items()})

@@ -7,7 +7,9 @@ clock entry ``t`` itself), also published on ``/clock``.
 
 Parameters
 ----------
-`SimulatorSettings`: robot (read-only), backend (read-only: ``mjx``, the
+`lyap_monitor.nodes.robot_source.ModelSettings` (model, controller,
+robot_description: the user's own robot, read-only; its name is then the
+default of ``robot``), `SimulatorSettings`: robot (read-only), backend (read-only: ``mjx``, the
 jitted ``System.step`` the monitor differentiates, or ``mujoco``,
 ``RobotInfo.step_c``, same dynamics), rate_hz (default 1/dt), realtime,
 perturb_scale (standard deviation of a ``~/perturb`` push on every velocity
@@ -30,8 +32,9 @@ non-finite, read-only) is logged as a warning with its reason and counted on
 
 Topics (relative names, so ``__ns`` moves a robot; ``/clock`` and
 ``/diagnostics`` stay global): ``joint_states`` (sensor_msgs/JointState,
-RELIABLE depth 10; effort = joint torque commanded for the step that
-follows, N·m), ``odom`` (nav_msgs/Odometry, floating bases only, same stamp;
+RELIABLE depth 10; the model's joint names; effort = the actuator forces
+on the joints, ``qfrc_actuator``, at the state for the step that follows,
+N·m or N), ``odom`` (nav_msgs/Odometry, floating bases only, same stamp;
 frames in `lyap_monitor.message_fields`), ``/clock``, ``/diagnostics``
 (1 Hz, status ``simulator: <robot>``, prefixed by the namespace outside
 ``/``: ERROR once the state went non-finite; stepping stops until
@@ -62,7 +65,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from lyap_monitor import message_fields, systems
-from lyap_monitor.nodes import params, shutdown
+from lyap_monitor.nodes import params, robot_source, shutdown
 from lyap_monitor.nodes.status import status_name
 from lyap_monitor.settings import check, setting
 
@@ -76,34 +79,43 @@ def make_mjx_stepper(system: systems.System):
     return jax.jit(lambda x, p: (system.step(x, p), controller(x, p)))
 
 
-class _MujocoStepper:
-    """``(x, θ) -> (x_next, ctrl)`` with MuJoCo C (`RobotInfo.step_c`).
-
-    The C model is rebuilt with ``mj_model_for`` only when a hardware
-    parameter changes.
-    """
+class _CModel:
+    """The robot's MuJoCo C model and a scratch ``MjData`` for θ, rebuilt only when a hardware parameter changes."""
 
     def __init__(self, system: systems.System):
         self._robot = system.robot
         self._hw = None
-        self._model = None
-        self._data = None
+        self.model = None
+        self.data = None
 
-    def __call__(self, x, theta):
+    def at(self, theta) -> "_CModel":
         hw = tuple(np.asarray(theta[k]).tobytes() for k in self._robot.hardware_keys)
         if hw != self._hw:
-            self._model = self._robot.mj_model_for(theta)
-            self._data = mujoco.MjData(self._model)
+            self.model = self._robot.mj_model_for(theta)
+            self.data = mujoco.MjData(self.model)
             self._hw = hw
-        x_next = self._robot.step_c(self._model, self._data, x, theta)
-        return x_next, self._data.ctrl.copy()
+        return self
+
+
+class _MujocoStepper:
+    """``(x, θ) -> (x_next, ctrl)`` with MuJoCo C (`RobotInfo.step_c`)."""
+
+    def __init__(self, system: systems.System):
+        self._robot = system.robot
+        self._c = _CModel(system)
+
+    def __call__(self, x, theta):
+        c = self._c.at(theta)
+        x_next = self._robot.step_c(c.model, c.data, x, theta)
+        return x_next, c.data.ctrl.copy()
 
 
 @dataclasses.dataclass(frozen=True)
 class SimulatorSettings:
     """The simulator's settings (θ and ``initial_state`` are declared per robot)."""
 
-    robot: str = setting(DEFAULT_ROBOT, "robot to simulate", choices=tuple(systems.robot_names()))
+    robot: str = setting(DEFAULT_ROBOT, f"robot to simulate: one of {', '.join(systems.robot_names())}, "
+                         "or (the default with a model) the model's name")
     backend: str = setting("mjx", "stepping backend (mjx: the jitted System.step the monitor differentiates; "
                            "mujoco: MuJoCo C, same dynamics)", choices=BACKENDS)
     rate_hz: float = setting(1000.0, "steps per wall-clock second when realtime (default 1/dt: real time)",
@@ -117,10 +129,14 @@ class SimulatorSettings:
         check(self)
 
 
-def _real_time_rate(values: dict) -> float:
-    """Default ``rate_hz``: 1/dt of the robot declared before it (a wrong robot is reported later)."""
-    robot = values["robot"]
-    return 1.0 / systems.get(robot).dt if robot in systems.robot_names() else 1000.0
+def _real_time_rate(user: systems.System | None):
+    """Default ``rate_hz``: 1/dt of the user's model, else of the robot declared before it."""
+    def rate(values: dict) -> float:
+        if user is not None:
+            return 1.0 / user.dt
+        robot = values["robot"]
+        return 1.0 / systems.get(robot).dt if robot in systems.robot_names() else 1000.0  # reported later
+    return rate
 
 
 class Simulator(Node):
@@ -129,8 +145,11 @@ class Simulator(Node):
     def __init__(self, **kwargs):
         super().__init__("simulator", **kwargs)
         params.declare_compile_cache(self)
-        self.settings = params.declare_settings(self, SimulatorSettings, rate_hz=_real_time_rate)
-        self.system = systems.get(self.settings.robot)
+        self.model_settings = params.declare_settings(self, robot_source.ModelSettings)
+        user = robot_source.load_model(self.model_settings, self.get_logger())
+        self.settings = params.declare_settings(self, SimulatorSettings, rate_hz=_real_time_rate(user),
+                                                **({"robot": user.name} if user else {}))
+        self.system = robot_source.choose(self.settings.robot, user)
         self.layout = message_fields.layout_for(self.system)
         x0 = self.declare_parameter(
             "initial_state", [float(v) for v in np.asarray(self.system.x0, dtype=np.float64)],
@@ -143,6 +162,7 @@ class Simulator(Node):
         backend = self.settings.backend
         self._step = make_mjx_stepper(self.system) if backend == "mjx" else _MujocoStepper(self.system)
         self._backend = backend
+        self._efforts = _CModel(self.system)
         self._lock = threading.Lock()
         self._pending_theta = None
         self._pending_reset = False
@@ -265,7 +285,7 @@ class Simulator(Node):
                 continue
             x_next, ctrl = self._step(x, theta)
             x_next = np.asarray(x_next)
-            self._publish_state(x, np.asarray(ctrl), self._sim_time(x))
+            self._publish_state(x, np.asarray(ctrl), theta, self._sim_time(x))
             if not np.isfinite(x_next).all():
                 self._error = f"state became non-finite after t={self._sim_time(x):.6f} s"
                 self.get_logger().error(self._error + "; stopped until ~/reset")
@@ -281,15 +301,16 @@ class Simulator(Node):
                 elif lag < -0.5:  # far behind: re-anchor instead of bursting
                     deadline = time.perf_counter()
 
-    def _publish_state(self, x: np.ndarray, ctrl: np.ndarray, t: float) -> None:
+    def _publish_state(self, x: np.ndarray, ctrl: np.ndarray, theta, t: float) -> None:
         sec, nanosec = message_fields.seconds_to_stamp(t)
         pos, vel = message_fields.joint_fields(x, self.layout)
         msg = JointState()
         msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
-        msg.name = list(self.layout.joint_names)
+        msg.name = list(self.layout.wire_names)
         msg.position = pos.tolist()
         msg.velocity = vel.tolist()
-        msg.effort = message_fields.joint_efforts(ctrl, self.layout).tolist()
+        c = self._efforts.at(theta)
+        msg.effort = message_fields.actuator_efforts(c.model, c.data, x, ctrl, self.layout).tolist()
         if self._pub_odom is not None:
             p, q, lin, ang = message_fields.odometry_fields(x, self.layout)
             odom = Odometry()

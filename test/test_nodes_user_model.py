@@ -1,0 +1,90 @@
+"""Simulator + monitor over real DDS on a user's robot model (``model``/``controller`` parameters).
+
+The 6-DoF servo arm of test/models runs under its own position servos (no
+controller spec: the keyframe's setpoints are held).  The monitor's window
+L_λ is checked against the independent reference of test/independent_fd.py
+(``mj_step`` rollout from the keyframe, centred FD in the tangent space),
+evaluated at the very states of the window (the simulator's stamps are step
+indices), and the simulator's /joint_states against MuJoCo C directly: the
+model's joint names and the actuator forces on the joints as efforts.
+"""
+from __future__ import annotations
+
+import pathlib
+
+import mujoco
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Header
+
+import independent_fd as ref
+from ros_harness import NodeProcess, Probe, private_domain
+
+pytestmark = pytest.mark.ros
+
+MODEL = pathlib.Path(__file__).with_name("models") / "arm6_servo.xml"
+STARTUP_TIMEOUT = 300.0  # s; the machine is shared and loaded
+WINDOW, HOP = 200, 50
+
+
+def _window_start(header: Header) -> tuple[int, int]:
+    """``(generation, first stamp [ns])`` from a ``~/window_stamp`` frame_id."""
+    fields = dict(item.split("=") for item in header.frame_id.split())
+    return int(fields["generation"]), int(fields["first_stamp_ns"])
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def test_servo_arm_from_model_parameter():
+    model = mujoco.MjModel.from_xml_path(str(MODEL))
+    dt = model.opt.timestep
+    ctrl = model.key_ctrl[0].copy()
+    private_domain()
+    probe = Probe()
+    stamps = probe.collect(Header, "/monitor/window_stamp")
+    robustness = probe.collect(Float64, "/monitor/robustness")
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
+    procs = [NodeProcess("simulator", params=dict(model=str(MODEL), controller="", backend="mujoco")),
+             NodeProcess("monitor", params=dict(model=str(MODEL), backend="fd", window=WINDOW, hop=HOP,
+                                                transient=0))]
+    try:
+        for p in procs:
+            print(f"\n{p.name} ready after {p.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
+        # --- /joint_states: the model's names, efforts = qfrc_actuator of the held setpoints
+        msgs = probe.sample(JointState, "/joint_states", 20, 60.0, qos_profile_sensor_data)
+        names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
+        data = mujoco.MjData(model)
+        for msg in msgs:
+            assert tuple(msg.name) == names
+            data.qpos[:], data.qvel[:], data.ctrl[:] = msg.position, msg.velocity, ctrl
+            mujoco.mj_forward(model, data)
+            np.testing.assert_allclose(msg.effort, data.qfrc_actuator, rtol=1e-12, atol=1e-9)
+        # --- the window L_lambda against the independent reference at the window's states
+        probe.wait_for(lambda: len(stamps) >= 8 and len(robustness) >= 8, 120.0, "monitor windows")
+        pairs = list(zip(list(stamps), list(robustness)))
+        full = [(h, r) for h, r in pairs
+                if (_ns(h.stamp) - _window_start(h)[1]) / (dt * 1e9) + 1 >= WINDOW + 0.5]
+        assert full, "no full window"
+        header, value = full[-1]
+        last = round(_ns(header.stamp) / (dt * 1e9))
+        states = ref.rollout(model, model.key_qpos[0], np.zeros(model.nv), np.zeros(model.na),
+                             lambda qpos, qvel, i: ctrl, 1, last + 1)
+        jacs = ref.jacobians(model, states[last + 1 - WINDOW:], lambda qpos, qvel, i: ctrl, 1)
+        _, expected = ref.qr_spectrum(jacs, dt)
+        print(f"servo arm window ending at step {last}: L_lambda monitor {value.data:.9g} 1/s, "
+              f"independent {expected:.9g} 1/s (rel {abs(value.data / expected - 1):.1e})")
+        assert value.data == pytest.approx(expected, rel=1e-6)
+        # --- diagnostics under the model's name
+        def status():
+            found = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: servo_arm6"]
+            return found[-1] if found else None
+        probe.wait_for(lambda: status() is not None and status().level == DiagnosticStatus.OK, 30.0,
+                       "OK diagnostics of servo_arm6")
+    finally:
+        probe.close()
+        assert [p.stop() for p in procs] == [0, 0], [p.log() for p in procs]
