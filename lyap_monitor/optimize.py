@@ -22,6 +22,12 @@ the system (``System.task``; ``None``: the system cannot be optimised).
 Adam (`lyap_monitor.descent.descend`) works on unconstrained variables mapped
 into the parameter bounds (`lyap_monitor.box_map`).
 
+Backends: ``"mjx"``, the differentiable JAX rollout below, or ``"mujoco"``,
+the same loss on MuJoCo C rollouts with finite-difference Jacobians and a
+central-difference gradient over threads (`lyap_monitor.mujoco_loss`; no
+compilation of the rollout).  ``"auto"`` picks MuJoCo C for contact robots
+when JAX runs on the CPU.
+
 Gradients
 ---------
 * ``"reverse"`` (`jax.grad`) with `jax.checkpoint` around each step, so memory
@@ -60,7 +66,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import parallel, systems
+from lyap_monitor import mujoco_loss, parallel, systems
 from lyap_monitor.box_map import from_unconstrained, to_unconstrained
 from lyap_monitor.descent import descend
 from lyap_monitor.errors import UserError
@@ -309,7 +315,8 @@ def _evaluation(system, params, loss, aux) -> Evaluation:
 
 
 def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x0s=None,
-             robustness_weight: float | None = None) -> Evaluation:
+             robustness_weight: float | None = None, backend: str = "auto",
+             threads: int | None = None) -> Evaluation:
     """Loss, task cost and L_λ of ``params`` (default: ``system.params``).
 
     Args:
@@ -317,13 +324,20 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
       horizon_steps: rollout length (default: the task's, else the system's).
       x0s: ``(S, state_dim)`` initial states (default: ``system.x0`` alone).
       robustness_weight: ``w`` in seconds (default: the task's).
+      backend: ``"mjx"``, ``"mujoco"`` or ``"auto"`` (module docstring).
+      threads: rollouts at once on the mujoco backend (default: all cores).
     """
     task = task_of(system)
     params = validate_params(system, params or {})
     x0s = np.asarray(system.x0, dtype=np.float64)[None] if x0s is None else np.atleast_2d(x0s)
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
-    value, _ = _compiled(system, _horizon(system, task, horizon_steps),
-                         tuple(sorted(params)), task.gradient)
+    horizon = _horizon(system, task, horizon_steps)
+    if mujoco_loss.resolve_backend(system, backend) == "mujoco":
+        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads,
+                                        min_log_modulus=MIN_LOG_MODULUS)
+        (loss, aux), = c_loss([params])
+        return _evaluation(system, params, loss, aux)
+    value, _ = _compiled(system, horizon, tuple(sorted(params)), task.gradient)
     loss, aux = value(params, jnp.asarray(x0s), weight)
     return _evaluation(system, params, loss, aux)
 
@@ -337,7 +351,8 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              n_starts: int = 1, robustness_weight: float | None = None,
              callback: Callable[[dict], None] | None = None,
              should_stop: Callable[[], bool] | None = None, gradient: str | None = None,
-             wrap_objective: Callable[[Callable], Callable] | None = None) -> OptimizationResult:
+             wrap_objective: Callable[[Callable], Callable] | None = None, backend: str = "auto",
+             threads: int | None = None) -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
 
     Args:
@@ -352,10 +367,14 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
       robustness_weight: ``w`` in seconds (default: the task's).
       callback: receives each history entry as it is made.
       should_stop: polled before each iteration; ``True`` stops early.
-      gradient: ``"reverse"`` or ``"forward"`` (default: the task's); both
-        give the same gradient to rounding.
-      wrap_objective: optional ``f -> f'`` applied to the compiled
+      gradient: ``"reverse"``, ``"forward"`` or ``"fd"`` (default: the task's;
+        MJX only); reverse and forward give the same gradient to rounding.
+      wrap_objective: optional ``f -> f'`` applied to the
         ``objective(u) -> (loss, aux, grad)`` (for tests: inject failures).
+      backend: ``"mjx"``, ``"mujoco"`` (MuJoCo C rollouts, FD Jacobians and a
+        central-difference gradient, `lyap_monitor.mujoco_loss`) or ``"auto"``
+        (MuJoCo C for contact robots when JAX runs on the CPU, else MJX).
+      threads: rollouts at once on the mujoco backend (default: all cores).
 
     Returns:
       An `OptimizationResult`; ``optimized`` is the best accepted point.
@@ -371,14 +390,22 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     horizon = _horizon(system, task, horizon_steps)
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
-    fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
-    _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient)
+    if mujoco_loss.resolve_backend(system, backend) == "mujoco":
+        if gradient not in (None, "fd"):
+            raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
+        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads,
+                                        min_log_modulus=MIN_LOG_MODULUS)
+        objective = mujoco_loss.make_objective(c_loss, params, functools.partial(from_unconstrained, system),
+                                               mujoco_loss.fd_step(task))
+    else:
+        fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
+        _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient)
 
-    def objective(u):
-        # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into
-        # Adam's state and proposals, and each new input sharding traces and compiles again.
-        loss, aux, grad = value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
-        return loss, aux, jax.tree_util.tree_map(np.asarray, grad)
+        def objective(u):
+            # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into
+            # Adam's state and proposals, and each new input sharding traces and compiles again.
+            loss, aux, grad = value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
+            return loss, aux, jax.tree_util.tree_map(np.asarray, grad)
     if wrap_objective is not None:
         objective = wrap_objective(objective)
 

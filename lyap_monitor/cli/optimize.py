@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from lyap_monitor import optimize as opt
+from lyap_monitor import mujoco_loss, optimize as opt
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args, \
     to_jsonable
@@ -26,9 +26,9 @@ N_FIGURE_TRAJECTORIES = 100
 
 def add_parser(sub) -> None:
     p = sub.add_parser("optimize", help="co-optimise gains and hardware for task cost + robustness",
-                       description="Adam on loss = task cost + w * L_lambda over a differentiable "
-                                   "rollout (see lyap_monitor.optimize). The quadruped's full 10-s loss "
-                                   "needs a GPU; on a small CPU pass a short --horizon-steps.")
+                       description="Adam on loss = task cost + w * L_lambda over a rollout: differentiable "
+                                   "MJX (lyap_monitor.optimize) or MuJoCo C with finite differences over "
+                                   "threads (lyap_monitor.mujoco_loss; the default for contact robots on a CPU).")
     p.add_argument("system", nargs="?", default=None,
                    help="a registered system with an optimisation task (System.task), or give --model")
     add_model_arguments(p)
@@ -40,6 +40,11 @@ def add_parser(sub) -> None:
                    help="w [s] in loss = cost + w * L_lambda[1/s] (default: the task's)")
     p.add_argument("--keys", default=None, help="comma-separated parameters to optimise (default: all)")
     p.add_argument("--params", default=None, help="YAML/JSON file of starting parameter overrides")
+    p.add_argument("--backend", choices=mujoco_loss.BACKENDS, default="auto",
+                   help="mjx (JAX autodiff), mujoco (MuJoCo C, FD gradient over threads) or auto "
+                        "(mujoco for contact robots on a CPU, else mjx; default)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="rollouts at once on the mujoco backend (default: all CPU cores)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random initial states (default 0)")
     p.add_argument("--out", default="optimize_out", help="output directory for results.json and PNGs (default optimize_out)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -129,15 +134,20 @@ def run(args) -> int:
         raise UsageError("need --iterations >= 0, --learning-rate > 0 and --n-starts >= 1")
     if args.horizon_steps is not None and args.horizon_steps < 1:
         raise UsageError(f"--horizon-steps must be >= 1; got {args.horizon_steps}")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1; got {args.threads}")
+    backend = mujoco_loss.resolve_backend(system, args.backend)
+    threads = (args.threads or mujoco_loss.default_threads()) if backend == "mujoco" else None
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{system.name}: compiling the loss gradient (once), then {iterations} Adam iterations",
-          file=sys.stderr)
+    first = (f"MuJoCo C rollouts on {threads} threads" if backend == "mujoco"
+             else "compiling the loss gradient (once)")
+    print(f"{system.name}: {first}, then {iterations} Adam iterations", file=sys.stderr)
     started = time.monotonic()
     result = opt.optimize(system, params0, iterations=iterations, learning_rate=lr,
                           horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
                           n_starts=n_starts, robustness_weight=args.robustness_weight,
-                          callback=ProgressBar(iterations))
+                          callback=ProgressBar(iterations), backend=backend, threads=threads)
     horizon = opt.default_horizon(system, args.horizon_steps)
     full = None
     if (system.robot is not None and horizon != system.default_steps
@@ -145,10 +155,11 @@ def run(args) -> int:
         print(f"evaluating nominal and optimized on the full {system.default_steps} steps", file=sys.stderr)
         x0s = opt.initial_states(system, n_starts, args.seed)
         full = tuple(opt.evaluate(system, ev.params, horizon_steps=system.default_steps, x0s=x0s,
-                                  robustness_weight=args.robustness_weight)
+                                  robustness_weight=args.robustness_weight, backend=backend,
+                                  threads=threads)
                      for ev in (result.nominal, result.optimized))
     settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
-                "horizon_steps": horizon, "keys": keys,
+                "horizon_steps": horizon, "keys": keys, "backend": backend, "threads": threads,
                 "robustness_weight": (opt.default_weight(system) if args.robustness_weight is None
                                       else args.robustness_weight),
                 "wall_s": time.monotonic() - started}
@@ -156,7 +167,8 @@ def run(args) -> int:
     (out / "results.json").write_text(json.dumps(doc, indent=1))
     if not args.no_figures:
         from lyap_monitor.cli import optimize_figures
-        optimize_figures.write_all(system, result, out, seed=args.seed, n=N_FIGURE_TRAJECTORIES)
+        optimize_figures.write_all(system, result, out, seed=args.seed, n=N_FIGURE_TRAJECTORIES,
+                                   backend=backend)
     if args.json:
         print_json(doc)
     else:

@@ -19,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from lyap_monitor import optimize as opt  # noqa: E402
+from lyap_monitor import mujoco_loss, optimize as opt  # noqa: E402
 from lyap_monitor.systems import manipulator, quadruped  # noqa: E402
 
 # Half-widths of the random starts of the manipulator figures: joint angles
@@ -90,12 +90,16 @@ def arm_figures(system, result, out: pathlib.Path, seed: int, n: int) -> None:
     plt.close(fig)
 
 
-def gait_figure(system, result, out: pathlib.Path) -> None:
+def gait_figure(system, result, out: pathlib.Path, backend: str = "mjx") -> None:
+    """Base y and height over the default horizon, simulated on ``backend`` (the optimisation's)."""
     steps = system.default_steps
     t = np.arange(steps + 1) * system.dt
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     for label, ev, color in (("nominal", result.nominal, "C0"), ("optimized", result.optimized, "C1")):
-        tr = opt.simulate(system, ev.params, np.asarray(system.x0)[None], steps)[0]
+        if backend == "mujoco":
+            tr = mujoco_loss.simulate(system, ev.params, system.x0, steps)
+        else:
+            tr = opt.simulate(system, ev.params, np.asarray(system.x0)[None], steps)[0]
         ax1.plot(t, tr[:, quadruped.BASE_Y], color=color, label=label)
         ax2.plot(t, tr[:, quadruped.BASE_Z], color=color, label=label)
     ax1.plot(t, quadruped.TARGET_SPEED * t + system.x0[quadruped.BASE_Y], "k:",
@@ -111,8 +115,14 @@ def gait_figure(system, result, out: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def write_all(system, result: opt.OptimizationResult, out: pathlib.Path, *, seed: int, n: int) -> list:
-    """Write every figure for ``system`` into ``out``; returns the paths."""
+def write_all(system, result: opt.OptimizationResult, out: pathlib.Path, *, seed: int, n: int,
+              backend: str = "mjx") -> list:
+    """Write every figure for ``system`` into ``out``; returns the paths.
+
+    ``backend``: the optimisation's (``"mjx"`` or ``"mujoco"``); the gait is
+    simulated on it (contact rollouts of the two drift apart).  The arm's
+    figures use MJX (its two rollouts agree to rounding).
+    """
     out = pathlib.Path(out)
     cost_curve(result, out / "cost.png")
     paths = [out / "cost.png"]
@@ -120,6 +130,6 @@ def write_all(system, result: opt.OptimizationResult, out: pathlib.Path, *, seed
         arm_figures(system, result, out, seed, n)
         paths += [out / "state_space.png", out / "cartesian.png"]
     elif system.name == "quadruped":
-        gait_figure(system, result, out)
+        gait_figure(system, result, out, backend)
         paths.append(out / "gait.png")
     return paths

@@ -1,0 +1,127 @@
+"""Tests of the MuJoCo C backend of the co-optimisation (lyap_monitor.mujoco_loss).
+
+Agreement with the MJX path on the arm (same loss to 1e-6 relative, same
+gradient to 1e-3 relative at the same parameters), the backend choice, the
+rejection of diverging rollouts, threads, and ``lyap optimize --backend``.
+"""
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lyap_monitor  # noqa: F401  (float64, XLA flags)
+from lyap_monitor import mujoco_loss
+from lyap_monitor import optimize as opt
+from lyap_monitor import systems
+from lyap_monitor.cli import main as lyap_main
+
+ARM_HORIZON = 100  # as test_optimize.py, so one process compiles the MJX program once
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return systems.get("manipulator")
+
+
+def _c_loss(system, horizon, x0s, **kw):
+    return mujoco_loss.MujocoLoss(system, horizon, x0s, system.task.robustness_weight,
+                                  min_log_modulus=opt.MIN_LOG_MODULUS, **kw)
+
+
+def test_arm_loss_and_gradient_agree_with_mjx(arm):
+    """At the nominal and a moved point: C loss = MJX loss to 1e-6 rel., FD gradient = MJX (forward-mode AD) to 1e-3 rel."""
+    keys = tuple(sorted(arm.params))
+    x0s = opt.initial_states(arm, 2, seed=0)
+    _, value_and_grad = opt._compiled(arm, ARM_HORIZON, keys, "forward")
+    c_loss = _c_loss(arm, ARM_HORIZON, x0s, threads=2)
+    moved = {"L": np.array([0.8, 0.6]), "m": np.array([0.3, 0.7]), "Kp": np.array([40.0, 25.0]),
+             "Kd": np.array([8.0, 3.0]), "Kc": np.array([2.0, 0.5])}
+    for params in (dict(arm.params), moved):
+        u = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, params, keys).items()}
+        loss, aux, grad = value_and_grad(u, {}, jnp.asarray(x0s), opt.default_weight(arm))
+        objective = mujoco_loss.make_objective(c_loss, params, lambda v: opt.from_unconstrained(arm, v),
+                                               mujoco_loss.fd_step(arm.task))
+        c_value, c_aux, c_grad = objective(u)
+        assert c_value == pytest.approx(float(loss), rel=1e-6)
+        assert c_aux["robustness"] == pytest.approx(float(aux["robustness"]), rel=1e-6)
+        assert c_aux["cost"] == pytest.approx(float(aux["cost"]), rel=1e-9)
+        assert c_aux["n_unresolved"] == int(aux["n_unresolved"]) == 0
+        scale = max(float(np.max(np.abs(np.asarray(grad[k])))) for k in keys)
+        for key in keys:
+            np.testing.assert_allclose(np.asarray(c_grad[key]), np.asarray(grad[key]),
+                                       rtol=1e-3, atol=1e-3 * 1e-3 * scale, err_msg=key)
+
+
+def test_fused_rollout_states_equal_plain_c_steps(arm):
+    """mjd_transitionFD leaves the state alone: the loss's states are those of RobotInfo.step_c, bit for bit."""
+    quad = systems.get("quadruped")
+    for system in (arm, quad):
+        c_loss = _c_loss(system, 10, system.x0[None], threads=1)
+        model = system.robot.mj_model_for(system.params)
+        jparams = {k: jnp.asarray(v) for k, v in system.params.items()}
+        states, jacobians, diverged = c_loss.rollout(model, jparams, system.x0)
+        plain = mujoco_loss.simulate(system, system.params, system.x0, 10)
+        np.testing.assert_array_equal(states, plain[1:])
+        assert jacobians.shape == (10, system.tangent_dim, system.tangent_dim) and not diverged
+
+
+def test_threads_do_not_change_the_result(arm):
+    params = [dict(arm.params), {**arm.params, "Kd": np.array([9.0, 2.0])}, {**arm.params, "m": np.array([1.0, 0.2])}]
+    x0s = opt.initial_states(arm, 2, seed=1)
+    one = _c_loss(arm, 50, x0s, threads=1)(params)
+    two = _c_loss(arm, 50, x0s, threads=2)(params)
+    assert one == two
+
+
+def test_diverging_rollout_gives_nan_loss_and_is_rejected(arm, tmp_path, monkeypatch):
+    """Kd = 200 N·m·s/rad on 10-g masses: explicit Euler blows up; MuJoCo resets the state, the loss is NaN."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
+    ev = opt.evaluate(arm, {"Kd": np.array([200.0, 200.0]), "m": np.array([0.01, 0.01])},
+                      horizon_steps=50, backend="mujoco", threads=1)
+    assert np.isnan(ev.loss)
+    result = opt.optimize(arm, {"Kd": np.array([200.0, 200.0]), "m": np.array([0.01, 0.01])},
+                          iterations=2, learning_rate=0.1, horizon_steps=50, backend="mujoco", threads=1)
+    assert result.status == "failed: nominal loss not finite"
+
+
+def test_backend_choice():
+    quad, arm, osc = systems.get("quadruped"), systems.get("manipulator"), systems.get("oscillator")
+    assert mujoco_loss.resolve_backend(quad, "auto") == "mujoco"  # contacts, JAX on the CPU
+    assert mujoco_loss.resolve_backend(arm, "auto") == "mjx"      # no contacts
+    assert mujoco_loss.resolve_backend(osc, "auto") == "mjx"
+    assert mujoco_loss.resolve_backend(arm, "mujoco") == "mujoco"
+    with pytest.raises(systems.ParameterError, match="needs a MuJoCo robot"):
+        mujoco_loss.resolve_backend(osc, "mujoco")
+    with pytest.raises(systems.ParameterError, match="backend must be one of"):
+        mujoco_loss.resolve_backend(arm, "gpu")
+
+
+def test_arm_short_codesign_on_c_improves(arm):
+    result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON, n_starts=2,
+                          backend="mujoco", threads=2)
+    assert result.status == "improved"
+    assert all(h["accepted"] for h in result.history)
+    for h in result.history:
+        for key, value in h["params"].items():
+            spec = arm.param_specs[key]
+            assert np.all((np.asarray(value) > spec.lower) & (np.asarray(value) < spec.upper))
+
+
+def test_cli_quadruped_on_c(tmp_path, capsys):
+    rc = lyap_main(["optimize", "quadruped", "--iterations", "1", "--horizon-steps", "5", "--backend", "mujoco",
+                    "--threads", "2", "--out", str(tmp_path), "--json", "--no-figures"])
+    assert rc == 0
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert json.loads(capsys.readouterr().out) == saved
+    assert saved["settings"]["backend"] == "mujoco" and saved["settings"]["threads"] == 2
+    assert len(saved["history"]) == 2 and np.isfinite(saved["optimized"]["loss"])
+    assert saved["nominal"]["metrics"]["min_height"] > 0.2
+
+
+def test_cli_rejects_mujoco_backend_for_plain_system(tmp_path, capsys):
+    assert lyap_main(["optimize", "oscillator", "--backend", "mujoco", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "needs a MuJoCo robot" in err and len(err.strip().splitlines()) == 1
