@@ -110,15 +110,17 @@ def test_arm_short_codesign_on_c_improves(arm):
             assert np.all((np.asarray(value) > spec.lower) & (np.asarray(value) < spec.upper))
 
 
-def test_cli_quadruped_on_c(tmp_path, capsys):
-    rc = lyap_main(["optimize", "quadruped", "--iterations", "1", "--horizon-steps", "5", "--backend", "mujoco",
+def test_cli_on_c(tmp_path, capsys):
+    """``--backend mujoco`` end to end on the arm (quick: its C rollouts, also the full-horizon re-evaluation)."""
+    rc = lyap_main(["optimize", "manipulator", "--iterations", "1", "--horizon-steps", "20", "--backend", "mujoco",
                     "--threads", "2", "--out", str(tmp_path), "--json", "--no-figures"])
     assert rc == 0
     saved = json.loads((tmp_path / "results.json").read_text())
     assert json.loads(capsys.readouterr().out) == saved
     assert saved["settings"]["backend"] == "mujoco" and saved["settings"]["threads"] == 2
     assert len(saved["history"]) == 2 and np.isfinite(saved["optimized"]["loss"])
-    assert saved["nominal"]["metrics"]["min_height"] > 0.2
+    assert saved["full_horizon"]["horizon_steps"] == 2000
+    assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(-21.24, abs=0.01)  # docs/optimize/README.md
 
 
 def test_cli_rejects_mujoco_backend_for_plain_system(tmp_path, capsys):
