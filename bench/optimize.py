@@ -7,11 +7,13 @@ and the nominal -> optimised cost and L_λ.  Writes a markdown table to
 docs/bench_optimize.md (or --out) and prints it.
 
     .venv/bin/python bench/optimize.py [--systems manipulator quadruped] [--iterations 10]
-        [--quadruped-horizon 1000] [--quadruped-iterations 10]
+        [--quadruped-horizon 1000] [--quadruped-iterations 10] [--backends mjx mujoco] [--threads N]
 
-On this 2-core CPU the full 10-s quadruped loss (19 batched rollouts of 1000
-contact steps with 28x28 tangent Jacobians per iteration) takes far too
-long; pass a short --quadruped-horizon there (the table states the horizon).
+Each system runs once per backend (``mjx``: the compiled JAX loss; ``mujoco``:
+MuJoCo C rollouts and finite differences over ``--threads`` threads, default
+all cores), side by side in one run; the table states the backend, the
+threads and the host's core count.  On a 2-core CPU the MJX quadruped at
+the full 1000 steps takes hours; pass a short --quadruped-horizon for it.
 
 Iteration 0 = compilation + one evaluation (wall time); on a loaded CPU
 subtracting an iteration time from it is not a reliable compile time, so it
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
 import resource
@@ -35,7 +38,8 @@ SETTINGS = {
 }
 
 
-def measure(name: str, iterations: int, horizon_steps: int | None = None) -> dict:
+def measure(name: str, iterations: int, horizon_steps: int | None = None, backend: str = "mjx",
+            threads: int | None = None) -> dict:
     """Run `optimize` once for ``name`` and time it (called in a subprocess)."""
     import lyap_monitor  # noqa: F401
     from lyap_monitor import optimize, systems
@@ -47,13 +51,15 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None) -> dic
     stamps = [time.perf_counter()]
     result = optimize.optimize(system, iterations=iterations, learning_rate=settings["learning_rate"],
                                horizon_steps=settings["horizon_steps"], n_starts=settings["n_starts"],
-                               callback=lambda entry: stamps.append(time.perf_counter()))
+                               callback=lambda entry: stamps.append(time.perf_counter()),
+                               backend=backend, threads=threads)
     durations = [b - a for a, b in zip(stamps, stamps[1:])]
     per_iter = sorted(durations[1:]) or [float("nan")]
     median = per_iter[len(per_iter) // 2]
     horizon = settings["horizon_steps"] or system.default_steps
     return {
-        "system": name, "horizon_steps": horizon, "dt": system.dt, "n_starts": settings["n_starts"],
+        "system": name, "backend": backend, "threads": threads, "cores": __import__("os").cpu_count(),
+        "horizon_steps": horizon, "dt": system.dt, "n_starts": settings["n_starts"],
         "iterations": len(durations) - 1, "first_s": durations[0],
         "iter_min_s": per_iter[0], "iter_median_s": median,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -79,15 +85,15 @@ def markdown(rows: list[dict], command: str) -> str:
         "# Co-optimisation benchmark", "",
         f"Command: `{command}`", "",
         f"Versions: {versions()}", "",
-        "| system | device | horizon [steps] | dt [s] | starts | gradient | iterations | "
+        "| system | backend (threads / cores) | device | horizon [steps] | dt [s] | starts | gradient | iterations | "
         "iteration 0 = compile + 1 evaluation [s] | "
         "s/iteration min | s/iteration median | peak RSS [MB] | cost nominal -> optimised | "
         "L_λ [1/s] nominal -> optimised |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['system']} | {r['device']} | {r['horizon_steps']} | {r['dt']:g} | {r['n_starts']} | "
+            f"| {r['system']} | {r['backend']} ({r['threads'] or '-'} / {r['cores']}) | {r['device']} | {r['horizon_steps']} | {r['dt']:g} | {r['n_starts']} | "
             f"{r['gradient']} | {r['iterations']} | {r['first_s']:.1f} | {r['iter_min_s']:.2f} | {r['iter_median_s']:.2f} | "
             f"{r['peak_rss_mb']:.0f} | {r['cost'][0]:.4g} -> {r['cost'][1]:.4g} | "
             f"{r['robustness'][0]:.4g} -> {r['robustness'][1]:.4g} |")
@@ -107,19 +113,25 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="docs/bench_optimize.md")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one system, print JSON
     parser.add_argument("--horizon", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--backends", nargs="+", default=["mjx", "mujoco"], choices=["mjx", "mujoco"])
+    parser.add_argument("--threads", type=int, default=os.cpu_count(),
+                        help="threads of the mujoco backend (default: all cores of this host)")
+    parser.add_argument("--backend", default="mjx", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one:
-        print(json.dumps(measure(args.one, args.iterations, args.horizon)))
+        threads = args.threads if args.backend == "mujoco" else None
+        print(json.dumps(measure(args.one, args.iterations, args.horizon, args.backend, threads)))
         return 0
     rows = []
-    for name in args.systems:
+    for name, backend in [(n, b) for n in args.systems for b in args.backends]:
         iterations = args.iterations
         extra = []
         if name == "quadruped":
             iterations = args.quadruped_iterations or iterations
             extra = ["--horizon", str(args.quadruped_horizon)] if args.quadruped_horizon else []
         proc = subprocess.run([sys.executable, __file__, "--one", name, "--iterations", str(iterations),
-                               *extra], capture_output=True, text=True, check=True)
+                               "--backend", backend, "--threads", str(args.threads), *extra],
+                              capture_output=True, text=True, check=True)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), file=sys.stderr)
     command = "python bench/optimize.py " + " ".join(argv if argv is not None else sys.argv[1:])

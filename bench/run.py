@@ -40,6 +40,8 @@ BENCHMARKS = {
     "optimize": (f"{PY} bench/optimize.py --iterations 10 --quadruped-horizon 20 --quadruped-iterations 3 "
                  "--out docs/bench_optimize.md",
                  "bench_optimize.md", "Optimizer: seconds per Adam iteration, compile time, peak memory"),
+    "compile": (f"{PY} bench/compile.py --out docs/bench_compile.md",
+                "bench_compile.md", "Cold compile of the arm co-design's loss and gradient (issue 15)"),
     "samples": (f"{PY} bench/samples_rate.py --out docs/bench_samples_rate.md",
                 "bench_samples_rate.md", "Monitor pipeline cost without DDS (SampleStream + block step)"),
     "scaling": (f"{PY} bench/scaling.py --out docs/bench_scaling.md",
