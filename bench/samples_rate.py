@@ -31,10 +31,10 @@ def per_message_us(system, n: int) -> float:
     stream = samples.SampleStream(layout, dt=system.dt, hop=HOP)
     names = list(layout.joint_names)
     pos, vel = array.array("d", [0.1] * len(names)), array.array("d", [0.2] * len(names))
-    dt_ns = int(round(system.dt * 1e9))
+    dt_ns = round(system.dt * message_fields.NS_PER_S)
     start = time.perf_counter()
     for k in range(n):
-        stream.add_joint_state(*divmod(k * dt_ns, 1_000_000_000), names, pos, vel)
+        stream.add_joint_state(*message_fields.ns_to_stamp(k * dt_ns), names, pos, vel)
     return (time.perf_counter() - start) / n * 1e6
 
 

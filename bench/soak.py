@@ -38,7 +38,7 @@ from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from lyap_monitor import systems  # noqa: E402
+from lyap_monitor import message_fields, systems  # noqa: E402
 from ros_harness import NodeProcess, Probe, private_domain  # noqa: E402
 
 
@@ -57,7 +57,7 @@ class StampCounter:
         self.dt, self.received, self.missing, self.backwards, self._last = dt, 0, 0, 0, None
 
     def __call__(self, msg: JointState) -> None:
-        t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        t = message_fields.ns_to_seconds(message_fields.stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec))
         self.received += 1
         if self._last is not None:
             steps = round((t - self._last) / self.dt)

@@ -15,8 +15,8 @@
     hop: 50               # steps (2 Hz)
     transient: 100
     backend: fd
-    fd_threads: 2         # MuJoCo releases the GIL: ~1.8x on 2 cores
-    fd_differences: forward  # 1.1 ms vs 2.1 ms centred per Jacobian; window sums within 0.2 % (contact events)
+    fd_threads: 2         # MuJoCo releases the GIL: one thread per core
+    fd_differences: forward  # half the cost of centred; window sums within 0.2 % (docs/bench_jacobians.md)
     method: qr
     param_source: simulator
     simulator_node: simulator

@@ -4,7 +4,7 @@
 /**/simulator:
   ros__parameters:
     robot: spider
-    backend: mujoco       # MuJoCo C is several times faster than MJX for one contact step on a CPU
+    backend: mujoco       # MuJoCo C: faster than MJX for one contact step on a CPU (docs/bench_jacobians.md)
     realtime: true
     perturb_scale: 0.2
 /**/monitor:
@@ -13,9 +13,9 @@
     window: 1000
     hop: 100
     transient: 200
-    backend: fd           # MuJoCo C finite differences: ~1 ms per 44x44 Jacobian vs ~7 ms MJX on a CPU
-    fd_threads: 2         # MuJoCo releases the GIL: ~1.8x on 2 cores
-    fd_differences: forward  # 0.69 ms vs 1.48 ms centred per Jacobian; window sums agree to 1e-6
+    backend: fd           # MuJoCo C finite differences: the CPU's fastest for contact models
+    fd_threads: 2         # MuJoCo releases the GIL: one thread per core
+    fd_differences: forward  # half the cost of centred, same window sums to 1e-6 (docs/bench_jacobians.md)
     method: qr
     param_source: simulator
     simulator_node: simulator

@@ -1,15 +1,22 @@
 """lyap_monitor: Lyapunov-exponent robustness monitoring for robots under control.
 
-Importing the package configures JAX for this project's numerics:
-float64 everywhere, and (on the CPU, before jax is first imported) the XLA
-scheduler flag that avoids a measured 10x slowdown of contact-model
-Jacobians with jaxlib 0.10 (see ``docs/design.md``).
+Importing the package changes two process-wide JAX settings, both on purpose
+(docs/design.md#process-wide-jax-settings):
+
+* ``jax_enable_x64``: float64 everywhere; the estimators need it
+  (docs/design.md#float64).  Not optional.
+* before jax is first imported, the flag of XLA's CPU backend (no effect on GPUs)
+  ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` is appended to
+  ``XLA_FLAGS`` (docs/design.md#xla-cpu-scheduler-flag).  It is left out if
+  ``XLA_FLAGS`` already names that flag (your value wins), if jax was
+  imported first, or if ``LYAP_KEEP_XLA_FLAGS=1`` is set.
 """
 import os
 import sys
 
 _XLA_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-if "jax" not in sys.modules and _XLA_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+if ("jax" not in sys.modules and os.environ.get("LYAP_KEEP_XLA_FLAGS") != "1"
+        and _XLA_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_FLAG).strip()
 
 import jax  # noqa: E402

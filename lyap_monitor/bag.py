@@ -1,6 +1,6 @@
 """Offline analysis of rosbag2 recordings (MCAP or sqlite3), without ROS.
 
-`analyse` reads ``sensor_msgs/JointState`` (and, for a floating base,
+`analyze` reads ``sensor_msgs/JointState`` (and, for a floating base,
 ``nav_msgs/Odometry``) from a recording with the ``rosbags`` library, in the
 order they were logged, feeds their fields into the same
 `lyap_monitor.samples.SampleStream` the live monitor uses (same rejections,
@@ -33,7 +33,7 @@ STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 
 
 class BagError(UserError):
-    """The recording cannot be analysed (missing topic, unreadable file, wrong robot); one line."""
+    """The recording cannot be analyzed (missing topic, unreadable file, wrong robot); one line."""
 
 
 class Analysis(NamedTuple):
@@ -99,7 +99,7 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
         raise BagError(f"{path}: cannot read recording ({type(exc).__name__}: {exc})") from None
 
 
-def analyse(path, system, *, theta, settings: MonitorSettings = MonitorSettings(backend="fd"),
+def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(backend="fd"),
             joint_topic: str = "/joint_states", odom_topic: str = "/odom") -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 
@@ -163,7 +163,7 @@ def analyse(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
 def joint_state_message(stamp_ns: int, names, positions, velocities, efforts=()):
     """A rosbags ``sensor_msgs/msg/JointState`` (rad, rad/s, N·m) stamped ``stamp_ns``."""
     types = TYPESTORE.types
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    sec, nanosec = message_fields.ns_to_stamp(stamp_ns)
     header = types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
                                           frame_id="")
     return types[JOINT_STATE](header=header, name=list(names),
@@ -176,7 +176,7 @@ def odometry_message(stamp_ns: int, child_frame: str, position, orientation_xyzw
                      frame: str = message_fields.WORLD_FRAME):
     """A rosbags ``nav_msgs/msg/Odometry`` (m, quaternion x y z w, m/s and rad/s in the base frame)."""
     t = TYPESTORE.types
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    sec, nanosec = message_fields.ns_to_stamp(stamp_ns)
     header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
                                       frame_id=frame)
     vec = t["geometry_msgs/msg/Vector3"]

@@ -17,11 +17,10 @@ Backends
 
     * ``"vmap"`` — ``jit(vmap(jacfwd))``: the natural choice on a GPU and for
       contact-free models on the CPU;
-    * ``"map"`` — ``jit(lax.map(jacfwd))``: sequential inside one XLA call.
-      ``jit(vmap(jacfwd(mjx.step)))`` of contact models was seen to deadlock on
-      this CPU (GUIDE §2), so ``"auto"`` picks ``"map"`` there;
-    * ``"auto"`` (default) — ``"vmap"`` unless the model has contacts and JAX
-      runs on the CPU.
+    * ``"map"`` — ``jit(lax.map(jacfwd))``: sequential inside one XLA call;
+    * ``"auto"`` (default) — `lyap_monitor.parallel.resolve_batch`: ``"map"``
+      when the model has contacts and JAX runs on the CPU, where the vmapped
+      form stalls (docs/design.md#vmap-or-laxmap), else ``"vmap"``.
 
 ``"fd"`` (robots only)
     MuJoCo C ``mjd_transitionFD`` per substep (forward or centred differences,
@@ -38,12 +37,11 @@ Backends
     controller's value at the period's start.  Each period starts from a
     zero solver warm start, like ``System.step``.  A Python loop over states,
     split into ``threads`` contiguous chunks run on that many threads (MuJoCo
-    releases the GIL; one ``mujoco.MjData`` per chunk): the quadruped's forward
-    differences ran 1.84× faster on 2 threads of the 2-core dev machine.
+    releases the GIL; one ``mujoco.MjData`` per chunk; speed-up measured in
+    docs/bench_monitor_rate.md).
 """
 from __future__ import annotations
 
-import functools
 from concurrent.futures import ThreadPoolExecutor
 from typing import Mapping, NamedTuple
 
@@ -52,17 +50,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor import lyapunov
+from lyap_monitor import lyapunov, parallel
 from lyap_monitor.systems.base import System
 
 BACKENDS = ("mjx", "fd")
 # Finite differences of the "fd" backend.  Forward costs about half of centred
-# (spider 0.69 / 1.48 ms, quadruped 1.1 / 2.1 ms per Jacobian on the 2-core dev
-# machine) and is less accurate per Jacobian (quadruped median relative error
-# against MJX autodiff 4e-4 vs 7e-8), while windowed sums differ by ~0.1 %:
+# and is less accurate per Jacobian, while windowed sums barely differ:
 # docs/bench_monitor_rate.md, "finite differences".
 FD_DIFFERENCES = ("centred", "forward")
-BATCH_MODES = ("auto", "vmap", "map")
 
 
 class Jacobians(NamedTuple):
@@ -102,16 +97,13 @@ class JacobianFn:
     def __init__(self, system: System, backend: str, batch: str, centred: bool, eps: float, threads: int):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
-        if batch not in BATCH_MODES:
-            raise ValueError(f"batch must be one of {BATCH_MODES}; got {batch!r}")
         if backend == "fd" and system.robot is None:
             raise ValueError(f"the fd backend needs a MuJoCo robot; {system.name} is a plain system")
         if not (np.isfinite(eps) and eps > 0):
             raise ValueError(f"eps must be a positive number; got {eps!r}")
         if int(threads) != threads or threads < 1:
             raise ValueError(f"threads must be a positive integer; got {threads!r}")
-        if batch == "auto":
-            batch = "map" if has_contacts(system) and jax.default_backend() == "cpu" else "vmap"
+        batch = parallel.resolve_batch(batch, contacts=has_contacts(system))
         self.system, self.backend, self.batch = system, backend, batch
         self.centred, self.eps, self.threads = bool(centred), float(eps), int(threads)
         self.n_traces = 0
@@ -128,9 +120,7 @@ class JacobianFn:
 
     def _mjx_batch(self, states, params):
         self.n_traces += 1  # Python side effect: runs once per trace only
-        if self.batch == "vmap":
-            return jax.vmap(self._single, in_axes=(0, None))(states, params)
-        return jax.lax.map(lambda x: self._single(x, params), states)
+        return parallel.vmap_or_map(lambda x: self._single(x, params), states, self.batch)
 
     # -- FD -------------------------------------------------------------------
     def _controller_terms(self, states, params):
@@ -223,12 +213,7 @@ def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto
     return JacobianFn(system, backend, batch, centred, eps, threads)
 
 
-@functools.partial(jax.jit, static_argnames=("step", "n_steps"))
-def _trajectory(step, params, x0, n_steps):
-    def body(x, _):
-        return step(x, params), x
-    x_final, states = jax.lax.scan(body, x0, None, length=n_steps)
-    return states, x_final
+_trajectory = jax.jit(lyapunov.rollout, static_argnames=("step_fn", "n_steps"))
 
 
 def trajectory(system: System, params, x0, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -236,8 +221,8 @@ def trajectory(system: System, params, x0, n_steps: int) -> tuple[np.ndarray, np
 
     These are the points at which ``dΦ`` enters the Lyapunov estimate.
     """
-    states, x_final = _trajectory(system.step, _as_jax_params(params),
-                                  jnp.asarray(x0, dtype=jnp.float64), int(n_steps))
+    states, x_final = _trajectory(system.step, jnp.asarray(x0, dtype=jnp.float64), int(n_steps),
+                                  _as_jax_params(params))
     return np.asarray(states), np.asarray(x_final)
 
 

@@ -35,8 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-jax.config.update("jax_enable_x64", True)
-
 METHODS = ("qr", "svd")
 
 
@@ -235,11 +233,6 @@ def log_det_sum(jacobians, dt: float) -> tuple[float, int]:
     return total, int(valid.size - n_used)
 
 
-def robustness(spectrum: Spectrum) -> float:
-    """The paper's metric L_λ = 1ᵀλ, per second (negative = perturbations die out)."""
-    return spectrum.sum
-
-
 # ---------------------------------------------------------------------------
 # Model-level entry points
 # ---------------------------------------------------------------------------
@@ -258,19 +251,31 @@ def tangent_jacobian(step_fn: Callable, x: jax.Array, retract=None, difference=N
         jnp.zeros(n_tangent, dtype=x.dtype))
 
 
-def _rollout(step_fn, x0, n_steps: int):
-    """States ``x_0 … x_{n-1}`` (n, state_dim) and the final state ``x_n``."""
+def _bind(step_fn, params):
+    """``x -> step_fn(x)``, or ``x -> step_fn(x, params)`` when params are given."""
+    if params is None:
+        return step_fn
+    return lambda x: step_fn(x, params)
+
+
+def rollout(step_fn: Callable, x0, n_steps: int, params=None):
+    """States ``x_0 … x_{n-1}`` ``(n, state_dim)`` and the final ``x_n`` of ``x -> step_fn(x[, params])``.
+
+    The package's one rollout scan: traceable (no jit of its own), so it
+    serves inside jitted, vmapped and differentiated code alike.
+    """
+    step_fn = _bind(step_fn, params)
+
     def body(x, _):
         return step_fn(x), x
     x_final, states = jax.lax.scan(body, x0, None, length=n_steps)
     return states, x_final
 
 
-def _bind(step_fn, params):
-    """``x -> step_fn(x)``, or ``x -> step_fn(x, params)`` when params are given."""
-    if params is None:
-        return step_fn
-    return lambda x: step_fn(x, params)
+@functools.partial(jax.jit, static_argnames=("step_fn", "n_steps"))
+def advance(step_fn: Callable, params, x0, n_steps: int):
+    """The state ``x_n`` after ``n_steps`` steps of ``step_fn(x, params)`` from ``x0`` (jitted; traced params)."""
+    return rollout(step_fn, x0, n_steps, params)[1]
 
 
 @functools.partial(jax.jit, static_argnames=("step_fn", "n_steps", "retract", "difference"))
@@ -307,14 +312,9 @@ def exponents_per_step(step_fn: Callable, x0, n_steps: int, *, params=None, retr
 def _jacobians_parallel(step_fn, params, x0, n_steps, retract, difference):
     """Algorithm 1, lines 2–6: rollout first, then every Jacobian at once (vmap)."""
     step_fn = _bind(step_fn, params)
-    states, x_final = _rollout(step_fn, x0, n_steps)
+    states, x_final = rollout(step_fn, x0, n_steps)
     jacs = jax.vmap(lambda x: tangent_jacobian(step_fn, x, retract, difference))(states)
     return x_final, jacs
-
-
-@functools.partial(jax.jit, static_argnames=("step_fn", "n_steps"))
-def _advance(step_fn, params, x0, n_steps):
-    return _rollout(_bind(step_fn, params), x0, n_steps)[1]
 
 
 def lyapunov_spectrum(step_fn: Callable, x0, n_steps: int, *, dt: float, transient_steps: int = 0,
@@ -359,7 +359,7 @@ def lyapunov_spectrum(step_fn: Callable, x0, n_steps: int, *, dt: float, transie
             x, basis, _, _ = _qr_fused(step_fn, params, x, basis, int(transient_steps),
                                        retract, difference)
         else:
-            x = _advance(step_fn, params, x, int(transient_steps))
+            x = advance(step_fn, params, x, int(transient_steps))
     if method == "qr" and not parallel:
         _, _, rows, valid = _qr_fused(step_fn, params, x, basis, int(n_steps), retract, difference)
         return _summarise(np.asarray(rows), np.asarray(valid), dt, method)

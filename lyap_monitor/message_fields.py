@@ -317,12 +317,26 @@ def write_base(position, orientation_xyzw, linear_base, angular_base,
     return None
 
 
-def stamp_to_seconds(sec: int, nanosec: int) -> float:
-    """``builtin_interfaces/Time`` fields to seconds."""
-    return sec + nanosec * 1e-9
+# --- stamps: builtin_interfaces/Time (sec, nanosec) <-> integer nanoseconds <-> seconds ----------
+
+NS_PER_S = 1_000_000_000
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    """``builtin_interfaces/Time`` fields to integer nanoseconds (exact)."""
+    return int(sec) * NS_PER_S + int(nanosec)
+
+
+def ns_to_stamp(ns: int) -> tuple[int, int]:
+    """Integer nanoseconds (≥ 0) to ``(sec, nanosec)`` (exact)."""
+    return divmod(int(ns), NS_PER_S)
 
 
 def seconds_to_stamp(t: float) -> tuple[int, int]:
     """Seconds (t ≥ 0) to ``(sec, nanosec)``, rounded to the nearest nanosecond."""
-    total = int(round(t * 1e9))
-    return total // 1_000_000_000, total % 1_000_000_000
+    return ns_to_stamp(round(t * NS_PER_S))
+
+
+def ns_to_seconds(ns):
+    """Nanoseconds (int or integer array) to seconds (float or float array)."""
+    return ns * 1e-9

@@ -41,19 +41,13 @@ Gradients
   gradient is useless (docs/design.md#smoothed-gradients-over-contact).  The
   2K+1 rollouts of one iteration run as one batch.
 
-Resolved steps
---------------
-For tasks with ``check_resolution`` (the arm, the plain systems), a step is
-*unresolved* when an eigenvalue μ of ``dΦ`` has ``log|μ| < MIN_LOG_MODULUS``
-(−1) or ``Re μ ≤ 0``: the time step no longer resolves the dynamics, and the
-explicit integrator's ``log|det dΦ|`` would reward that without bound
-(docs/design.md#resolved-steps).  A proposal with unresolved steps is
-rejected by `descend`.
+For tasks with ``check_resolution`` a step is *unresolved* when an eigenvalue
+μ of ``dΦ`` has ``log|μ| < MIN_LOG_MODULUS`` or ``Re μ ≤ 0``; `descend`
+rejects proposals with such steps (docs/design.md#resolved-steps).
 
-Parameters and initial states are traced inputs: one compilation per
-(system, horizon, optimised keys, number of starts, gradient mode).
-Everything is deterministic given ``seed``, which only picks the random extra
-initial states when ``n_starts > 1`` (the first start is always ``system.x0``).
+Parameters and initial states are traced: one compilation per (system,
+horizon, optimised keys, number of starts, gradient mode).  ``seed`` only
+picks the random extra starts (the first start is always ``system.x0``).
 """
 from __future__ import annotations
 
@@ -70,7 +64,7 @@ from lyap_monitor import mujoco_loss, parallel, systems
 from lyap_monitor.box_map import from_unconstrained, to_unconstrained
 from lyap_monitor.descent import descend
 from lyap_monitor.errors import UserError
-from lyap_monitor.lyapunov import tangent_jacobian
+from lyap_monitor.lyapunov import rollout, tangent_jacobian
 from lyap_monitor.systems.base import ParameterError, System, Task, validate_params
 
 GRADIENT_MODES = ("reverse", "forward", "fd")
@@ -201,19 +195,6 @@ def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, wei
     return cost + weight * lam, aux
 
 
-def _batched(batch: str, fn, xs):
-    """``fn`` over the leading axis of ``xs``: ``batch`` is ``"vmap"``, ``"map"`` (`jax.lax.map`)
-    or ``"auto"`` (``map`` on the CPU, ``vmap`` elsewhere; `Task.batch`).
-
-    Not sharded: used for the finite-difference shifts, whose loss already
-    shards its starts over the devices (`_loss_terms`; shard_map does not nest
-    over one mesh axis), and for `simulate`.
-    """
-    if batch == "auto":
-        batch = "map" if jax.default_backend() == "cpu" else "vmap"
-    return jax.vmap(fn)(xs) if batch == "vmap" else jax.lax.map(fn, xs)
-
-
 def _merge(fixed, theta):
     return {**fixed, **theta}
 
@@ -249,7 +230,8 @@ def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradien
             k = flat.shape[0]
             shifts = task.fd_step * jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), -jnp.eye(k)])
             one = lambda d: loss_u(unravel(flat + d), fixed, x0s, weight)  # noqa: E731
-            losses, auxs = _batched(task.batch, one, shifts)
+            # not sharded: the loss already shards its starts (shard_map does not nest over one axis)
+            losses, auxs = parallel.vmap_or_map(one, shifts, task.batch)
             grad = unravel((losses[1:k + 1] - losses[k + 1:]) / (2 * task.fd_step))
             return losses[0], jax.tree_util.tree_map(lambda a: a[0], auxs), grad
     else:
@@ -278,11 +260,9 @@ def initial_states(system: System, n_starts: int, seed: int = 0, spread=None) ->
 @functools.partial(jax.jit, static_argnames=("step", "n_steps", "batch"))
 def _simulate(step, params, x0s, n_steps, batch):
     def one(x0):
-        def body(x, _):
-            x_next = step(x, params)
-            return x_next, x_next
-        return jnp.concatenate([x0[None], jax.lax.scan(body, x0, None, length=n_steps)[1]])
-    return _batched(batch, one, x0s)
+        states, x_final = rollout(step, x0, n_steps, params)
+        return jnp.concatenate([states, x_final[None]])
+    return parallel.vmap_or_map(one, x0s, batch)
 
 
 def simulate(system: System, params, x0s, n_steps: int) -> np.ndarray:

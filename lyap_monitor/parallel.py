@@ -7,10 +7,11 @@ shards that axis over a 1-D device mesh (``jax.sharding.Mesh`` with axis
 unchanged on one CPU, one GPU, N GPUs, or several hosts.
 
 * Inside a shard the examples run either vectorised (``inner="vmap"``, the
-  natural choice on GPUs) or one after another (``inner="map"``, ``lax.map``):
-  on this project's CPUs a ``vmap`` of ``jacfwd(mjx.step)`` over contact
-  models was seen to deadlock, while ``lax.map`` works.  ``inner="auto"``
-  picks ``"vmap"`` on accelerators and ``"map"`` on the CPU.
+  natural choice on GPUs) or one after another (``inner="map"``, ``lax.map``).
+  `resolve_batch` is the one rule for ``"auto"``, used by every batched path
+  of the package: ``"map"`` for work on contact models on the CPU, where a
+  ``vmap`` of ``jacfwd(mjx.step)`` stalls (docs/design.md#vmap-or-laxmap),
+  ``"vmap"`` otherwise.  `vmap_or_map` applies the resolved mode without sharding.
 * The batch is padded (by repeating its last example) to a multiple of the
   device count and the padding is cut off the result, so any batch size works.
 * Several hosts: call `initialize_distributed` once per process before any
@@ -34,7 +35,7 @@ from jax.sharding import Mesh, PartitionSpec
 from lyap_monitor.errors import UserError
 
 BATCH_AXIS = "batch"
-INNER_MODES = ("auto", "vmap", "map")
+BATCH_MODES = ("auto", "vmap", "map")
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -43,12 +44,34 @@ def batch_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), (BATCH_AXIS,))
 
 
+def resolve_batch(batch: str, *, contacts: bool = True, platform: str | None = None) -> str:
+    """``"vmap"`` or ``"map"`` for a batch mode; ``"auto"``: ``"map"`` iff contacts on the CPU.
+
+    Args:
+      batch: ``"auto"``, ``"vmap"`` or ``"map"``.
+      contacts: whether the batched work steps a contact model; ``True`` when
+        the caller cannot tell (the safe choice on the CPU).
+      platform: the devices' platform (default: ``jax.default_backend()``).
+    """
+    if batch not in BATCH_MODES:
+        raise ValueError(f"batch mode must be one of {BATCH_MODES}; got {batch!r}")
+    if batch != "auto":
+        return batch
+    platform = jax.default_backend() if platform is None else platform
+    return "map" if contacts and platform == "cpu" else "vmap"
+
+
+def vmap_or_map(fn: Callable, xs, batch: str):
+    """``fn`` over the leading axis of the pytree ``xs`` on one device: ``jax.vmap`` or ``jax.lax.map``.
+
+    ``batch`` is resolved by `resolve_batch` (contacts assumed).  Traceable;
+    not sharded (for work inside an already sharded function).
+    """
+    return jax.vmap(fn)(xs) if resolve_batch(batch) == "vmap" else jax.lax.map(fn, xs)
+
+
 def _resolve_inner(inner: str, mesh: Mesh) -> str:
-    if inner not in INNER_MODES:
-        raise ValueError(f"inner must be one of {INNER_MODES}; got {inner!r}")
-    if inner != "auto":
-        return inner
-    return "map" if mesh.devices.flat[0].platform == "cpu" else "vmap"
+    return resolve_batch(inner, platform=mesh.devices.flat[0].platform)
 
 
 def _pad(x: jax.Array, n_padded: int) -> jax.Array:
@@ -95,9 +118,7 @@ def sharded_map(fn: Callable, *batched, shared: tuple = (), mesh: Mesh | None = 
 
     def shard(*args):
         common, examples = args[:n_shared], args[n_shared:]
-        if inner == "vmap":
-            return jax.vmap(lambda *e: fn(*common, *e))(*examples)
-        return jax.lax.map(lambda e: fn(*common, *e), examples)
+        return vmap_or_map(lambda e: fn(*common, *e), examples, inner)
 
     # Examples are independent: no collective, so the varying-axis check adds nothing.
     in_specs = (PartitionSpec(),) * n_shared + (spec,) * len(batched)

@@ -47,8 +47,7 @@ import numpy as np
 from lyap_monitor import lyapunov, message_fields
 
 JOINT_REJECT_REASONS = ("empty", "names", "no_velocity", "no_effort", "length", "non_finite", "unmatched")
-ODOM_REJECT_REASONS = ("non_finite", "quaternion")
-REJECT_REASONS = JOINT_REJECT_REASONS + ("quaternion",)
+REJECT_REASONS = JOINT_REJECT_REASONS + ("quaternion",)  # an Odometry: non_finite or quaternion
 RESTART_REASONS = ("stamp_backwards", "stamp_repeat", "stamp_gap", "stamp_early", "backlog")
 DEFAULT_PENDING = 64
 
@@ -69,11 +68,6 @@ class Block(NamedTuple):
     states: np.ndarray
     stamps: np.ndarray
     first_ns: int
-
-
-def stamp_ns(sec: int, nanosec: int) -> int:
-    """``builtin_interfaces/Time`` fields to integer nanoseconds (exact)."""
-    return int(sec) * 1_000_000_000 + int(nanosec)
 
 
 class SampleStream:
@@ -97,8 +91,8 @@ class SampleStream:
                              f"max_gap_periods={max_gap_periods}, pending={pending}")
         self.layout = layout
         self.hop, self.transient = int(hop), int(transient)
-        self._dt_ns = dt * 1e9
-        self._max_step_ns = max_gap_periods * dt * 1e9
+        self._dt_ns = dt * message_fields.NS_PER_S
+        self._max_step_ns = max_gap_periods * dt * message_fields.NS_PER_S
         self._pending_max = int(pending)
         self._decoder = message_fields.JointStateDecoder(layout)
         self._scratch = (np.zeros(layout.state_dim) if layout.template is None
@@ -138,7 +132,7 @@ class SampleStream:
             if reason == "names":
                 self.last_rejected_names = tuple(names)
             return None
-        stamp = stamp_ns(sec, nanosec)
+        stamp = message_fields.stamp_to_ns(sec, nanosec)
         if not self.layout.floating_base:
             return self._accept(x, stamp)
         base = self._odom_pending.pop(stamp, None)
@@ -153,7 +147,7 @@ class SampleStream:
         self._odom_received += 1
         if not self.layout.floating_base:
             return None
-        stamp = stamp_ns(sec, nanosec)
+        stamp = message_fields.stamp_to_ns(sec, nanosec)
         base = (position, orientation_xyzw, linear_base, angular_base)
         x = self._js_pending.pop(stamp, None)
         if x is None:
@@ -256,7 +250,7 @@ class SampleStream:
         row = self._block[self._fill]
         row[:] = x
         if self.layout.has_clock:
-            row[-1] = stamp * 1e-9
+            row[-1] = message_fields.ns_to_seconds(stamp)
         self._stamps[self._fill] = stamp
         self._fill += 1
         self._accepted += 1

@@ -6,8 +6,8 @@
 * `private_domain` picks a ``ROS_DOMAIN_ID`` in 1–101 for this test process
   and sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so runs stay isolated.
 * `NodeProcess` starts a node executable as its own process group
-  (``start_new_session=True``) and stops it by signalling the group
-  (GUIDE §4), collecting its log.
+  (``start_new_session=True``) and stops it by signalling the group, as a
+  launch file does (docs/design.md#shutdown-signals-and-os_exit), collecting its log.
 * `Probe` is a test-side node in an isolated ``rclpy.Context`` spun by a
   background executor, with blocking helpers for topics, services and
   parameters.

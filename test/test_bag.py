@@ -199,7 +199,7 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
     values = [m.data for t, m in recorded if t == "/monitor/spectrum"]
     live = [(int(h.stamp.sec) * 10**9 + h.stamp.nanosec, h.frame_id, np.asarray(v)) for h, v in zip(heads, values)]
     live = [w for w in live if w[1] == gen_label]
-    offline = bag.analyse(tmp_path / "run", SYSTEM, theta=SYSTEM.params,
+    offline = bag.analyze(tmp_path / "run", SYSTEM, theta=SYSTEM.params,
                           settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
     by_stamp = {int(s): (g, e) for s, g, e in zip(offline.stamps_ns, offline.generations, offline.exponents)}
     compared = 0
@@ -235,7 +235,7 @@ def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage):
             simulator.stop()
         assert recorder.stop() == 0, recorder.log()
     assert "closed:" in recorder.log()
-    result = bag.analyse(out, SYSTEM, theta=SYSTEM.params,
+    result = bag.analyze(out, SYSTEM, theta=SYSTEM.params,
                          settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
     c = result.counters
     assert c["received"] >= 1000 and len(result.stamps_ns) >= (c["received"] - TRANSIENT) // HOP - 1

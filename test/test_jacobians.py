@@ -96,7 +96,8 @@ def test_arm_nominal_robustness_sum_is_negative(arm):
 
 
 def test_guarded_quaternion_integration_derivative_at_rest():
-    """d/dω normalize(q ⊗ exp(ω h)) at ω = 0 is (h/2)·[0; I] for q = 1; MJX's own gives 0 (GUIDE §2)."""
+    """d/dω normalize(q ⊗ exp(ω h)) at ω = 0 is (h/2)·[0; I] for q = 1; MJX's own gives 0
+    (docs/design.md#free-joint-at-rest)."""
     from mujoco.mjx._src import math as mjx_math
     from lyap_monitor.systems import mjx_robot
     q, h = jnp.array([1.0, 0.0, 0.0, 0.0]), 0.004
@@ -125,7 +126,8 @@ def test_contact_model_fd_jacobian_is_square(name, nv):
 
 
 def test_resting_spider_mjx_equals_fd():
-    """GUIDE §2: at |ω| = 0 exactly MJX's own quaternion autodiff is wrong; our step guards it."""
+    """At |ω| = 0 exactly MJX's own quaternion autodiff is wrong; our step guards it
+    (docs/design.md#free-joint-at-rest)."""
     spider = systems.get("spider")
     x = _settled_state(spider, 400)
     assert np.all(x[spider.robot.nq:] == 0.0)

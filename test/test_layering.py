@@ -38,3 +38,23 @@ def test_the_check_fails_for_a_module_that_imports_ros():
     script = SCRIPT.split("import lyap_monitor")[0] + "import lyap_monitor.nodes.shutdown\n"
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "import of rclpy halted" in proc.stderr, proc.stderr
+
+
+FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def _xla_flags_after_import(env_updates: dict) -> str:
+    import os
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "LYAP_KEEP_XLA_FLAGS")}
+    env.update(env_updates)
+    code = "import os, lyap_monitor, jax; assert jax.config.jax_enable_x64; print(os.environ.get('XLA_FLAGS', ''))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
+
+
+def test_import_sets_the_documented_xla_flag_unless_the_user_chose():
+    assert _xla_flags_after_import({}) == f"{FLAG}=false"
+    assert _xla_flags_after_import({"XLA_FLAGS": f"{FLAG}=true"}) == f"{FLAG}=true"
+    assert _xla_flags_after_import({"LYAP_KEEP_XLA_FLAGS": "1", "XLA_FLAGS": "--xla_dump_to=/tmp/x"}) \
+        == "--xla_dump_to=/tmp/x"

@@ -99,7 +99,6 @@ def test_units_per_second_times_dt_is_per_step():
     res = spectrum_of("vanderpol", steps=5000)
     np.testing.assert_allclose(res.exponents * res.dt, res.exponents_per_step, rtol=1e-14)
     assert abs(res.sum * res.dt - res.sum_per_step) < 1e-15
-    assert lyapunov.robustness(res) == res.sum
 
 
 def test_transient_changes_state_not_units():

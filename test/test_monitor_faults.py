@@ -99,7 +99,7 @@ class Rig:
 def odometry(stamp_ns: int, x, layout) -> Odometry:
     position, quat, linear, angular = message_fields.odometry_fields(x, layout)
     msg = Odometry()
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = message_fields.ns_to_stamp(stamp_ns)
     msg.header.frame_id, msg.child_frame_id = message_fields.WORLD_FRAME, layout.base_frame
     p, o, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
     p.x, p.y, p.z = map(float, position)

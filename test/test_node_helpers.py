@@ -136,7 +136,9 @@ def test_stamp_conversion_round_trip():
     for t in (0.0, 0.001, 1.2345678919, 12345.000000001):
         sec, ns = message_fields.seconds_to_stamp(t)
         assert 0 <= ns < 1_000_000_000
-        assert abs(message_fields.stamp_to_seconds(sec, ns) - t) <= 0.5e-9 + 1e-12 * t
+        total = message_fields.stamp_to_ns(sec, ns)
+        assert message_fields.ns_to_stamp(total) == (sec, ns)
+        assert abs(message_fields.ns_to_seconds(total) - t) <= 0.5e-9 + 1e-12 * t
 
 
 def test_manipulator_layout():

@@ -366,7 +366,7 @@ def test_perturb_blow_up_and_reset(ros):
 
 
 def test_zz_clean_shutdown(ros):
-    """SIGTERM and a doubled SIGINT both end the nodes with status 0 (GUIDE §4)."""
+    """SIGTERM and a doubled SIGINT both end the nodes with status 0 (docs/design.md#shutdown-signals-and-os_exit)."""
     _, procs, _ = ros
     assert procs["optimizer"].stop(signal.SIGTERM) == 0, procs["optimizer"].log()
     assert procs["orphan"].stop(signal.SIGTERM) == 0, procs["orphan"].log()

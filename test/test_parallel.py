@@ -69,7 +69,7 @@ def test_in_process_map_batched_matches_loop():
 def test_bad_batches_raise():
     with pytest.raises(ValueError, match="leading size"):
         parallel.map_batched(lambda a, b: a + b, np.zeros(3), np.zeros(4))
-    with pytest.raises(ValueError, match="inner"):
+    with pytest.raises(ValueError, match="batch mode"):
         parallel.map_batched(lambda a: a, np.zeros(3), inner="pmap")
 
 

@@ -6,7 +6,7 @@ the MuJoCo C twin for ``--backend fd``), compute every tangent Jacobian with
 over all of them with the basis carried through the transient, and average
 the last ``steps`` rows.
 
-Instead of a registered system, ``--model robot.xml|robot.urdf`` analyses a
+Instead of a registered system, ``--model robot.xml|robot.urdf`` analyzes a
 user's robot (`lyap_monitor.systems.closed_loop`): under its own actuators,
 or under the joint controller of ``--controller spec.yaml``; the rollout
 starts at rest from ``--keyframe`` (default ``home`` when the model has one,
@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import jacobians, lyapunov, parallel
+from lyap_monitor import jacobians, lyapunov, parallel, systems
 from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args
+from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args
 
 
 def add_parser(sub) -> None:
@@ -115,7 +115,7 @@ def multi_start(system, params, *, n_states: int, steps: int, transient: int, sp
     theta = {k: jnp.asarray(v) for k, v in params.items()}
 
     def one(start):
-        x = lyapunov._advance(system.step, theta, start, transient) if transient else start
+        x = lyapunov.advance(system.step, theta, start, transient) if transient else start
         return lyapunov.exponents_per_step(system.step, x, steps, params=theta, retract=retract,
                                            difference=difference)
 
@@ -135,7 +135,7 @@ def multi_start(system, params, *, n_states: int, steps: int, transient: int, sp
 def run(args) -> int:
     if (args.system is None) == (args.model is None):
         raise UsageError("give either a system name or --model FILE [--controller SPEC]")
-    system = system_from_args(args) if args.model is not None else load_system(args.system)
+    system = system_from_args(args) if args.model is not None else systems.get(args.system)
     if args.backend is None:
         args.backend = "fd" if args.model is not None else "mjx"
     params = load_params(system, args.params)

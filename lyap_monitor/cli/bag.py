@@ -4,13 +4,13 @@ Reads ``/joint_states`` (and ``/odom`` for a floating base) from an MCAP or
 sqlite3 rosbag2 recording, rebuilds the states exactly as the live monitor
 does (`lyap_monitor.samples.SampleStream`: same rejections, restarts and
 counters) and computes the windowed spectrum with the monitor's estimator
-step (`lyap_monitor.bag.analyse`).  Writes ``spectrum.csv`` (one row per
+step (`lyap_monitor.bag.analyze`).  Writes ``spectrum.csv`` (one row per
 window: stamp [s], generation, valid steps, L_λ [1/s], model residual, λ1…λd [1/s]),
 ``spectrum.json`` (the same plus the counters) and ``spectrum.png`` (the
 spectrum and L_λ over time) to ``--out``.
 
 Instead of a registered ``--robot``, ``--model robot.xml|robot.urdf
-[--controller spec.yaml]`` analyses a user's robot whose joint names match
+[--controller spec.yaml]`` analyzes a user's robot whose joint names match
 the recording (`lyap_monitor.systems.closed_loop`).  Each window also gets
 its ``model_residual``: the median one-step prediction residual of the
 recorded states (`lyap_monitor.residual`; above ``residual.THRESHOLD`` the
@@ -25,12 +25,11 @@ import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, settings, systems
+from lyap_monitor import bag, message_fields, settings, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.cli import UsageError
 from lyap_monitor import residual
-from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args, \
-    to_jsonable
+from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
 
 
 def add_parser(sub) -> None:
@@ -54,7 +53,7 @@ def table(result: bag.Analysis) -> str:
     lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s", "model_residual",
                        *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
     for i in range(result.stamps_ns.shape[0]):
-        lines.append(",".join([f"{result.stamps_ns[i] * 1e-9:.9f}", str(result.generations[i]),
+        lines.append(",".join([f"{message_fields.ns_to_seconds(result.stamps_ns[i]):.9f}", str(result.generations[i]),
                                str(result.n_window[i]), repr(float(result.robustness[i])),
                                repr(float(result.model_residual[i])),
                                *(repr(float(v)) for v in result.exponents[i])]))
@@ -65,7 +64,7 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    t = result.stamps_ns * 1e-9
+    t = message_fields.ns_to_seconds(result.stamps_ns)
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5), layout="constrained")
     d = result.exponents.shape[1]
     if d <= 8:
@@ -95,12 +94,12 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
 def run(args) -> int:
     if (args.robot is None) == (args.model is None) or (args.model is None and args.controller is not None):
         raise UsageError("give either --robot NAME or --model FILE [--controller SPEC.yaml]")
-    system = system_from_args(args) if args.model is not None else load_system(args.robot)
+    system = system_from_args(args) if args.model is not None else systems.get(args.robot)
     if system.robot is None:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     monitor = settings.from_arguments(MonitorSettings, args)  # a ParameterError is a UserError: one line
     theta = load_params(system, args.params)
-    result = bag.analyse(args.recording, system, theta=theta, settings=monitor,
+    result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
                          joint_topic=args.joint_states, odom_topic=args.odom)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -13,11 +13,6 @@ from lyap_monitor import systems
 from lyap_monitor.cli import UsageError
 
 
-def load_system(name: str) -> systems.System:
-    """The registered system ``name``; raises `systems.UnknownSystemError` listing the known names."""
-    return systems.get(name)
-
-
 def add_model_arguments(parser) -> None:
     """``--model``, ``--controller`` and ``--keyframe``: a user's robot instead of a registered one."""
     parser.add_argument("--model", default=None,

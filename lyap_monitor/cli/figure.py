@@ -13,9 +13,10 @@ spider-gains
     over kp ∈ [2, 150] N·m/rad and kd ∈ [0.1, 6] N·m·s/rad; heatmap next to the
     torso-height trajectories.  `gain_grid_robustness` takes a batch of
     parameters, so the batch can be sharded over devices: ``backend="mjx"``
-    maps one fused rollout + log|det| program over the batch (vmap on a GPU,
-    lax.map on the CPU, see `lyap_monitor.jacobians`); ``"fd"`` (default here)
-    uses the MuJoCo C twin and ``mjd_transitionFD``, faster on this CPU.
+    maps one fused rollout + log|det| program over the batch (vmap or lax.map
+    by `lyap_monitor.parallel.resolve_batch`); ``"fd"`` (default here) uses the
+    MuJoCo C twin and ``mjd_transitionFD``, the faster one on a CPU
+    (docs/bench_gpu_cpu.md).
 """
 from __future__ import annotations
 
@@ -118,7 +119,7 @@ def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str =
       n_steps: steps of each rollout from ``system.x0``.
       backend: ``"fd"`` (C twin + mjd_transitionFD, sequential) or ``"mjx"``
         (one batched program sharded over every device with
-        `lyap_monitor.parallel.map_batched`; vmap on accelerators, lax.map on the CPU).
+        `lyap_monitor.parallel.map_batched`, vmap or lax.map by `parallel.resolve_batch`).
 
     Returns:
       ``(sums (B,) per second, n_dropped (B,), heights (B, n_steps) [m])``.
@@ -127,7 +128,7 @@ def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str =
     full = {k: np.broadcast_to(np.asarray(param_batch.get(k, v), np.float64),
                                (size,) + np.shape(v)) for k, v in system.params.items()}
     if backend == "mjx":
-        batch = "map" if jacobians.has_contacts(system) and jax.default_backend() == "cpu" else "vmap"
+        batch = parallel.resolve_batch("auto", contacts=jacobians.has_contacts(system))
         program = _mjx_log_det_program(system.name, n_steps, batch)
         means, dropped, heights = program({k: jnp.asarray(v) for k, v in full.items()})
         return np.asarray(means) / system.dt, np.asarray(dropped), np.asarray(heights)

@@ -17,9 +17,9 @@ import time
 import numpy as np
 
 from lyap_monitor import mujoco_loss, optimize as opt
+from lyap_monitor import systems
 from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import add_model_arguments, load_params, load_system, print_json, system_from_args, \
-    to_jsonable
+from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
 
 N_FIGURE_TRAJECTORIES = 100
 
@@ -123,7 +123,7 @@ def run(args) -> int:
                              "(joints, posture, kp, kd): they are the parameters optimised")
         system.robot.mjx_model_for(system.params)  # the loss runs on MJX: a model it cannot run stops here
     else:
-        system = load_system(args.system)
+        system = systems.get(args.system)
     task = opt.task_of(system)
     params0 = load_params(system, args.params)
     iterations = task.iterations if args.iterations is None else args.iterations

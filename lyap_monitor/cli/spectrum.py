@@ -5,9 +5,9 @@ import argparse
 
 import numpy as np
 
-from lyap_monitor import lyapunov
+from lyap_monitor import lyapunov, systems
 from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import load_params, load_system, print_json
+from lyap_monitor.cli.common import load_params, print_json
 
 
 def add_parser(sub) -> None:
@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    system = load_system(args.system)
+    system = systems.get(args.system)
     params = load_params(system, args.params)
     steps = system.default_steps if args.steps is None else args.steps
     transient = system.default_transient if args.transient is None else args.transient

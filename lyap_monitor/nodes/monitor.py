@@ -267,8 +267,8 @@ class Monitor(Node):
         """Handle the messages already queued behind the one just received.
 
         The executor's cost per wake-up (rebuilding and waiting on its wait
-        set, ~50-100 µs in rclpy) is what bounds the receive rate, not the
-        handling of a message.  Taking what is already queued here handles a
+        set) is what bounds the receive rate, not the handling of a message
+        (profile in docs/bench_targets.md).  Taking what is already queued here handles a
         burst for one wake-up.  Both topics are taken in turn, so a
         JointState and its Odometry stay close in the pairing by stamp.  At
         most `DRAIN_MAX` messages per topic, so timers and services still run.
@@ -300,8 +300,8 @@ class Monitor(Node):
         """Log ``text()`` as a WARN at most once per ``period_s`` for ``key``.
 
         rclpy's own ``throttle_duration_sec`` inspects the caller's frame on
-        every call (~0.1 ms), which under a flood of bad input costs more
-        than handling the message; this check is a dict lookup.
+        every call, which under a flood of bad input costs more than handling
+        the message (docs/bench_targets.md); this check is a dict lookup.
         """
         now = time.monotonic()
         if now - self._warned_at.get(key, -np.inf) >= period_s:
@@ -388,7 +388,7 @@ class Monitor(Node):
         window_desc = np.sort(est.exponents)[::-1]
         self._lambda1 = float(window_desc[0])
         stamp = Header(frame_id=f"generation={block.generation} first_stamp_ns={block.first_ns}")
-        stamp.stamp.sec, stamp.stamp.nanosec = divmod(int(block.stamps[-1]), 1_000_000_000)
+        stamp.stamp.sec, stamp.stamp.nanosec = message_fields.ns_to_stamp(block.stamps[-1])
         self._pub_stamp.publish(stamp)
         self._pub_spec.publish(spectrum_message(window_desc))
         self._pub_rob.publish(Float64(data=float(est.sum)))
@@ -432,11 +432,8 @@ class Monitor(Node):
 
 
 def main(args=None) -> int:
-    # The executor thread (draining messages) and the estimator thread share
-    # the GIL; with Python's default 5 ms switch interval the estimator waits
-    # up to 5 ms at each of its many GIL re-acquisitions.  Arm at 5 kHz
-    # (bench/monitor_rate.py, 2 cores): median window latency 69-344 ms with
-    # 5 ms, 10-12 ms with 0.5 ms, 8.4 ms with 0.2 ms.
+    # The executor and estimator threads share the GIL: a short switch interval
+    # keeps the estimator from waiting behind the executor (docs/design.md#gil-switch-interval).
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     return shutdown.run("monitor", Monitor, lambda node: node.stop(), args=args)
 

@@ -1,11 +1,10 @@
 """Spin a node until SIGINT/SIGTERM, then shut down exactly once.
 
-GUIDE §4: with rclpy 7.1, a second SIGINT arriving during the usual
-``except KeyboardInterrupt: ... finally: destroy_node()`` teardown (a launch
-file and the process group both forward it) segfaults or hangs.  Here rclpy's
-own handlers are not installed; the first SIGINT or SIGTERM sets an event and
-every later one is ignored, while the main thread stops the executor,
-destroys the nodes and shuts rclpy down in order.
+rclpy's own signal handlers are not installed: the first SIGINT or SIGTERM
+sets an event and every later one is ignored, while the main thread stops the
+executor, destroys the nodes and shuts rclpy down in order.  Why (a doubled
+SIGINT during rclpy 7.1's usual teardown segfaults or hangs) and why `leave`
+may end the process with ``os._exit``: docs/design.md#shutdown-signals-and-os_exit.
 """
 from __future__ import annotations
 

@@ -26,8 +26,8 @@ coordinates add; a free joint's position adds in the world frame and its
 quaternion (and a ball joint's) is perturbed on the right, ``q ⊗ exp(δθ)``
 with ``δθ`` in the body frame.  This is the coordinate system of ``mjd_transitionFD``'s A matrix.
 
-Free joint at rest (GUIDE §2)
------------------------------
+Free joint at rest (docs/design.md#free-joint-at-rest)
+------------------------------------------------------
 MJX integrates a quaternion through ``v / (|v| + 1e-6·[|v| = 0])``, whose
 forward-mode derivative at ``|ω| = 0`` exactly is wrong (d rotation / dω = 0
 instead of dt·I).  `step` therefore recomputes each free-joint quaternion after

@@ -23,7 +23,7 @@ with the fixed posture q_ref = (hip 0.5 rad, knee 1.0 rad) on every leg and
 scalar gains ``kp`` [N·m/rad] and ``kd`` [N·m·s/rad] shared by all joints.
 
 Initial state x0: torso 1 m above the floor, upright, joints at q_ref, at rest
-(|ω| = 0 exactly — the case GUIDE §2 warns about; see `mjx_robot`).  It falls,
+(|ω| = 0 exactly: the case of docs/design.md#free-joint-at-rest).  It falls,
 lands after about 0.4 s and settles as the PD damping and the contacts
 dissipate energy.
 """
