@@ -3,7 +3,8 @@
 Usage:
     XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false \\
         .venv/bin/python bench/jacobians.py [--robots manipulator spider quadruped]
-        [--batches 64 256] [--repeats 3] [--out docs/bench_jacobians.md]
+        [--batches 64 256] [--repeats 3] [--fd-threads 1 2] [--fd-states 64]
+        [--out docs/bench_jacobians.md]
 
 For each robot, states are taken along a MuJoCo C rollout from x0 (after
 ``--warm`` steps, so contact models are in contact).  Rows:
@@ -12,7 +13,9 @@ For each robot, states are taken along a MuJoCo C rollout from x0 (after
 * MJX batched ×B: the same function on B states per call (``batch="auto"``:
   vmap for contact-free models, lax.map for contact models on the CPU);
 * FD forward / centred: MuJoCo C ``mjd_transitionFD`` with the controller
-  chain rule, one state after another.
+  chain rule over ``--fd-states`` states, split over each of ``--fd-threads``
+  thread counts (MuJoCo releases the GIL), so a GPU row can be compared with
+  all cores of the same host.
 
 Times are wall-clock per Jacobian, min and median over ``--repeats`` calls,
 after one warm-up call (whose duration, minus one warm call, is reported as the
@@ -54,9 +57,9 @@ def _time_calls(fn, states, params, repeats: int):
     return first, warm
 
 
-def bench_robot(name: str, batches: list[int], repeats: int) -> list[dict]:
+def bench_robot(name: str, batches: list[int], repeats: int, fd_threads: list[int], fd_states: int) -> list[dict]:
     system = systems.get(name)
-    n_states = max(batches + [1])
+    n_states = max(batches + [fd_states])
     warm = WARM_STEPS.get(name, 100)
     states = jacobians.c_trajectory(system, system.params, warm + n_states)[warm:]
     rows = []
@@ -77,9 +80,11 @@ def bench_robot(name: str, batches: list[int], repeats: int) -> list[dict]:
     for b in batches:
         fn = jacobians.make_jacobian_fn(system, "mjx")
         record(f"MJX batched ({fn.batch})", fn, b)
-    n_fd = min(n_states, 64)
-    record("FD forward", jacobians.make_jacobian_fn(system, "fd", centred=False), n_fd, compile_s=float("nan"))
-    record("FD centred", jacobians.make_jacobian_fn(system, "fd", centred=True), n_fd, compile_s=float("nan"))
+    for threads in fd_threads:
+        for label, centred in (("forward", False), ("centred", True)):
+            fn = jacobians.make_jacobian_fn(system, "fd", centred=centred, threads=threads)
+            record(f"FD {label}, {threads} thread{'s' if threads > 1 else ''}", fn, fd_states,
+                   compile_s=float("nan"))
     return rows
 
 
@@ -113,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", nargs="+", default=["manipulator", "spider", "quadruped"])
     parser.add_argument("--batches", nargs="+", type=int, default=[64, 256])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--fd-threads", nargs="+", type=int, default=[1],
+                        help="thread counts of the FD rows (os.cpu_count() = all cores of this host)")
+    parser.add_argument("--fd-states", type=int, default=64, help="states per FD call")
     parser.add_argument("--out", default="docs/bench_jacobians.md")
     parser.add_argument("--append", action="store_true",
                         help="add this run's command and rows to an existing --out file")
@@ -122,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = out.read_text() if args.append and out.exists() else ""
     rows = []
     for name in args.robots:  # the file is rewritten after each robot, so a cut-short run keeps its rows
-        rows += bench_robot(name, args.batches, args.repeats)
+        rows += bench_robot(name, args.batches, args.repeats, args.fd_threads, args.fd_states)
         text = markdown(rows, argv)
         out.write_text(previous + ("\n" if previous else "") + text)
     print(text)
