@@ -6,15 +6,20 @@ L_λ is checked against the independent reference of test/independent_fd.py
 (``mj_step`` rollout from the keyframe, centred FD in the tangent space),
 evaluated at the very states of the window (the simulator's stamps are step
 indices), and the simulator's /joint_states against MuJoCo C directly: the
-model's joint names and the actuator forces on the joints as efforts.
+model's joint names and the actuator forces on the joints as efforts.  A
+second monitor gets the same arm with doubled link masses as its
+``robot_description`` text: its predictions miss the data, so it warns
+"model does not explain the data".
 """
 from __future__ import annotations
 
 import pathlib
+import tempfile
 
 import mujoco
 import numpy as np
 import pytest
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -40,6 +45,18 @@ def _ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+def _heavy_arm_params() -> str:
+    """A params file giving node ``wrong`` the servo arm with its three big links twice as heavy."""
+    text = MODEL.read_text()
+    for mass in ("4", "3", "2.5"):
+        text = text.replace(f'mass="{mass}"', f'mass="{2 * float(mass):g}"')
+    assert text != MODEL.read_text()
+    path = tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False)
+    yaml.safe_dump({"wrong": {"ros__parameters": {"robot_description": text}}}, path)
+    path.close()
+    return path.name
+
+
 def test_servo_arm_from_model_parameter():
     model = mujoco.MjModel.from_xml_path(str(MODEL))
     dt = model.opt.timestep
@@ -51,7 +68,9 @@ def test_servo_arm_from_model_parameter():
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
     procs = [NodeProcess("simulator", params=dict(model=str(MODEL), controller="", backend="mujoco")),
              NodeProcess("monitor", params=dict(model=str(MODEL), backend="fd", window=WINDOW, hop=HOP,
-                                                transient=0))]
+                                                transient=0)),
+             NodeProcess("monitor", "-r", "__node:=wrong", params_file=_heavy_arm_params(),
+                         params=dict(backend="fd", window=WINDOW, hop=HOP, transient=0))]
     try:
         for p in procs:
             print(f"\n{p.name} ready after {p.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
@@ -80,11 +99,24 @@ def test_servo_arm_from_model_parameter():
               f"independent {expected:.9g} 1/s (rel {abs(value.data / expected - 1):.1e})")
         assert value.data == pytest.approx(expected, rel=1e-6)
         # --- diagnostics under the model's name
-        def status():
-            found = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: servo_arm6"]
+        def status(node="/monitor"):  # both monitors report "lyap_monitor: servo_arm6"
+            found = [s for m in list(diagnostics) for s in m.status
+                     if s.name == "lyap_monitor: servo_arm6" and s.hardware_id == node]
             return found[-1] if found else None
         probe.wait_for(lambda: status() is not None and status().level == DiagnosticStatus.OK, 30.0,
                        "OK diagnostics of servo_arm6")
+        # the model explains the data: the simulator steps the same model (MuJoCo C both sides)
+        values = {kv.key: kv.value for kv in status().values}
+        print(f"model_residual {values['model_residual']}")
+        assert float(values["model_residual"]) < 1e-6
+        # the heavy arm does not: WARN with the residual
+        probe.wait_for(lambda: status("/wrong") is not None and status("/wrong").level == DiagnosticStatus.WARN,
+                       60.0, "WARN of the monitor with the heavy arm")
+        wrong = status("/wrong")
+        values = {kv.key: kv.value for kv in wrong.values}
+        print(f"heavy arm: {wrong.message}")
+        assert "model does not explain the data" in wrong.message
+        assert float(values["model_residual"]) > 10 * 0.5
     finally:
         probe.close()
-        assert [p.stop() for p in procs] == [0, 0], [p.log() for p in procs]
+        assert [p.stop() for p in procs] == [0, 0, 0], [p.log() for p in procs]

@@ -59,7 +59,10 @@ last restart), ``/diagnostics`` (one status ``lyap_monitor: <robot>``,
 prefixed by the namespace outside ``/``; one condition each for the window
 estimate — ERROR if L_λ > error_robustness or λ1 > error_lambda1 or not
 finite, WARN above the warn thresholds, STALE while the window fills —, the
-simulator's robot and the start-up joint names, combined by
+simulator's robot, the start-up joint names and the model — WARN "model
+does not explain the data" when the window's median one-step prediction
+residual (`lyap_monitor.residual`, value ``model_residual``) exceeds
+``residual.THRESHOLD`` —, combined by
 `lyap_monitor.nodes.status.StatusBoard`; values listed in
 `Monitor._diagnostics`).
 """
@@ -81,7 +84,7 @@ from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
-from lyap_monitor import jacobians, lyapunov, message_fields, samples, systems
+from lyap_monitor import jacobians, lyapunov, message_fields, residual, samples, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.nodes import params, robot_source, shutdown, status
 from lyap_monitor.nodes.follow import SimulatorTheta
@@ -92,6 +95,7 @@ DEFAULT_ROBOT = "manipulator"
 PARAM_SOURCES = ("simulator", "own")
 DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
+RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated (docs/design.md)
 
 
 def spectrum_message(values: np.ndarray) -> Float64MultiArray:
@@ -193,6 +197,9 @@ class Monitor(Node):
         self._estimate = None
         self._lambda1 = float("nan")
         self._full_windows = 0
+        self._residuals: residual.Residuals | None = None
+        self._residuals_theta = None
+        self._residual = float("nan")
         self._started_restart_logged = False
 
         self._pub_stamp = self.create_publisher(Header, "~/window_stamp", 10)
@@ -229,6 +236,7 @@ class Monitor(Node):
         states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.settings.hop, axis=0)
         samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=self.settings.method,
                     window=self.settings.window, dt=self.system.dt)
+        self._model_residual(-1, states, np.zeros(len(states), dtype=np.int64), self.theta)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
@@ -367,6 +375,7 @@ class Monitor(Node):
             start = time.perf_counter()
             est, result, non_finite = samples.feed(est, block.generation, block.states, self._jacobians, theta,
                                                   method=s.method, window=s.window, dt=self.system.dt)
+            self._residual = self._model_residual(block.generation, block.states, block.stamps, theta)
             done = time.perf_counter()
             self._dropped += result.n_dropped_update
             self._non_finite += non_finite
@@ -374,6 +383,26 @@ class Monitor(Node):
             self._publish(result, block)
             self._compute_ms = (done - start) * 1e3
             self._latency_ms = (time.perf_counter() - received) * 1e3
+
+    def _model_residual(self, generation: int, states: np.ndarray, stamps: np.ndarray, theta) -> float:
+        """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
+
+        Only the first `RESIDUAL_PAIRS` pairs of each block are evaluated (the
+        median covers those of the window's blocks); a new θ starts a new
+        residual window (the old predictions were of another model).
+        """
+        if self._residuals is None or self._residuals_theta is not theta:
+            blocks = max(1, self.settings.window // self.settings.hop)
+            self._residuals = residual.Residuals(self.system, theta, blocks * RESIDUAL_PAIRS)
+            self._residuals_theta = theta
+        n = RESIDUAL_PAIRS + 1  # the first pairs of the block: a sample of the window
+        value = self._residuals.update(generation, states[:n], stamps[:n])
+        if np.isfinite(value) and value > residual.THRESHOLD:
+            self.board.set("model", status.WARN, f"model does not explain the data: median one-step "
+                                                 f"residual {value:.3g} > {residual.THRESHOLD:g}")
+        else:
+            self.board.clear("model")
+        return value
 
     def _publish(self, est: lyapunov.WindowEstimate, block: samples.Block) -> None:
         """Publish the cumulative spectrum; the window's only once it holds ``window`` valid steps."""
@@ -404,6 +433,7 @@ class Monitor(Node):
             "robustness": f"{est.sum:.6g}" if full else "nan",
             "lambda1": f"{self._lambda1:.6g}" if full else "nan",
             "cumulative_robustness": f"{est.cumulative_sum:.6g}" if est else "nan",
+            "model_residual": f"{self._residual:.6g}",
             "window_steps": str(est.n_window if est else 0),
             "windows_computed": str(self._windows),
             "windows_published": str(self._full_windows),
