@@ -23,7 +23,8 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Header
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64, Header, String
 
 import independent_fd as ref
 from ros_harness import NodeProcess, Probe, private_domain
@@ -57,6 +58,23 @@ def _heavy_arm_params() -> str:
     return path.name
 
 
+def _assert_window_matches(probe, stamps, robustness, model, qpos0, ctrl_fn, substeps, label):
+    """The last full window's L_λ equals the reference over the same states (stamps = step indices)."""
+    dt = model.opt.timestep * substeps
+    probe.wait_for(lambda: len(stamps) >= 8 and len(robustness) >= 8, 120.0, "monitor windows")
+    pairs = list(zip(list(stamps), list(robustness)))
+    full = [(h, r) for h, r in pairs if (_ns(h.stamp) - _window_start(h)[1]) / (dt * 1e9) + 1 >= WINDOW + 0.5]
+    assert full, "no full window"
+    header, value = full[-1]
+    last = round(_ns(header.stamp) / (dt * 1e9))
+    states = ref.rollout(model, qpos0, np.zeros(model.nv), np.zeros(model.na), ctrl_fn, substeps, last + 1)
+    jacs = ref.jacobians(model, states[last + 1 - WINDOW:], ctrl_fn, substeps)
+    _, expected = ref.qr_spectrum(jacs, dt)
+    print(f"{label} window ending at step {last}: L_lambda monitor {value.data:.9g} 1/s, "
+          f"independent {expected:.9g} 1/s (rel {abs(value.data / expected - 1):.1e})")
+    assert value.data == pytest.approx(expected, rel=1e-6)
+
+
 def test_servo_arm_from_model_parameter():
     model = mujoco.MjModel.from_xml_path(str(MODEL))
     dt = model.opt.timestep
@@ -84,20 +102,8 @@ def test_servo_arm_from_model_parameter():
             mujoco.mj_forward(model, data)
             np.testing.assert_allclose(msg.effort, data.qfrc_actuator, rtol=1e-12, atol=1e-9)
         # --- the window L_lambda against the independent reference at the window's states
-        probe.wait_for(lambda: len(stamps) >= 8 and len(robustness) >= 8, 120.0, "monitor windows")
-        pairs = list(zip(list(stamps), list(robustness)))
-        full = [(h, r) for h, r in pairs
-                if (_ns(h.stamp) - _window_start(h)[1]) / (dt * 1e9) + 1 >= WINDOW + 0.5]
-        assert full, "no full window"
-        header, value = full[-1]
-        last = round(_ns(header.stamp) / (dt * 1e9))
-        states = ref.rollout(model, model.key_qpos[0], np.zeros(model.nv), np.zeros(model.na),
-                             lambda qpos, qvel, i: ctrl, 1, last + 1)
-        jacs = ref.jacobians(model, states[last + 1 - WINDOW:], lambda qpos, qvel, i: ctrl, 1)
-        _, expected = ref.qr_spectrum(jacs, dt)
-        print(f"servo arm window ending at step {last}: L_lambda monitor {value.data:.9g} 1/s, "
-              f"independent {expected:.9g} 1/s (rel {abs(value.data / expected - 1):.1e})")
-        assert value.data == pytest.approx(expected, rel=1e-6)
+        _assert_window_matches(probe, stamps, robustness, model, model.key_qpos[0],
+                               lambda qpos, qvel, i: ctrl, 1, "servo arm")
         # --- diagnostics under the model's name
         def status(node="/monitor"):  # both monitors report "lyap_monitor: servo_arm6"
             found = [s for m in list(diagnostics) for s in m.status
@@ -120,3 +126,30 @@ def test_servo_arm_from_model_parameter():
     finally:
         probe.close()
         assert [p.stop() for p in procs] == [0, 0, 0], [p.log() for p in procs]
+
+
+def test_urdf_arm_from_robot_description_topic(tmp_path):
+    """The monitor reads the URDF from /robot_description (transient local, published before it starts)."""
+    from test_robot_models import MODELS, urdf_arm6
+    case = urdf_arm6(tmp_path)
+    model = case["model"]
+    private_domain()
+    probe = Probe()
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    description = probe.node.create_publisher(String, "/robot_description", qos)
+    description.publish(String(data=(MODELS / "urdf_arm6.urdf").read_text()))
+    stamps = probe.collect(Header, "/monitor/window_stamp")
+    robustness = probe.collect(Float64, "/monitor/robustness")
+    procs = [NodeProcess("simulator", params=dict(model=str(MODELS / "urdf_arm6.urdf"), controller=case["spec"],
+                                                  backend="mujoco")),
+             NodeProcess("monitor", params=dict(robot_description_topic="/robot_description",
+                                                controller=case["spec"], backend="fd", window=WINDOW, hop=HOP,
+                                                transient=0))]
+    try:
+        for p in procs:
+            print(f"\n{p.name} ready after {p.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
+        assert "mesh geoms dropped" in procs[1].log()
+        _assert_window_matches(probe, stamps, robustness, model, case["qpos0"], case["ctrl_fn"], 1, "URDF arm")
+    finally:
+        probe.close()
+        assert [p.stop() for p in procs] == [0, 0], [p.log() for p in procs]

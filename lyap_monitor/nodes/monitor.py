@@ -34,7 +34,8 @@ listening and recovers as soon as matching messages arrive.
 Parameters
 ----------
 `lyap_monitor.nodes.robot_source.ModelSettings` (model, controller,
-robot_description: the user's own robot; its name is then the default of
+robot_description, robot_description_topic, robot_description_wait_s: the
+user's own robot; its name is then the default of
 ``robot``) and two tables: `lyap_monitor.monitor_settings.MonitorSettings` (window, hop,
 transient, max_gap_periods, backend, fd_differences, fd_threads, method; the
 same table ``lyap bag`` uses) and `NodeSettings` (robot, param_source,
@@ -164,7 +165,7 @@ class Monitor(Node):
         super().__init__("monitor", **kwargs)
         params.declare_compile_cache(self)
         self.model_settings = params.declare_settings(self, robot_source.ModelSettings)
-        user = robot_source.load_model(self.model_settings, self.get_logger())
+        user = robot_source.load_model(self.model_settings, self)
         self.node_settings = params.declare_settings(self, NodeSettings, **({"robot": user.name} if user else {}))
         self.settings = s = params.declare_settings(self, MonitorSettings)
         self.system = robot_source.choose(self.node_settings.robot, user)

@@ -8,7 +8,8 @@ clock entry ``t`` itself), also published on ``/clock``.
 Parameters
 ----------
 `lyap_monitor.nodes.robot_source.ModelSettings` (model, controller,
-robot_description: the user's own robot, read-only; its name is then the
+robot_description, robot_description_topic, robot_description_wait_s: the
+user's own robot, read-only; its name is then the
 default of ``robot``), `SimulatorSettings`: robot (read-only), backend (read-only: ``mjx``, the
 jitted ``System.step`` the monitor differentiates, or ``mujoco``,
 ``RobotInfo.step_c``, same dynamics), rate_hz (default 1/dt), realtime,
@@ -146,7 +147,7 @@ class Simulator(Node):
         super().__init__("simulator", **kwargs)
         params.declare_compile_cache(self)
         self.model_settings = params.declare_settings(self, robot_source.ModelSettings)
-        user = robot_source.load_model(self.model_settings, self.get_logger())
+        user = robot_source.load_model(self.model_settings, self)
         self.settings = params.declare_settings(self, SimulatorSettings, rate_hz=_real_time_rate(user),
                                                 **({"robot": user.name} if user else {}))
         self.system = robot_source.choose(self.settings.robot, user)
