@@ -2,7 +2,7 @@
 
 For consecutive recorded states ``x_i, x_{i+1}`` (one control period apart)
 
-    r_i = ‖x_{i+1} ⊖ Φ(x_i)‖ / ‖x_{i+1} ⊖ x_i‖
+    r_i = ‖x_{i+1} ⊖ Φ(x_i)‖ / max(‖x_{i+1} ⊖ x_i‖, REST)
 
 with Φ the robot's closed loop stepped by MuJoCo C (`RobotInfo.step_c`) and
 ``⊖`` the tangent difference (position, velocity, activation coordinates, as
@@ -11,8 +11,13 @@ model and the controller spec reproduce the data; ``r ≳ 1`` means the
 prediction misses by as much as the state moves in a step, so the spectrum
 describes another system.  A window's residual is the median of its ``r_i``.
 `THRESHOLD` is where the monitor warns "model does not explain the data".
-Pairs whose stamps are not one period apart (a bridged gap) and pairs at
-rest (zero denominator) are skipped.
+Pairs whose stamps are not one period apart (a bridged gap) are skipped.
+`REST` bounds the denominator of a robot (nearly) at rest, so it is judged
+by its absolute one-step error there: the same closed loop stepped by MJX
+and by MuJoCo C differs by float round-off (the manipulator settling:
+‖x_{i+1} ⊖ x_i‖ 3e-10 per step after 7 s, ratio without the bound 1e-9 and
+growing tenfold per second), a wrong model by far more (the servo arm with
+doubled link masses at rest: about 1e-2 per step).
 """
 from __future__ import annotations
 
@@ -25,6 +30,8 @@ import numpy as np
 
 # A window whose median one-step prediction error exceeds half of the state's own change per step.
 THRESHOLD = 0.5
+# Smallest denominator [tangent norm per step: rad, m, rad/s, m/s mixed]; see the module docstring.
+REST = 1e-9
 
 
 class Residuals:
@@ -57,10 +64,9 @@ class Residuals:
         return float(np.sqrt(self._dq @ self._dq + np.sum((a[r.nq:n] - b[r.nq:n]) ** 2)))
 
     def ratio(self, x: np.ndarray, x_next: np.ndarray, ctrl: np.ndarray) -> float:
-        """``r`` of one pair, ``ctrl`` = the controller's output at ``x`` (NaN when the state did not move)."""
+        """``r`` of one pair, ``ctrl`` = the controller's output at ``x``."""
         predicted = self._robot.step_c(self._model, self._data, x, self._params, ctrl)
-        moved = self._diff(x_next, x)
-        return self._diff(x_next, predicted) / moved if moved > 0 else float("nan")
+        return self._diff(x_next, predicted) / max(self._diff(x_next, x), REST)
 
     def update(self, generation: int, states: np.ndarray, stamps_ns: np.ndarray) -> float:
         """Add a block ``(hop, state_dim)`` with its stamps [ns]; the window's median ratio (NaN if none).

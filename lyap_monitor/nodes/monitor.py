@@ -96,7 +96,8 @@ DEFAULT_ROBOT = "manipulator"
 PARAM_SOURCES = ("simulator", "own")
 DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
-RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated (docs/design.md)
+RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
+# (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
 
 
 def spectrum_message(values: np.ndarray) -> Float64MultiArray:
