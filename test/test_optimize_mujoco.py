@@ -31,6 +31,7 @@ def _c_loss(system, horizon, x0s, **kw):
                                   min_log_modulus=opt.MIN_LOG_MODULUS, **kw)
 
 
+@pytest.mark.slow  # the MJX forward-mode gradient compiles for minutes on 2 cores
 def test_arm_loss_and_gradient_agree_with_mjx(arm):
     """At the nominal and a moved point: C loss = MJX loss to 1e-6 rel., FD gradient = MJX (forward-mode AD) to 1e-3 rel."""
     keys = tuple(sorted(arm.params))
