@@ -1,7 +1,12 @@
 """Highest JointState rate the monitor sustains, and its spectrum latency.
 
     .venv/bin/python bench/monitor_rate.py [--robots manipulator quadruped] [--backends mjx fd fd-forward]
-        [--seconds 4] [--out bench/monitor_rate.md]
+        [--models MODEL[=SPEC] ...] [--seconds 4] [--out bench/monitor_rate.md]
+
+``--models`` adds users' robots (an MJCF/URDF file, optionally ``=`` a
+controller spec), run by the monitor from its ``model``/``controller``
+parameters, e.g. the test models
+``test/models/quad12.xml=bench/specs/quad12_pd.yaml``.
 
 For each robot and Jacobian backend, a ``monitor`` process is started on a
 private ROS domain.  This script replays a precomputed trajectory of the
@@ -45,6 +50,8 @@ from lyap_monitor import jacobians, message_fields, systems
 
 RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 700, 1000),
          "spider": (100, 200, 500, 700, 1000)}
+MODEL_RATES = (250, 500, 750, 1000, 1500, 2000)  # a user's model
+MODEL_WINDOW_HOP = (1000, 50)
 MAX_LATENCY_GROWTH_MS = 100.0  # a backlog that keeps growing is not sustained
 WINDOW_HOP = {"manipulator": (1000, 100), "quadruped": (500, 50), "spider": (500, 50)}
 
@@ -191,13 +198,14 @@ class Listener:
             self.proc.kill()
 
 
-def start_monitor(robot: str, backend: str, window: int, hop: int, log) -> subprocess.Popen:
-    """``backend`` is ``mjx``, ``fd`` (centred differences) or ``fd-forward``, each
-    optionally with ``xN`` for ``fd_threads`` N (``fd-forward-x2``)."""
+def start_monitor(robot_args: list[str], backend: str, window: int, hop: int, log) -> subprocess.Popen:
+    """``robot_args``: the ``-p`` arguments that choose the robot; ``backend`` is ``mjx``, ``fd``
+    (centred differences) or ``fd-forward``, each optionally with ``xN`` for ``fd_threads`` N
+    (``fd-forward-x2``)."""
     exe = pathlib.Path(sys.executable).parent / "monitor"
     name, _, threads = backend.partition("-x")
     backend, _, differences = name.partition("-")
-    args = [str(exe), "--ros-args", "-p", f"robot:={robot}", "-p", f"backend:={backend}",
+    args = [str(exe), "--ros-args", *robot_args, "-p", f"backend:={backend}",
             "-p", f"fd_differences:={differences or 'centred'}", "-p", f"fd_threads:={threads or 1}",
             "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
             "-p", "param_source:=own", "-p", "queue_depth:=5000"]
@@ -205,12 +213,23 @@ def start_monitor(robot: str, backend: str, window: int, hop: int, log) -> subpr
                             env=dict(os.environ))
 
 
-def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
-    system = systems.get(robot)
-    window, hop = WINDOW_HOP[robot]
+def robot_under_test(entry: str, is_model: bool):
+    """``(system, monitor -p arguments, (window, hop), rate ladder)`` of a built-in robot or a ``MODEL[=SPEC]``."""
+    if not is_model:
+        return systems.get(entry), ["-p", f"robot:={entry}"], WINDOW_HOP[entry], RATES[entry]
+    from lyap_monitor.systems import closed_loop
+    model, _, spec = entry.partition("=")
+    model, spec = str(pathlib.Path(model).resolve()), spec and str(pathlib.Path(spec).resolve())
+    args = ["-p", f"model:={model}"] + (["-p", f"controller:={spec}"] if spec else [])
+    return closed_loop.load(model, spec or None), args, MODEL_WINDOW_HOP, MODEL_RATES
+
+
+def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list[dict]:
+    system, robot_args, (window, hop), ladder = robot_under_test(entry, is_model)
+    robot, rates = system.name, rates or ladder
     log = tempfile.NamedTemporaryFile("w+", prefix=f"bench-monitor-{robot}-{backend}-", suffix=".log",
                                       delete=False)
-    proc = start_monitor(robot, backend, window, hop, log)
+    proc = start_monitor(robot_args, backend, window, hop, log)
     rows = []
     publisher, bench = Publisher(), Listener(robot)
     try:
@@ -241,7 +260,7 @@ def run(robot: str, backend: str, seconds: float, rates) -> list[dict]:
             sustained = (delta["samples_received"] == count and delta["restart_stamp_gap"] == 0
                          and delta["restart_backlog"] == 0 and delta["windows_computed"] == count // hop
                          and growth < MAX_LATENCY_GROWTH_MS)
-            rows.append(dict(robot=robot, backend=backend, rate=rate, sent=count,
+            rows.append(dict(robot=f"{robot} (d={system.tangent_dim})", backend=backend, rate=rate, sent=count,
                              achieved=count / (sent_at[-1] - sent_at[0]) if count > 1 else float("nan"),
                              received=delta["samples_received"], gaps=delta["restart_stamp_gap"]
                              + delta["restart_backlog"], windows=delta["windows_computed"],
@@ -280,7 +299,10 @@ def table(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robots", nargs="+", default=["manipulator"])
+    parser.add_argument("--robots", nargs="+", default=None,
+                        help="built-in robots (default: manipulator, unless --models are given)")
+    parser.add_argument("--models", nargs="+", default=[], metavar="MODEL[=SPEC]",
+                        help="users' robots: an MJCF/URDF file, optionally =controller spec")
     parser.add_argument("--backends", nargs="+", default=["mjx", "fd"],
                         help="mjx, fd (centred differences) or fd-forward; -xN: N fd threads")
     parser.add_argument("--seconds", type=float, default=4.0, help="replay length per rate [s]")
@@ -295,9 +317,10 @@ def main(argv=None) -> int:
     os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 101))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     rows = []
-    for robot in args.robots:
+    robots = args.robots if args.robots is not None else ([] if args.models else ["manipulator"])
+    for entry, is_model in [(r, False) for r in robots] + [(m, True) for m in args.models]:
         for backend in args.backends:
-            rows += run(robot, backend, args.seconds, args.rates or RATES[robot])
+            rows += run(entry, is_model, backend, args.seconds, args.rates)
     text = table(rows)
     print(text)
     if args.out:

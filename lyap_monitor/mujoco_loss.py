@@ -25,7 +25,8 @@ starts, but computed without XLA programs of the rollout:
   (the quadruped: the same smoothed gradient as the MJX path) and
   ``EXACT_FD_STEP`` otherwise (a close approximation of the exact gradient);
 * the ``(2K + 1) · S`` rollouts of one gradient (K box-mapped parameters, S
-  starts) are independent and run on ``threads`` threads (MuJoCo releases the
+  starts) advance in lockstep: one batched controller call per step for all
+  of them, their C work split over ``threads`` threads (MuJoCo releases the
   GIL in ``mj_step`` and ``mjd_transitionFD``).
 
 A rollout that MuJoCo flags as diverging (``mjWARN_BADQPOS/QVEL/QACC``: C
@@ -51,6 +52,7 @@ from lyap_monitor.systems.base import ParameterError, System
 BACKENDS = ("auto", "mjx", "mujoco")
 EXACT_FD_STEP = 1e-4  # central-difference step in u for tasks with an exact (AD) MJX gradient
 JACOBIAN_EPS = 1e-6   # mjd_transitionFD step, tangent units
+JACOBIAN_BLOCK_ENTRIES = 2**22  # Jacobian entries held at once by MujocoLoss.rollouts (32 MB)
 _DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
              mujoco.mjtWarning.mjWARN_BADQACC)
 
@@ -77,10 +79,11 @@ def default_threads() -> int:
 
 @functools.cache
 def _jitted(system: System):
-    """Per system (hashed by identity): the jitted controller terms and task cost.
+    """Per system (hashed by identity): the jitted, batched controller terms and task cost.
 
-    ``control(x (state_dim,), params) -> (ctrl (nu,), ∂ctrl/∂δ (nu, d))`` in
-    tangent coordinates; ``cost(x0, states, params) -> (cost, metrics)``.
+    ``control(xs (J, state_dim), params (leading J)) -> (ctrl (J, nu), ∂ctrl/∂δ (J, nu, d))``
+    in tangent coordinates, one call for all J rollouts of a step;
+    ``cost(x0, states, params) -> (cost, metrics)``.
     """
     robot = system.robot
 
@@ -90,7 +93,7 @@ def _jitted(system: System):
         return ctrl(zero), jax.jacfwd(ctrl)(zero)
 
     cost = jax.jit(lambda x0, states, params: system.task.cost(x0, states, params, system.dt))
-    return jax.jit(control), cost
+    return jax.jit(jax.vmap(control)), cost
 
 
 class MujocoLoss:
@@ -100,6 +103,11 @@ class MujocoLoss:
     [1/s]), ``n_unresolved`` and the task's ``metrics`` (floats), averaged
     (summed for ``n_unresolved``) over the starts.
 
+    The rollouts of one call advance in lockstep: per control step one
+    batched controller call for all of them (a JAX dispatch costs more than a
+    contact-free C step), then each rollout's substeps and FD Jacobians in C,
+    split over the threads (docs/design.md#lockstep-rollouts).
+
     Args:
       system: a robot (``system.robot`` set) with a task (``system.task``).
       horizon_steps: rollout length N.
@@ -107,7 +115,7 @@ class MujocoLoss:
       weight: ``w`` [s].
       centred: centred (True) or forward (False) differences for dΦ;
         ``None``: forward for contact robots, centred otherwise.
-      threads: rollouts run at once (default: all cores).
+      threads: threads sharing the C work of a step (default: all cores).
       min_log_modulus: the resolution check's bound on log|μ| (`optimize.MIN_LOG_MODULUS`).
     """
 
@@ -127,61 +135,100 @@ class MujocoLoss:
         self.min_log_modulus = float(min_log_modulus)
         self._control, self._cost = _jitted(system)
 
-    def rollout(self, model: mujoco.MjModel, params, x0) -> tuple[np.ndarray, np.ndarray, bool]:
-        """States ``x_1..x_N (N, state_dim)``, Jacobians ``dΦ(x_0..x_{N-1}) (N, d, d)``, diverged flag."""
-        robot, system = self.system.robot, self.system
-        d, nu, n = system.tangent_dim, robot.nu, self.horizon
-        data = mujoco.MjData(model)
-        a, b = np.zeros((d, d)), np.zeros((d, nu))
-        states = np.empty((n, system.state_dim))
-        jacobians = np.empty((n, d, d))
-        x = np.asarray(x0, dtype=np.float64)
-        for i in range(n):
-            qpos, qvel, t = robot.unpack_state(x)
-            ctrl, dctrl = self._control(x, params)
-            data.qpos[:], data.qvel[:] = qpos, qvel
-            data.qacc_warmstart[:] = 0.0
-            data.ctrl[:] = ctrl
-            m_acc, n_acc = np.eye(d), np.zeros((d, nu))
-            for _ in range(robot.substeps):
-                mujoco.mjd_transitionFD(model, data, JACOBIAN_EPS, self.centred, a, b, None, None)
-                m_acc, n_acc = a @ m_acc, a @ n_acc + b
-                mujoco.mj_step(model, data)
-            jacobians[i] = m_acc + n_acc @ np.asarray(dctrl)
-            x = robot.pack_state(data.qpos, data.qvel, t + system.dt)
-            states[i] = x
-        diverged = any(data.warning[w].number > 0 for w in _DIVERGED)
-        return states, jacobians, diverged
+    def rollouts(self, models: Sequence[mujoco.MjModel], params_list: Sequence[Mapping[str, np.ndarray]],
+                 x0s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """J rollouts of N steps in lockstep; rollout j uses ``models[j]`` (= ``mj_model_for(params_list[j])``).
 
-    def _one(self, model, params, jparams, x0):
+        Only what the loss needs of each Jacobian ``dΦ(x_i)`` is kept (not the
+        ``(J, N, d, d)`` array: 300 MB for the spider's 19 rollouts).
+
+        Returns:
+          states ``x_1..x_N (J, N, state_dim)``, ``log|det dΦ(x_0..x_{N-1})| (J, N)`` (per step),
+          the number of Jacobians failing the resolution check ``(J,)`` (0 unless the task
+          checks it) and the failed flags ``(J,)``: MuJoCo's bad qpos/qvel/qacc warnings or
+          a non-finite Jacobian.
+        """
+        robot, system = self.system.robot, self.system
+        n_jobs, d, n = len(models), system.tangent_dim, self.horizon
+        xs = np.array(x0s, dtype=np.float64).reshape(n_jobs, system.state_dim)
+        stacked = {k: jnp.asarray(np.stack([np.asarray(p[k], np.float64) for p in params_list]))
+                   for k in params_list[0]}
+        datas = [mujoco.MjData(m) for m in models]
+        states = np.empty((n_jobs, n, system.state_dim))
+        logdets = np.empty((n_jobs, n))
+        unresolved = np.zeros(n_jobs, dtype=np.int64)
+        # The Jacobians of a block of steps, reduced together (numpy's per-call cost exceeds a small d's work).
+        block = max(1, min(n, JACOBIAN_BLOCK_ENTRIES // (n_jobs * d * d)))
+        jac = np.empty((n_jobs, block, d, d))
+        chunks = [c for c in np.array_split(np.arange(n_jobs), min(self.threads, n_jobs)) if len(c)]
+        scratch = [(np.zeros((d, d)), np.zeros((d, robot.nu))) for _ in chunks]
+        n_state = robot.nq + robot.nv + robot.na
+
+        def advance(i, chunk, a, b, ctrl, dctrl):
+            """Step ``i`` of the rollouts in ``chunk``: substeps with their FD Jacobians, into ``jac[:, i % block]``."""
+            for j in chunk:
+                model, data = models[j], datas[j]
+                robot.load_c(data, xs[j])
+                data.ctrl[:] = ctrl[j]
+                for sub in range(robot.substeps):
+                    mujoco.mjd_transitionFD(model, data, JACOBIAN_EPS, self.centred, a, b, None, None)
+                    m_acc, n_acc = (a.copy(), b.copy()) if sub == 0 else (a @ m_acc, a @ n_acc + b)
+                    mujoco.mj_step(model, data)
+                jac[j, i % block] = m_acc + n_acc @ dctrl[j]
+                x = states[j, i]
+                x[:] = xs[j]
+                x[:robot.nq], x[robot.nq:robot.nq + robot.nv] = data.qpos, data.qvel
+                x[robot.nq + robot.nv:n_state] = data.act
+                if robot.has_clock:
+                    x[-1] += system.dt
+
+        def reduce(first, last):
+            """log|det| and the resolution check of the Jacobians of steps ``first..last-1``."""
+            js = jac[:, :last - first]
+            finite = np.all(np.isfinite(js), axis=(2, 3))
+            js = np.where(finite[..., None, None], js, np.eye(d))
+            logdets[:, first:last] = np.where(finite, np.linalg.slogdet(js)[1], np.nan)
+            if self.task.check_resolution:
+                mu = np.linalg.eigvals(js)
+                with np.errstate(divide="ignore"):
+                    ok = np.all((np.log(np.abs(mu)) >= self.min_log_modulus) & (mu.real > 0), axis=-1)
+                unresolved[:] += np.sum(~ok & finite, axis=1)
+
+        pool = ThreadPoolExecutor(len(chunks)) if len(chunks) > 1 else None
+        try:
+            for i in range(n):
+                ctrl, dctrl = (np.asarray(v) for v in self._control(jnp.asarray(xs), stacked))
+                if pool is None:
+                    advance(i, chunks[0], *scratch[0], ctrl, dctrl)
+                else:
+                    for done in [pool.submit(advance, i, c, *sc, ctrl, dctrl) for c, sc in zip(chunks, scratch)]:
+                        done.result()
+                xs = states[:, i]
+                if (i + 1) % block == 0 or i + 1 == n:
+                    reduce(i + 1 - ((i % block) + 1), i + 1)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+        failed = np.array([any(data.warning[w].number > 0 for w in _DIVERGED) for data in datas])
+        failed |= ~np.all(np.isfinite(states), axis=(1, 2)) | ~np.all(np.isfinite(logdets), axis=1)
+        return states, logdets, unresolved, failed
+
+    def _terms(self, x0, states, logdets, unresolved, failed, jparams):
         """``(cost, L_λ [1/s], n_unresolved, metrics)`` of one rollout from ``x0``."""
-        states, jacobians, diverged = self.rollout(model, jparams, x0)
-        if diverged or not (np.all(np.isfinite(states)) and np.all(np.isfinite(jacobians))):
+        if failed:
             return np.nan, np.nan, 0, None
         cost, metrics = self._cost(jnp.asarray(x0), jnp.asarray(states), jparams)
-        lam = float(np.mean(np.linalg.slogdet(jacobians)[1])) / self.system.dt
-        unresolved = 0
-        if self.task.check_resolution:
-            mu = np.linalg.eigvals(jacobians)
-            with np.errstate(divide="ignore"):
-                ok = np.all((np.log(np.abs(mu)) >= self.min_log_modulus) & (mu.real > 0), axis=1)
-            unresolved = int(np.sum(~ok))
-        return float(cost), lam, unresolved, {k: float(v) for k, v in metrics.items()}
+        lam = float(np.mean(logdets)) / self.system.dt
+        return float(cost), lam, int(unresolved), {k: float(v) for k, v in metrics.items()}
 
     def __call__(self, params_list: Sequence[Mapping[str, np.ndarray]]) -> list[tuple[float, dict]]:
-        """``(loss, aux)`` for each full parameter dict, rollouts of all of them over the threads."""
-        robot = self.system.robot
-        jobs = []
-        for params in params_list:
-            model = robot.mj_model_for(params)
-            jparams = {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
-            jobs += [(model, params, jparams, x0) for x0 in self.x0s]
-        if self.threads == 1 or len(jobs) == 1:
-            outs = [self._one(*job) for job in jobs]
-        else:
-            with ThreadPoolExecutor(min(self.threads, len(jobs))) as pool:
-                outs = list(pool.map(lambda job: self._one(*job), jobs))
-        s = self.x0s.shape[0]
+        """``(loss, aux)`` for each full parameter dict: all ``len(params_list) · S`` rollouts in one lockstep pass."""
+        robot, s = self.system.robot, self.x0s.shape[0]
+        models = [robot.mj_model_for(params) for params in params_list]
+        jparams = [{k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()} for params in params_list]
+        terms = self.rollouts([m for m in models for _ in range(s)], [p for p in params_list for _ in range(s)],
+                              np.tile(self.x0s, (len(params_list), 1)))
+        outs = [self._terms(self.x0s[j % s], *(t[j] for t in terms), jparams[j // s]) for j in range(len(models) * s)]
         return [self._average(outs[j * s:(j + 1) * s]) for j in range(len(params_list))]
 
     def _average(self, outs) -> tuple[float, dict]:

@@ -63,10 +63,10 @@ def test_fused_rollout_states_equal_plain_c_steps(arm):
         c_loss = _c_loss(system, 10, system.x0[None], threads=1)
         model = system.robot.mj_model_for(system.params)
         jparams = {k: jnp.asarray(v) for k, v in system.params.items()}
-        states, jacobians, diverged = c_loss.rollout(model, jparams, system.x0)
+        states, logdets, unresolved, failed = c_loss.rollouts([model], [jparams], system.x0[None])
         plain = mujoco_loss.simulate(system, system.params, system.x0, 10)
-        np.testing.assert_array_equal(states, plain[1:])
-        assert jacobians.shape == (10, system.tangent_dim, system.tangent_dim) and not diverged
+        np.testing.assert_array_equal(states[0], plain[1:])
+        assert logdets.shape == (1, 10) and np.all(np.isfinite(logdets)) and not failed[0]
 
 
 def test_threads_do_not_change_the_result(arm):
@@ -75,6 +75,18 @@ def test_threads_do_not_change_the_result(arm):
     one = _c_loss(arm, 50, x0s, threads=1)(params)
     two = _c_loss(arm, 50, x0s, threads=2)(params)
     assert one == two
+
+
+def test_lockstep_batch_equals_one_rollout_at_a_time(arm):
+    """All rollouts of a call advance together (one batched controller call per step): same as alone."""
+    params = [dict(arm.params), {**arm.params, "Kp": np.array([30.0, 12.0])}, {**arm.params, "L": np.array([0.9, 0.5])}]
+    x0s = opt.initial_states(arm, 2, seed=3)
+    c_loss = _c_loss(arm, 40, x0s, threads=1)
+    together = c_loss(params)
+    for p, (loss, aux) in zip(params, together):
+        (alone, alone_aux), = c_loss([p])
+        assert loss == pytest.approx(alone, rel=1e-13)
+        assert aux["robustness"] == pytest.approx(alone_aux["robustness"], rel=1e-13)
 
 
 def test_diverging_rollout_gives_nan_loss_and_is_rejected(arm, tmp_path, monkeypatch):
