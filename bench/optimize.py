@@ -42,7 +42,7 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None, backen
             threads: int | None = None) -> dict:
     """Run `optimize` once for ``name`` and time it (called in a subprocess)."""
     import lyap_monitor  # noqa: F401
-    from lyap_monitor import optimize, systems
+    from lyap_monitor import mujoco_loss, optimize, systems
 
     system = systems.get(name)
     settings = dict(SETTINGS[name])
@@ -63,7 +63,8 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None, backen
         "iterations": len(durations) - 1, "first_s": durations[0],
         "iter_min_s": per_iter[0], "iter_median_s": median,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "gradient": optimize.task_of(system).gradient, "status": result.status,
+        "gradient": (f"central FD (h = {mujoco_loss.fd_step(optimize.task_of(system))})" if backend == "mujoco"
+                     else optimize.task_of(system).gradient), "status": result.status,
         "device": __import__("jax").devices()[0].device_kind,
         "cost": [result.nominal.cost, result.optimized.cost],
         "robustness": [result.nominal.robustness, result.optimized.robustness],

@@ -58,7 +58,11 @@ _DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
 
 
 def resolve_backend(system: System, backend: str) -> str:
-    """``"mjx"`` or ``"mujoco"``: ``"auto"`` picks MuJoCo C for contact robots when JAX runs on the CPU.
+    """``"mjx"`` or ``"mujoco"``: ``"auto"`` picks MuJoCo C for every MuJoCo robot when JAX runs on the CPU.
+
+    On a CPU the C path compiles nothing and reaches the MJX path's result in
+    less time for the iteration counts of the tasks (docs/design.md#auto-backend-on-a-cpu);
+    on an accelerator MJX batches the rollouts.
 
     Raises:
       ParameterError: unknown backend, or ``"mujoco"`` for a system without a MuJoCo model.
@@ -66,7 +70,7 @@ def resolve_backend(system: System, backend: str) -> str:
     if backend not in BACKENDS:
         raise ParameterError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     if backend == "auto":
-        return "mujoco" if has_contacts(system) and jax.default_backend() == "cpu" else "mjx"
+        return "mujoco" if system.robot is not None and jax.default_backend() == "cpu" else "mjx"
     if backend == "mujoco" and system.robot is None:
         raise ParameterError(f"the mujoco backend needs a MuJoCo robot; {system.name} is a plain JAX system")
     return backend

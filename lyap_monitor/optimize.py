@@ -25,8 +25,8 @@ into the parameter bounds (`lyap_monitor.box_map`).
 Backends: ``"mjx"``, the differentiable JAX rollout below, or ``"mujoco"``,
 the same loss on MuJoCo C rollouts with finite-difference Jacobians and a
 central-difference gradient over threads (`lyap_monitor.mujoco_loss`; no
-compilation of the rollout).  ``"auto"`` picks MuJoCo C for contact robots
-when JAX runs on the CPU.
+compilation of the rollout).  ``"auto"`` picks MuJoCo C for MuJoCo robots
+when JAX runs on the CPU, MJX on accelerators.
 
 Gradients
 ---------
@@ -348,12 +348,13 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
       callback: receives each history entry as it is made.
       should_stop: polled before each iteration; ``True`` stops early.
       gradient: ``"reverse"``, ``"forward"`` or ``"fd"`` (default: the task's;
-        MJX only); reverse and forward give the same gradient to rounding.
+        MJX only: with ``backend="auto"`` an autodiff gradient selects MJX);
+        reverse and forward give the same gradient to rounding.
       wrap_objective: optional ``f -> f'`` applied to the
         ``objective(u) -> (loss, aux, grad)`` (for tests: inject failures).
       backend: ``"mjx"``, ``"mujoco"`` (MuJoCo C rollouts, FD Jacobians and a
         central-difference gradient, `lyap_monitor.mujoco_loss`) or ``"auto"``
-        (MuJoCo C for contact robots when JAX runs on the CPU, else MJX).
+        (MuJoCo C for MuJoCo robots when JAX runs on the CPU, else MJX).
       threads: rollouts at once on the mujoco backend (default: all cores).
 
     Returns:
@@ -370,6 +371,8 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     horizon = _horizon(system, task, horizon_steps)
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
+    if gradient in ("reverse", "forward") and backend == "auto":
+        backend = "mjx"  # an autodiff gradient asked for: the MJX path
     if mujoco_loss.resolve_backend(system, backend) == "mujoco":
         if gradient not in (None, "fd"):
             raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")

@@ -103,7 +103,7 @@ def test_diverging_rollout_gives_nan_loss_and_is_rejected(arm, tmp_path, monkeyp
 def test_backend_choice():
     quad, arm, osc = systems.get("quadruped"), systems.get("manipulator"), systems.get("oscillator")
     assert mujoco_loss.resolve_backend(quad, "auto") == "mujoco"  # contacts, JAX on the CPU
-    assert mujoco_loss.resolve_backend(arm, "auto") == "mjx"      # no contacts
+    assert mujoco_loss.resolve_backend(arm, "auto") == "mujoco"   # any MuJoCo robot, JAX on the CPU
     assert mujoco_loss.resolve_backend(osc, "auto") == "mjx"
     assert mujoco_loss.resolve_backend(arm, "mujoco") == "mujoco"
     with pytest.raises(systems.ParameterError, match="needs a MuJoCo robot"):

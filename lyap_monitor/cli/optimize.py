@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("optimize", help="co-optimise gains and hardware for task cost + robustness",
                        description="Adam on loss = task cost + w * L_lambda over a rollout: differentiable "
                                    "MJX (lyap_monitor.optimize) or MuJoCo C with finite differences over "
-                                   "threads (lyap_monitor.mujoco_loss; the default for contact robots on a CPU).")
+                                   "threads (lyap_monitor.mujoco_loss; the default for MuJoCo robots on a CPU).")
     p.add_argument("system", nargs="?", default=None,
                    help="a registered system with an optimisation task (System.task), or give --model")
     add_model_arguments(p)
@@ -42,7 +42,7 @@ def add_parser(sub) -> None:
     p.add_argument("--params", default=None, help="YAML/JSON file of starting parameter overrides")
     p.add_argument("--backend", choices=mujoco_loss.BACKENDS, default="auto",
                    help="mjx (JAX autodiff), mujoco (MuJoCo C, FD gradient over threads) or auto "
-                        "(mujoco for contact robots on a CPU, else mjx; default)")
+                        "(mujoco for MuJoCo robots on a CPU, else mjx; default)")
     p.add_argument("--threads", type=int, default=None,
                    help="rollouts at once on the mujoco backend (default: all CPU cores)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random initial states (default 0)")
