@@ -220,8 +220,11 @@ def test_stamp_faults_restart_the_window_with_reason(rig, fault, reason):
 def test_burst_of_ten_times_the_rate_is_survived_and_accounted(rig):
     before = rig.settled(lambda c: True, 10.0, "baseline")
     sent = 20_000
+    burst = [rig.joint_state(rig.k + i, x) for i, x in enumerate(cycle(rig.states, sent, start=0))]
+    rig.k += sent
     t0 = time.monotonic()
-    rig.send(cycle(rig.states, sent, start=0), rate_hz=10_000.0)
+    for msg in burst:  # prebuilt and unpaced, so that a loaded machine still drives a burst
+        rig.pub.publish(msg)
     rate = sent / (time.monotonic() - t0)
     c = rig.settled(lambda c: True, 60.0, "after the burst")
     print(f"\nburst: {rate:.0f} JointState/s sent; received {c['samples_received'] - before['samples_received']}, "
