@@ -48,6 +48,7 @@ import numpy as np
 
 from lyap_monitor.jacobians import has_contacts
 from lyap_monitor.systems.base import ParameterError, System
+from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
 
 BACKENDS = ("auto", "mjx", "mujoco")
 EXACT_FD_STEP = 1e-4  # central-difference step in u for tasks with an exact (AD) MJX gradient
@@ -58,22 +59,43 @@ _DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
 
 
 def resolve_backend(system: System, backend: str) -> str:
-    """``"mjx"`` or ``"mujoco"``: ``"auto"`` picks MuJoCo C for every MuJoCo robot when JAX runs on the CPU.
+    """``"mjx"`` or ``"mujoco"`` for ``system``.
 
-    On a CPU the C path compiles nothing and reaches the MJX path's result in
-    less time for the iteration counts of the tasks (docs/design.md#auto-backend-on-a-cpu);
+    ``"auto"`` picks MuJoCo C for every MuJoCo robot when JAX runs on the CPU,
+    and on an accelerator for models MJX cannot run (implicit integrator,
+    collision pairs or cone settings MJX lacks), else MJX.  On a CPU the C
+    path compiles nothing and reaches the MJX path's result in less time for
+    the iteration counts of the tasks (docs/design.md#auto-backend-on-a-cpu);
     on an accelerator MJX batches the rollouts.
 
     Raises:
       ParameterError: unknown backend, or ``"mujoco"`` for a system without a MuJoCo model.
+      MjxUnsupportedError: ``"mjx"`` for a model MJX cannot run (one line naming the feature).
     """
     if backend not in BACKENDS:
         raise ParameterError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     if backend == "auto":
-        return "mujoco" if system.robot is not None and jax.default_backend() == "cpu" else "mjx"
+        if system.robot is not None and (jax.default_backend() == "cpu" or mjx_unsupported(system)):
+            return "mujoco"
+        return "mjx"
     if backend == "mujoco" and system.robot is None:
         raise ParameterError(f"the mujoco backend needs a MuJoCo robot; {system.name} is a plain JAX system")
+    if backend == "mjx" and system.robot is not None:
+        feature = mjx_unsupported(system)
+        if feature:
+            raise MjxUnsupportedError(f"the mjx backend cannot run model {system.name!r}: MJX does not implement "
+                                      f"{feature}; use backend mujoco (--backend mujoco: MuJoCo C rollouts, "
+                                      "which step every model MuJoCo can)")
     return backend
+
+
+def mjx_unsupported(system: System) -> str:
+    """The feature of the robot's nominal model that MJX does not implement, or ``""`` if MJX can run it."""
+    try:
+        system.robot.mjx_model_for(system.params)
+    except MjxUnsupportedError as exc:
+        return exc.feature
+    return ""
 
 
 def default_threads() -> int:

@@ -26,7 +26,8 @@ Backends: ``"mjx"``, the differentiable JAX rollout below, or ``"mujoco"``,
 the same loss on MuJoCo C rollouts with finite-difference Jacobians and a
 central-difference gradient over threads (`lyap_monitor.mujoco_loss`; no
 compilation of the rollout).  ``"auto"`` picks MuJoCo C for MuJoCo robots
-when JAX runs on the CPU, MJX on accelerators.
+when JAX runs on the CPU and for models MJX cannot run, MJX on accelerators
+(`mujoco_loss.resolve_backend`).
 
 Gradients
 ---------
@@ -296,7 +297,7 @@ def _evaluation(system, params, loss, aux) -> Evaluation:
 
 def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x0s=None,
              robustness_weight: float | None = None, backend: str = "auto",
-             threads: int | None = None) -> Evaluation:
+             threads: int | None = None, centred: bool | None = None) -> Evaluation:
     """Loss, task cost and L_λ of ``params`` (default: ``system.params``).
 
     Args:
@@ -306,6 +307,8 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
       robustness_weight: ``w`` in seconds (default: the task's).
       backend: ``"mjx"``, ``"mujoco"`` or ``"auto"`` (module docstring).
       threads: rollouts at once on the mujoco backend (default: all cores).
+      centred: the mujoco backend's dΦ by centred (True) or forward (False)
+        differences (default: forward for contact robots, centred otherwise).
     """
     task = task_of(system)
     params = validate_params(system, params or {})
@@ -313,7 +316,7 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
     horizon = _horizon(system, task, horizon_steps)
     if mujoco_loss.resolve_backend(system, backend) == "mujoco":
-        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads,
+        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
                                         min_log_modulus=MIN_LOG_MODULUS)
         (loss, aux), = c_loss([params])
         return _evaluation(system, params, loss, aux)
@@ -332,7 +335,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              callback: Callable[[dict], None] | None = None,
              should_stop: Callable[[], bool] | None = None, gradient: str | None = None,
              wrap_objective: Callable[[Callable], Callable] | None = None, backend: str = "auto",
-             threads: int | None = None) -> OptimizationResult:
+             threads: int | None = None, centred: bool | None = None) -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
 
     Args:
@@ -354,8 +357,11 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
         ``objective(u) -> (loss, aux, grad)`` (for tests: inject failures).
       backend: ``"mjx"``, ``"mujoco"`` (MuJoCo C rollouts, FD Jacobians and a
         central-difference gradient, `lyap_monitor.mujoco_loss`) or ``"auto"``
-        (MuJoCo C for MuJoCo robots when JAX runs on the CPU, else MJX).
+        (MuJoCo C for MuJoCo robots when JAX runs on the CPU and for models
+        MJX cannot run, else MJX).
       threads: rollouts at once on the mujoco backend (default: all cores).
+      centred: the mujoco backend's dΦ by centred (True) or forward (False)
+        differences (default: forward for contact robots, centred otherwise).
 
     Returns:
       An `OptimizationResult`; ``optimized`` is the best accepted point.
@@ -376,7 +382,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     if mujoco_loss.resolve_backend(system, backend) == "mujoco":
         if gradient not in (None, "fd"):
             raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
-        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads,
+        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
                                         min_log_modulus=MIN_LOG_MODULUS)
         objective = mujoco_loss.make_objective(c_loss, params, functools.partial(from_unconstrained, system),
                                                mujoco_loss.fd_step(task))

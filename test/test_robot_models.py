@@ -234,8 +234,9 @@ def test_implicit_integrator_with_the_mjx_backend_is_an_error(tmp_path, capsys):
                           "--backend", "mjx", "--steps", "10"])
     assert "MJX does not implement mjtIntegrator.mjINT_IMPLICIT; use backend fd" in err
     err = _error(capsys, ["optimize", "--model", str(MODELS / case["file"]), "--controller", case["spec"],
-                          "--iterations", "1", "--horizon-steps", "2", "--no-figures", "--out", str(tmp_path)])
-    assert "MJX does not implement mjtIntegrator.mjINT_IMPLICIT" in err
+                          "--backend", "mjx", "--iterations", "1", "--horizon-steps", "2", "--no-figures",
+                          "--out", str(tmp_path)])
+    assert "MJX does not implement mjtIntegrator.mjINT_IMPLICIT" in err and "--backend mujoco" in err
 
 
 def test_missing_odometry_of_a_floating_base_is_an_error(tmp_path, capsys):

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from lyap_monitor import mujoco_loss, optimize as opt
+from lyap_monitor import jacobians, mujoco_loss, optimize as opt
 from lyap_monitor import systems
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
@@ -42,9 +42,13 @@ def add_parser(sub) -> None:
     p.add_argument("--params", default=None, help="YAML/JSON file of starting parameter overrides")
     p.add_argument("--backend", choices=mujoco_loss.BACKENDS, default="auto",
                    help="mjx (JAX autodiff), mujoco (MuJoCo C, FD gradient over threads) or auto "
-                        "(mujoco for MuJoCo robots on a CPU, else mjx; default)")
+                        "(mujoco for MuJoCo robots on a CPU and for models MJX cannot run, else mjx; "
+                        "default)")
     p.add_argument("--threads", type=int, default=None,
                    help="rollouts at once on the mujoco backend (default: all CPU cores)")
+    p.add_argument("--fd-differences", choices=jacobians.FD_DIFFERENCES, default=None,
+                   help="mujoco backend: dPhi by centred or forward differences (default: forward for "
+                        "contact robots, half the cost; centred otherwise)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random initial states (default 0)")
     p.add_argument("--out", default="optimize_out", help="output directory for results.json and PNGs (default optimize_out)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -121,7 +125,6 @@ def run(args) -> int:
         if system.task is None:
             raise UsageError(f"optimising {system.name} needs a --controller spec with joint PD gains "
                              "(joints, posture, kp, kd): they are the parameters optimised")
-        system.robot.mjx_model_for(system.params)  # the loss runs on MJX: a model it cannot run stops here
     else:
         system = systems.get(args.system)
     task = opt.task_of(system)
@@ -138,6 +141,12 @@ def run(args) -> int:
         raise UsageError(f"--threads must be >= 1; got {args.threads}")
     backend = mujoco_loss.resolve_backend(system, args.backend)
     threads = (args.threads or mujoco_loss.default_threads()) if backend == "mujoco" else None
+    if args.fd_differences is not None and backend != "mujoco":
+        raise UsageError("--fd-differences applies to the mujoco backend only")
+    differences = None
+    if backend == "mujoco":
+        differences = args.fd_differences or ("forward" if jacobians.has_contacts(system) else "centred")
+    centred = differences == "centred"
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     first = (f"MuJoCo C rollouts on {threads} threads" if backend == "mujoco"
@@ -147,7 +156,8 @@ def run(args) -> int:
     result = opt.optimize(system, params0, iterations=iterations, learning_rate=lr,
                           horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
                           n_starts=n_starts, robustness_weight=args.robustness_weight,
-                          callback=ProgressBar(iterations), backend=backend, threads=threads)
+                          callback=ProgressBar(iterations), backend=backend, threads=threads,
+                          centred=centred)
     horizon = opt.default_horizon(system, args.horizon_steps)
     full = None
     if (system.robot is not None and horizon != system.default_steps
@@ -156,10 +166,11 @@ def run(args) -> int:
         x0s = opt.initial_states(system, n_starts, args.seed)
         full = tuple(opt.evaluate(system, ev.params, horizon_steps=system.default_steps, x0s=x0s,
                                   robustness_weight=args.robustness_weight, backend=backend,
-                                  threads=threads)
+                                  threads=threads, centred=centred)
                      for ev in (result.nominal, result.optimized))
     settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
                 "horizon_steps": horizon, "keys": keys, "backend": backend, "threads": threads,
+                "fd_differences": differences,
                 "robustness_weight": (opt.default_weight(system) if args.robustness_weight is None
                                       else args.robustness_weight),
                 "wall_s": time.monotonic() - started}

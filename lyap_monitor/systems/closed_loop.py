@@ -54,6 +54,7 @@ mismatch between the spec and the model is a one-line `SpecError`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
 
 import jax.numpy as jnp
@@ -468,8 +469,9 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
 
     if spec.pd:
         params = {"Kp": spec.kp, "Kd": spec.kd}
-        specs = {"Kp": ParamSpec((len(spec.joints),), 0.0, 1e9, "N·m/rad", "joint stiffness gains"),
-                 "Kd": ParamSpec((len(spec.joints),), 0.0, 1e9, "N·m·s/rad", "joint damping gains")}
+        # [0, inf): the box map is then theta = e^u, a log-parametrisation at any scale of gains
+        specs = {"Kp": ParamSpec((len(spec.joints),), 0.0, math.inf, "N·m/rad", "joint stiffness gains"),
+                 "Kd": ParamSpec((len(spec.joints),), 0.0, math.inf, "N·m·s/rad", "joint damping gains")}
         mode = f"joint PD on {len(spec.joints)} torque actuators"
     else:
         params, specs = {}, {}

@@ -228,7 +228,14 @@ Controller = Callable[[jax.Array, Mapping[str, jax.Array]], jax.Array]
 
 
 class MjxUnsupportedError(UserError):
-    """The model uses a feature MJX does not implement; the MuJoCo C paths (``backend: fd``) still work."""
+    """The model uses a feature MJX does not implement; the MuJoCo C paths (``backend: fd``) still work.
+
+    ``feature``: MJX's description of what it lacks (``""`` when not known).
+    """
+
+    def __init__(self, message: str, feature: str = ""):
+        super().__init__(message)
+        self.feature = feature
 
 
 def put_mjx_model(mj_model: mujoco.MjModel, name: str):
@@ -239,7 +246,7 @@ def put_mjx_model(mj_model: mujoco.MjModel, name: str):
     except NotImplementedError as exc:
         raise MjxUnsupportedError(
             f"the mjx backend cannot run model {name!r}: MJX does not implement {exc}; "
-            "use backend fd (MuJoCo C, which steps every model MuJoCo can)") from None
+            "use backend fd (MuJoCo C, which steps every model MuJoCo can)", str(exc)) from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -349,8 +356,13 @@ class RobotInfo:
         mj_data.ctrl[:] = self.ctrl_numpy(x, params) if ctrl is None else ctrl
         for _ in range(self.substeps):
             mujoco.mj_step(mj_model, mj_data)
+        return self.read_c(mj_data, x)
+
+    def read_c(self, mj_data: mujoco.MjData, x) -> np.ndarray:
+        """The state after a period that started at ``x``: qpos, qvel, act from ``mj_data``;
+        the held controls kept; the clock (if any) advanced by ``dt``.  ``(state_dim,)`` numpy."""
         n = self.nq + self.nv + self.na
-        out = x.copy()
+        out = np.array(x, np.float64)
         out[:self.nq], out[self.nq:self.nq + self.nv] = mj_data.qpos, mj_data.qvel
         out[self.nq + self.nv:n] = mj_data.act
         if self.has_clock:
