@@ -153,3 +153,59 @@ def test_urdf_arm_from_robot_description_topic(tmp_path):
     finally:
         probe.close()
         assert [p.stop() for p in procs] == [0, 0], [p.log() for p in procs]
+
+
+def test_optimizer_tunes_a_user_model_mjx_cannot_run(tmp_path):
+    """Simulator + optimizer on the implicit-integrator 7-DoF arm from ``model``/``controller``.
+
+    The optimizer's ``backend: auto`` must resolve to MuJoCo C (MJX cannot run
+    the implicit integrator); a call answers with before/after values, never
+    a larger L_λ, compiles nothing after the warm-up, and the gains it applies
+    are the simulator's parameters afterwards.
+    """
+    import json
+
+    from std_srvs.srv import Trigger
+    from test_robot_models import MODELS, arm7_gripper
+    case = arm7_gripper(tmp_path)
+    model_params = dict(model=str(MODELS / case["file"]), controller=case["spec"])
+    private_domain()
+    probe = Probe()
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
+    procs = [NodeProcess("simulator", params=dict(**model_params, backend="mujoco")),
+             NodeProcess("optimizer", params=dict(**model_params, backend="auto", horizon_s=0.02, iterations=3,
+                                                  learning_rate=0.2))]
+    try:
+        for p in procs:
+            print(f"\n{p.name} ready after {p.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
+        assert "backend=mujoco" in procs[1].log()
+
+        def state():
+            found = [s for m in list(diagnostics) for s in m.status if s.name == "optimizer"]
+            return {kv.key: kv.value for kv in found[-1].values}["state"] if found else None
+        probe.wait_for(lambda: state() == "ready", 10.0, "optimizer diagnostics: ready")
+        before_gains = probe.get_parameters("simulator", ["Kp", "Kd"])
+        np.testing.assert_array_equal(before_gains["Kp"], [400, 400, 300, 300, 100, 100, 50])
+        response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=120.0)
+        report = json.loads(response.message)
+        print(f"optimize: {report}")
+        assert report["robot"] == "arm7_gripper" and report["backend"] == "mujoco"
+        assert report["status"] in ("applied", "no_improvement"), report
+        # the start's L_lambda over horizon_s = 10 periods: the independent reference (centred FD of mj_step)
+        model = case["model"]
+        states = ref.rollout(model, case["qpos0"], np.zeros(model.nv), np.zeros(model.na), case["ctrl_fn"], 2, 10)
+        jacs = ref.jacobians(model, states, case["ctrl_fn"], 2)
+        expected = np.mean([np.linalg.slogdet(j)[1] for j in jacs]) / (2 * model.opt.timestep)
+        print(f"L_lambda before: optimizer {report['before']['robustness']:.10g}, independent {expected:.10g}")
+        assert report["before"]["robustness"] == pytest.approx(expected, rel=1e-6)
+        assert report["after"]["robustness"] <= report["before"]["robustness"]
+        assert report["after"]["loss"] <= report["before"]["loss"]
+        assert report["compiled_during_call"] == {"traces": 0, "xla_compiles": 0, "cache_hits": 0}, report
+        gains = probe.get_parameters("simulator", ["Kp", "Kd"])
+        expected = report["params"] if report["status"] == "applied" else before_gains
+        for k in ("Kp", "Kd"):
+            np.testing.assert_array_equal(np.asarray(gains[k]), np.asarray(expected[k]))
+        assert response.success == (report["status"] == "applied")
+    finally:
+        probe.close()
+        assert [p.stop() for p in procs] == [0, 0], [p.log() for p in procs]

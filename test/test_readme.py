@@ -16,9 +16,10 @@ def declared_parameters(node: str) -> set[str]:
     """Names of the node's settings tables and of its other ``declare_parameter`` calls."""
     from lyap_monitor import settings
     from lyap_monitor.monitor_settings import MonitorSettings
-    from lyap_monitor.nodes import monitor, optimizer, recorder, simulator
+    from lyap_monitor.nodes import monitor, optimizer, recorder, robot_source, simulator
     tables = {"simulator": [simulator.SimulatorSettings], "monitor": [MonitorSettings, monitor.NodeSettings],
-              "optimizer": [optimizer.OptimizerSettings], "recorder": [recorder.RecorderSettings]}[node]
+              "optimizer": [optimizer.OptimizerSettings, robot_source.ModelSettings],
+              "recorder": [recorder.RecorderSettings]}[node]
     names = set(DECLARED.findall((REPO / "lyap_monitor" / "nodes" / f"{node}.py").read_text()))
     names |= set(DECLARED.findall((REPO / "lyap_monitor" / "nodes" / "params.py").read_text()))
     return names.union(*(settings.specs(t) for t in tables))

@@ -6,7 +6,9 @@ Service ``~/optimize`` (std_srvs/Trigger):
 2. runs `lyap_monitor.optimize.optimize` on that robot over the controller
    gains only (``ParamSpec.kind == "gain"``; hardware stays as it is),
    ``iterations`` Adam steps on rollouts of ``horizon_s`` seconds from x0,
-   minimising ``cost + w·L_λ``;
+   minimising ``cost + w·L_λ``, on the ``backend`` resolved at start-up
+   (`lyap_monitor.mujoco_loss.resolve_backend`: ``auto`` = MuJoCo C for
+   contact robots on a CPU and for models MJX cannot run);
 3. picks the accepted iterate of lowest loss among those whose L_λ is not
    above the start's (`constrained_best`; ``allow_robustness_loss: true``
    drops that condition), so a call never makes the robot less robust unless
@@ -15,7 +17,7 @@ Service ``~/optimize`` (std_srvs/Trigger):
    takes all of them or none;
 4. answers with ``message`` = a JSON object: ``status`` (``applied``,
    ``no_improvement``, ``failed``, ``busy``), ``reason``, ``robot``,
-   ``robustness_weight`` [s], ``before``/``after`` = ``{loss, cost,
+   ``backend`` (``mjx`` or ``mujoco``), ``robustness_weight`` [s], ``before``/``after`` = ``{loss, cost,
    robustness [1/s], robustness_per_step}``, ``params`` = the gains applied
    (or, without improvement, the unchanged ones), and
    ``compiled_during_call`` (jaxpr traces and XLA compiles the call caused:
@@ -29,11 +31,19 @@ finite``); nothing is written to the simulator then.  The optimisation runs in
 the service callback on a ``ReentrantCallbackGroup`` of a
 ``MultiThreadedExecutor``, so the node keeps answering meanwhile.
 
+The robot: a built-in one, named by the simulator's ``robot``, or the
+user's own model, given exactly as to the simulator and the monitor
+(`lyap_monitor.nodes.robot_source.ModelSettings`: ``model``, ``controller``,
+``robot_description``, ``robot_description_topic``); the simulator must then
+run the same model (its ``robot`` = the model's name), and the gains are the
+spec's ``Kp``/``Kd``, the simulator's parameters of those names.
+
 Start-up: the services come up at once; the warm-up runs in a background
 thread two iterations of exactly what a call with the current settings runs
-for ``warm_up_robot`` (loss-and-gradient program at ``horizon_s``, the Adam
-update), and "ready" is logged when it is done; a change of ``horizon_s``
-runs it again.  With the persistent compilation cache
+for ``warm_up_robot`` (default: the model's name with a model, else
+``manipulator``; on the mjx backend the loss-and-gradient program at
+``horizon_s``, on both the jitted controller, task cost and Adam update), and
+"ready" is logged when it is done; a change of ``horizon_s`` runs it again.  With the persistent compilation cache
 (`lyap_monitor.compile_cache`) a second start loads these programs.
 
 ``/diagnostics`` (1 Hz, status ``optimizer``, prefixed by the namespace
@@ -47,10 +57,12 @@ Topic ``~/progress`` (std_msgs/String): one JSON object per iteration with
 ``iteration, loss, cost, robustness [1/s], robustness_per_step, grad_norm,
 accepted, reason, params``.
 
-Parameters: `OptimizerSettings` (iterations, horizon_s [s], learning_rate,
-robustness_weight [s] (negative = the task's default),
-allow_robustness_loss, simulator_node, timeout_s [s], warm_up_robot) and
-``compile_cache_dir``.
+Parameters: `robot_source.ModelSettings` (read-only), `OptimizerSettings`
+(iterations, horizon_s [s], learning_rate, robustness_weight [s] (negative =
+the task's default), allow_robustness_loss, simulator_node, timeout_s [s],
+warm_up_robot, backend) and ``compile_cache_dir``.  An unusable model, spec
+or backend (``mjx`` for a model MJX cannot run) ends the node with one line,
+exit status 2.
 """
 from __future__ import annotations
 
@@ -71,8 +83,8 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from lyap_monitor import compile_cache, optimize, systems
-from lyap_monitor.nodes import params, shutdown
+from lyap_monitor import compile_cache, mujoco_loss, optimize, systems
+from lyap_monitor.nodes import params, robot_source, shutdown
 from lyap_monitor.nodes.status import status_name
 from lyap_monitor.settings import check, setting
 
@@ -113,7 +125,11 @@ class OptimizerSettings:
     timeout_s: float = setting(10.0, "how long to wait for the simulator's parameter services", unit="s",
                                lower=0.1, upper=3600.0, read_only=False)
     warm_up_robot: str = setting(DEFAULT_ROBOT, "robot whose optimisation is compiled at start-up and "
-                                 "after a horizon_s change ('' for none)", choices=("", *systems.robot_names()))
+                                 "after a horizon_s change: a built-in robot or, with a model, the model's "
+                                 "name (its default then); '' for none")
+    backend: str = setting("auto", "the loss: mjx (JAX autodiff), mujoco (MuJoCo C rollouts, FD gradient over "
+                           "threads) or auto (mujoco for contact robots on a CPU and for models MJX cannot run)",
+                           choices=mujoco_loss.BACKENDS)
 
     def __post_init__(self):
         check(self)
@@ -143,7 +159,15 @@ class Optimizer(Node):
         super().__init__("optimizer", **kwargs)
         params.declare_compile_cache(self)
         self.compiles = compile_cache.CompileCounter()
-        self.settings = params.declare_settings(self, OptimizerSettings)
+        self.model_settings = params.declare_settings(self, robot_source.ModelSettings)
+        self._user = robot_source.load_model(self.model_settings, self)
+        self.settings = params.declare_settings(
+            self, OptimizerSettings, **({"warm_up_robot": self._user.name} if self._user else {}))
+        if self.settings.warm_up_robot:
+            self._system(self.settings.warm_up_robot)  # a name that fits: else one line, exit 2
+        self._backends: dict[str, str] = {}
+        if self._user is not None:
+            self._backend_of(self._user)  # mjx for a model MJX cannot run: one line, exit 2
         self._simulator = params.node_path(self, self.settings.simulator_node)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -176,7 +200,7 @@ class Optimizer(Node):
         if not self._busy.acquire(blocking=False):
             return  # a call is running; it compiles what it needs itself
         self._state = "compiling"
-        threading.Thread(target=self._warm_up, args=(systems.get(self.settings.warm_up_robot), self.settings),
+        threading.Thread(target=self._warm_up, args=(self._system(self.settings.warm_up_robot), self.settings),
                          name="warm-up", daemon=True).start()
 
     def _warm_up(self, system: systems.System, settings: OptimizerSettings) -> None:
@@ -186,7 +210,8 @@ class Optimizer(Node):
             optimize.optimize(system, iterations=min(2, settings.iterations),
                               learning_rate=settings.learning_rate,
                               horizon_steps=self._horizon_steps(system, settings), keys=gain_keys(system),
-                              robustness_weight=settings.weight(), should_stop=self._stop.is_set)
+                              robustness_weight=settings.weight(), should_stop=self._stop.is_set,
+                              backend=self._backend_of(system))
         except Exception as exc:  # noqa: BLE001 - reported, and the node keeps serving
             self.get_logger().error(f"warm-up compile of {system.name} failed: {type(exc).__name__}: {exc}")
         finally:
@@ -197,8 +222,31 @@ class Optimizer(Node):
 
     def _ready(self, compile_s: float) -> None:
         s = self.settings
-        self.get_logger().info(f"ready: iterations={s.iterations} horizon_s={s.horizon_s:g} "
+        backend = f" backend={self._backend_of(self._system(s.warm_up_robot))}" if s.warm_up_robot else ""
+        self.get_logger().info(f"ready: iterations={s.iterations} horizon_s={s.horizon_s:g}{backend} "
                                f"(compile {compile_s:.1f} s)")
+
+    # --- robots -----------------------------------------------------------------
+    def _system(self, robot: str) -> systems.System:
+        """The user's model if ``robot`` names it, else the built-in ``robot``.
+
+        Raises:
+          systems.ParameterError: a name that is neither.
+        """
+        if self._user is not None and robot == self._user.name:
+            return self._user
+        if robot in systems.robot_names():
+            return systems.get(robot)
+        known = ([repr(self._user.name)] if self._user is not None else []) + list(systems.robot_names())
+        raise systems.ParameterError(f"robot {robot!r} is not one of {', '.join(known)} "
+                                     "(a user's robot needs the model, controller or robot_description "
+                                     "parameters here too)")
+
+    def _backend_of(self, system: systems.System) -> str:
+        """``mjx`` or ``mujoco`` for ``system`` (resolved once per robot)."""
+        if system.name not in self._backends:
+            self._backends[system.name] = mujoco_loss.resolve_backend(system, self.settings.backend)
+        return self._backends[system.name]
 
     @staticmethod
     def _horizon_steps(system: systems.System, settings: OptimizerSettings) -> int:
@@ -299,9 +347,11 @@ class Optimizer(Node):
 
     def _optimize(self, settings: OptimizerSettings) -> dict:
         robot = self._read_simulator(["robot"])["robot"]
-        if robot not in systems.robot_names():
-            return {"status": "failed", "reason": f"simulator reports robot {robot!r}, not a known robot"}
-        system = systems.get(robot)
+        try:
+            system = self._system(robot)
+        except systems.ParameterError as exc:
+            return {"status": "failed", "reason": f"simulator reports robot {robot!r}: {exc}"}
+        backend = self._backend_of(system)
         current = self._read_simulator(list(system.param_specs))
         theta0 = systems.validate_params(
             system, {k: np.asarray(v, dtype=np.float64).reshape(system.param_specs[k].shape)
@@ -316,10 +366,10 @@ class Optimizer(Node):
                                    learning_rate=settings.learning_rate,
                                    horizon_steps=self._horizon_steps(system, settings), keys=keys,
                                    robustness_weight=settings.weight(),
-                                   callback=progress, should_stop=self._stop.is_set)
+                                   callback=progress, should_stop=self._stop.is_set, backend=backend)
         unchanged = {k: params.ros_value(theta0[k], system.param_specs[k]) for k in keys}
         weight = optimize.default_weight(system) if settings.weight() is None else settings.weight()
-        report = {"robot": robot, "robustness_weight": weight,
+        report = {"robot": robot, "backend": backend, "robustness_weight": weight,
                   "before": evaluation_summary(result.nominal), "iterations": len(result.history) - 1}
         if result.status.startswith("failed"):
             return {**report, "after": report["before"], "params": unchanged, "status": "failed",
