@@ -20,6 +20,7 @@ from std_msgs.msg import String
 
 from lyap_monitor import systems
 from lyap_monitor.errors import UserError
+from lyap_monitor.nodes import shutdown
 from lyap_monitor.settings import check, setting
 from lyap_monitor.systems import closed_loop
 
@@ -76,6 +77,7 @@ def wait_for_description(node, topic: str, timeout_s: float) -> str:
 
     Raises:
       UserError: nothing arrived within ``timeout_s`` seconds.
+      shutdown.Interrupted: SIGINT or SIGTERM arrived meanwhile.
     """
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     box: list[str] = []
@@ -86,6 +88,8 @@ def wait_for_description(node, topic: str, timeout_s: float) -> str:
     try:
         deadline = time.monotonic() + timeout_s
         while not box:
+            if shutdown.stop_requested():
+                raise shutdown.Interrupted(f"stopped while waiting for the robot description on {topic}")
             left = deadline - time.monotonic()
             if left <= 0:
                 raise UserError(f"no robot description on {topic} within {timeout_s:g} s "

@@ -26,14 +26,29 @@ from lyap_monitor.errors import UserError
 STARTUP_USER_ERRORS = (UserError, InvalidParameterTypeException, InvalidParameterValueException)
 
 
+class Interrupted(Exception):
+    """SIGINT or SIGTERM arrived while the node was still being built (e.g. waiting for its robot
+    description); `run` then ends the process like a normal stop, status 0."""
+
+
+_stop_event: threading.Event | None = None
+
+
+def stop_requested() -> bool:
+    """Whether SIGINT or SIGTERM arrived (after `install_stop_handlers`); for waits during start-up."""
+    return _stop_event is not None and _stop_event.is_set()
+
+
 def init(args=None) -> None:
     """``rclpy.init`` without rclpy's signal handlers (this module installs its own)."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
 
 
 def install_stop_handlers() -> threading.Event:
-    """Route SIGINT and SIGTERM to a returned event; ignore both after the first."""
+    """Route SIGINT and SIGTERM to a returned event (also read by `stop_requested`); ignore both after the first."""
+    global _stop_event
     stop = threading.Event()
+    _stop_event = stop
 
     def handler(signum, frame):  # noqa: ARG001 - signal API
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -93,6 +108,7 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
     `lyap_monitor.errors.UserError` such as `lyap_monitor.systems.ParameterError`,
     or rclpy's refusal of a parameter value: `STARTUP_USER_ERRORS`) ends with
     one line on stderr and status 2; any other exception keeps its traceback.
+    A stop signal during construction (`Interrupted`) ends it with status 0.
 
     Args:
       name: executable name, for the error line.
@@ -108,5 +124,8 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
         print(f"{name}: error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    except Interrupted:
+        rclpy.try_shutdown()
+        return leave(0)
     spin_until_signal(executor(), [node], stop, on_stop=lambda: on_stop(node))
     return leave(0)
