@@ -115,13 +115,7 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
       BagError: missing topic, unreadable recording, joint names of another
         robot, or too few valid states for one window.
     """
-    layout = message_fields.layout_for(system)
-    topics = {joint_topic: JOINT_STATE}
-    why = {}
-    if layout.floating_base:
-        topics[odom_topic] = ODOMETRY
-        why[odom_topic] = (f"robot {system.name!r} has a floating base (body {layout.base_frame!r}), whose state "
-                           f"comes from nav_msgs/Odometry (give --odom TOPIC)")
+    layout, topics, why = _topics(system, joint_topic, odom_topic)
     s = settings
     stream = samples.SampleStream(layout, dt=system.dt, hop=s.hop, transient=s.transient,
                                   max_gap_periods=s.max_gap_periods)
@@ -143,19 +137,64 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
                      tracker.update(block.generation, block.states, block.stamps)))
     counters = stream.counters()
     if not rows:
-        if counters["rejected_names"] and stream.last_rejected_names is not None and not counters["accepted"]:
-            raise BagError(f"{joint_topic}: joint names do not match robot {system.name!r}: expected "
-                           f"{list(layout.wire_names)}, received {list(stream.last_rejected_names)}")
-        if counters["rejected_no_effort"] and not counters["accepted"]:
-            raise BagError(f"{joint_topic}: the messages carry no efforts, from which the setpoints of robot "
-                           f"{system.name!r}'s servo actuators are recovered; give them as 'setpoint' in a "
-                           f"controller spec")
-        raise BagError(f"{joint_topic}: no complete window: {counters['received']} messages, "
-                       f"{counters['accepted']} states accepted after a transient of {s.transient}, "
-                       f"need {s.hop} per window")
+        raise _no_data(stream, system, layout, joint_topic,
+                       f"no complete window: {counters['received']} messages, {counters['accepted']} states "
+                       f"accepted after a transient of {s.transient}, need {s.hop} per window")
     stamps, gens, exps, sums, cums, nwin, resid = zip(*rows)
     return Analysis(np.asarray(stamps, np.int64), np.asarray(gens), np.stack(exps), np.asarray(sums),
                     np.stack(cums), np.asarray(nwin), counters, non_finite, np.asarray(resid))
+
+
+def model_residual(path, system, *, theta, joint_topic: str = "/joint_states", odom_topic: str = "/odom",
+                   max_gap_periods: float = MonitorSettings().max_gap_periods) -> tuple[float, int]:
+    """Does the model explain the whole recording?  ``(median r, number of pairs)``.
+
+    ``r`` is `lyap_monitor.residual`'s one-step prediction residual of every
+    pair of consecutive accepted states one period apart, read through the
+    monitor's `SampleStream` (no transient); the median is over all of them.
+
+    Raises:
+      BagError: as `analyze`, or no pair of states one period apart.
+    """
+    layout, topics, why = _topics(system, joint_topic, odom_topic)
+    stream = samples.SampleStream(layout, dt=system.dt, hop=1, transient=0, max_gap_periods=max_gap_periods)
+    tracker = residual.Residuals(system, theta, window=None)
+    for topic, msg in messages(resolve(path), topics, why):
+        block = (stream.add_joint_state_message(msg) if topic == joint_topic
+                 else stream.add_odometry_message(msg))
+        if block is not None:
+            tracker.update(block.generation, block.states, block.stamps)
+    if not tracker.count:
+        counters = stream.counters()
+        raise _no_data(stream, system, layout, joint_topic,
+                       f"no two consecutive states one period ({system.dt:g} s) apart: "
+                       f"{counters['received']} messages, {counters['accepted']} states accepted")
+    return tracker.median(), tracker.count
+
+
+def _topics(system, joint_topic: str, odom_topic: str):
+    """``(layout, {topic: msgtype}, {topic: why needed})`` of a recording of ``system``."""
+    layout = message_fields.layout_for(system)
+    topics = {joint_topic: JOINT_STATE}
+    why = {}
+    if layout.floating_base:
+        topics[odom_topic] = ODOMETRY
+        why[odom_topic] = (f"robot {system.name!r} has a floating base (body {layout.base_frame!r}), whose state "
+                           f"comes from nav_msgs/Odometry (give --odom TOPIC)")
+    return layout, topics, why
+
+
+def _no_data(stream, system, layout, joint_topic: str, otherwise: str) -> BagError:
+    """The `BagError` for a recording that gave nothing to analyze: wrong names, no efforts, else ``otherwise``."""
+    counters = stream.counters()
+    if counters["rejected_names"] and stream.last_rejected_names is not None and not counters["accepted"]:
+        return BagError(f"{joint_topic}: joint names do not match robot {system.name!r}: expected "
+                        f"{list(layout.wire_names)}, received {list(stream.last_rejected_names)}")
+    if counters["rejected_no_effort"] and not counters["accepted"]:
+        return BagError(f"{joint_topic}: the messages carry no efforts, from which the setpoints of robot "
+                        f"{system.name!r}'s servo actuators are recovered; give them as 'setpoint' in a "
+                        f"controller spec")
+    return BagError(f"{joint_topic}: {otherwise}")
 
 
 # --- writing ----------------------------------------------------------------

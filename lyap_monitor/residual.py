@@ -40,16 +40,16 @@ class Residuals:
     Args:
       system: a robot `System` (with ``robot``).
       params: θ used for the predictions.
-      window: how many of the latest per-step ratios the median covers.
+      window: how many of the latest per-step ratios the median covers (``None``: all).
     """
 
-    def __init__(self, system, params, window: int):
+    def __init__(self, system, params, window: int | None):
         robot = system.robot
         self._robot, self._params = robot, params
         self._model = robot.mj_model_for(params)
         self._data = mujoco.MjData(self._model)
         self._dt_ns = system.dt * 1e9
-        self._ratios: collections.deque = collections.deque(maxlen=int(window))
+        self._ratios: collections.deque = collections.deque(maxlen=None if window is None else int(window))
         self._generation = None
         self._last: tuple[np.ndarray, np.ndarray, int] | None = None
         self._dq = np.empty(robot.nv)
@@ -83,4 +83,13 @@ class Residuals:
                 if np.isfinite(value):
                     self._ratios.append(value)
             self._last = (np.array(x), ctrl, int(stamp))
+        return self.median()
+
+    @property
+    def count(self) -> int:
+        """Ratios in the window."""
+        return len(self._ratios)
+
+    def median(self) -> float:
+        """The window's median ratio (NaN if none)."""
         return float(np.median(self._ratios)) if self._ratios else float("nan")

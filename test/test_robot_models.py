@@ -354,3 +354,27 @@ def test_published_actuator_efforts_recover_the_servo_setpoints():
         q, v = message_fields.joint_fields(x, layout)
         block = stream.add_joint_state(0, k * 2_000_000, layout.wire_names, q, v, efforts)
         np.testing.assert_allclose(block.states[0], x, rtol=1e-12, atol=1e-12)
+
+
+def test_analyze_with_a_recording_reports_whether_the_model_explains_it(tmp_path, capsys):
+    """``lyap analyze --model --recording``: the right model explains a recording of it, a heavier one does not."""
+    _record(tmp_path / "run", servo_arm6(moving=True), 300)
+    heavy = (MODELS / "arm6_servo.xml").read_text()
+    for mass in ("4", "3", "2.5"):
+        heavy = heavy.replace(f'mass="{mass}"', f'mass="{2 * float(mass):g}"')
+    (tmp_path / "heavy.xml").write_text(heavy)
+    results = {}
+    for label, model in (("right", MODELS / "arm6_servo.xml"), ("heavy", tmp_path / "heavy.xml")):
+        capsys.readouterr()
+        assert main(["analyze", "--model", str(model), "--steps", "20", "--transient", "0", "--blocks", "2",
+                     "--recording", str(tmp_path / "run"), "--json"]) == 0
+        captured = capsys.readouterr()
+        results[label] = (json.loads(captured.out), captured.err)
+    (right, right_err), (heavy, heavy_err) = results["right"], results["heavy"]
+    print(f"model_residual: right model {right['model_residual']:.2e}, doubled masses {heavy['model_residual']:.3g} "
+          f"({right['model_residual_pairs']} pairs)")
+    assert right["model_residual_pairs"] == heavy["model_residual_pairs"] == 299
+    assert right["model_residual"] < 1e-6 and "warning" not in right_err
+    assert heavy["model_residual"] > heavy["model_residual_threshold"]  # 0.78 measured
+    warning = [line for line in heavy_err.splitlines() if "warning" in line]
+    assert len(warning) == 1 and "model does not explain the data" in warning[0], heavy_err

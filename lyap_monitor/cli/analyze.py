@@ -12,17 +12,24 @@ or under the joint controller of ``--controller spec.yaml``; the rollout
 starts at rest from ``--keyframe`` (default ``home`` when the model has one,
 else ``qpos0``).  Its default backend is ``fd`` (MuJoCo C only).  The error bar is the batch-means standard error over
 ``--blocks`` consecutive blocks of rows.  All exponents are per second.
+
+``--recording REC`` (a rosbag2 of the robot) adds whether the model explains
+that recording: ``model_residual``, the median one-step prediction residual
+over all its consecutive state pairs (`lyap_monitor.bag.model_residual`,
+`lyap_monitor.residual`), with a warning line on stderr above
+``residual.THRESHOLD``.  The spectrum is still that of the rollout.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import jacobians, lyapunov, parallel, systems
+from lyap_monitor import bag, jacobians, lyapunov, parallel, residual, systems
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args
 
@@ -46,8 +53,25 @@ def add_parser(sub) -> None:
                         "coordinates, sharded over every device (MJX, qr)")
     p.add_argument("--spread", type=float, default=0.1, help="--initial-states: std. dev. of δ")
     p.add_argument("--seed", type=int, default=0, help="--initial-states: random seed")
+    p.add_argument("--recording", default=None,
+                   help="a rosbag2 recording of the robot: also report model_residual, whether the model "
+                        "explains it (median one-step prediction residual; warning above "
+                        f"{residual.THRESHOLD:g})")
+    p.add_argument("--joint-states", default="/joint_states", help="--recording: JointState topic")
+    p.add_argument("--odom", default="/odom", help="--recording: Odometry topic (floating-base robots)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
+
+
+def recording_residual(system, params, args) -> dict:
+    """``model_residual`` of ``--recording`` (JSON keys), the warning line printed to stderr."""
+    value, pairs = bag.model_residual(args.recording, system, theta=params, joint_topic=args.joint_states,
+                                      odom_topic=args.odom)
+    if value > residual.THRESHOLD:
+        print(f"lyap analyze: warning: model does not explain the data: model_residual {value:.3g} > "
+              f"{residual.THRESHOLD:g} over {pairs} one-step pairs of {args.recording}", file=sys.stderr)
+    return {"recording": str(args.recording), "model_residual": value, "model_residual_pairs": pairs,
+            "model_residual_threshold": residual.THRESHOLD}
 
 
 def batch_means(rows: np.ndarray, valid: np.ndarray, n_blocks: int) -> tuple[np.ndarray, np.ndarray]:
@@ -146,6 +170,8 @@ def run(args) -> int:
                          f"got {steps}, {transient}, {args.blocks}")
     if args.backend == "fd" and system.robot is None:
         raise UsageError(f"--backend fd needs a MuJoCo robot; {system.name} is a plain system (use mjx)")
+    if args.recording is not None and (system.robot is None or args.initial_states is not None):
+        raise UsageError("--recording needs a MuJoCo robot and the single-rollout analysis")
     if args.initial_states is not None:
         if args.initial_states < 1 or not (np.isfinite(args.spread) and args.spread >= 0):
             raise UsageError(f"need --initial-states >= 1 and a finite --spread >= 0; "
@@ -168,6 +194,8 @@ def run(args) -> int:
         return 0
     out = analyze(system, params, steps=steps, transient=transient, backend=args.backend,
                   method=args.method, n_blocks=args.blocks)
+    if args.recording is not None:
+        out.update(recording_residual(system, params, args))
     if args.json:
         print_json(out)
         return 0
@@ -185,4 +213,8 @@ def run(args) -> int:
           f"total {out['wall_s']['total']:.2f} s")
     if args.method == "svd":
         print("note: with --method svd only the sum is a Lyapunov quantity (paper's Algorithm 1)")
+    if args.recording is not None:
+        print(f"model_residual = {out['model_residual']:.3g} over {out['model_residual_pairs']} one-step pairs "
+              f"of {args.recording} (median ||x+ - Phi(x)|| / ||x+ - x||; above {residual.THRESHOLD:g}: the model "
+              "does not explain the data)")
     return 0
