@@ -58,6 +58,7 @@ import mujoco
 import numpy as np
 from lyap_monitor._mjx import mjx
 
+from lyap_monitor import mujoco_log
 from lyap_monitor.errors import UserError
 from lyap_monitor.systems.base import ParamSpec, System, Task
 
@@ -441,8 +442,10 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
     """Assemble the `System` (with a `RobotInfo` in ``robot``, and its optimisation ``task``) of one robot.
 
     The MJX step is built on its first call (`LazyStep`); ``mjx_model_for`` is
-    not called before.
+    not called before.  MuJoCo's warnings are routed to Python's logging
+    (`lyap_monitor.mujoco_log`: no ``MUJOCO_LOG.TXT`` in the working directory).
     """
+    mujoco_log.install()
     layout = TangentLayout.from_model(mj_model, has_clock, n_held)
     timestep = float(mj_model.opt.timestep)
     info = RobotInfo(
