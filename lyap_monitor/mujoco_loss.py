@@ -89,8 +89,12 @@ def resolve_backend(system: System, backend: str) -> str:
     return backend
 
 
+@functools.cache
 def mjx_unsupported(system: System) -> str:
-    """The feature of the robot's nominal model that MJX does not implement, or ``""`` if MJX can run it."""
+    """The feature of the robot's nominal model that MJX does not implement, or ``""`` if MJX can run it.
+
+    Cached per system (hashed by identity): building the MJX model costs up to seconds.
+    """
     try:
         system.robot.mjx_model_for(system.params)
     except MjxUnsupportedError as exc:
