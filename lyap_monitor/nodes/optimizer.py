@@ -6,9 +6,9 @@ Service ``~/optimize`` (std_srvs/Trigger):
 2. runs `lyap_monitor.optimize.optimize` on that robot over the controller
    gains only (``ParamSpec.kind == "gain"``; hardware stays as it is),
    ``iterations`` Adam steps on rollouts of ``horizon_s`` seconds from x0,
-   minimising ``cost + w·L_λ``, on the ``backend`` resolved at start-up
+   minimising ``cost + w·L_λ``, on ``backend`` as resolved once per robot
    (`lyap_monitor.mujoco_loss.resolve_backend`: ``auto`` = MuJoCo C for
-   contact robots on a CPU and for models MJX cannot run);
+   every MuJoCo robot on a CPU and for models MJX cannot run);
 3. picks the accepted iterate of lowest loss among those whose L_λ is not
    above the start's (`constrained_best`; ``allow_robustness_loss: true``
    drops that condition), so a call never makes the robot less robust unless
@@ -128,7 +128,7 @@ class OptimizerSettings:
                                  "after a horizon_s change: a built-in robot or, with a model, the model's "
                                  "name (its default then); '' for none")
     backend: str = setting("auto", "the loss: mjx (JAX autodiff), mujoco (MuJoCo C rollouts, FD gradient over "
-                           "threads) or auto (mujoco for contact robots on a CPU and for models MJX cannot run)",
+                           "threads) or auto (mujoco for MuJoCo robots on a CPU and for models MJX cannot run)",
                            choices=mujoco_loss.BACKENDS)
 
     def __post_init__(self):
