@@ -8,8 +8,9 @@ Odometry for a floating base) is written as an MCAP bag, then ``lyap bag``
 is run on it ``--repeats`` times as a fresh process with ``--window`` =
 ``--hop`` = the whole recording.  Reported, in wall seconds of the fresh
 process: ``python -c "import lyap_monitor"`` alone, and the whole ``lyap
-bag`` run (import, model build, reading the bag, the Jacobians of its states
-and the spectrum) — an upper bound on its start-up.
+bag --no-figure`` run (import, model build, reading the bag, the Jacobians
+of its states and the spectrum) — an upper bound on its start-up —, and the
+same with its figure (matplotlib).
 """
 from __future__ import annotations
 
@@ -69,10 +70,11 @@ def main(argv=None) -> int:
             command = [lyap, "bag", str(rec), "--model", model, *(["--controller", spec] if spec else []),
                        "--backend", "fd", "--window", str(args.steps), "--hop", str(args.steps),
                        "--transient", "0", "--out", str(pathlib.Path(tmp) / f"{system.name}-out"), "--json"]
-            times = [timed(command) for _ in range(args.repeats)]
-            rows.append(f"| `lyap bag` {system.name} | {system.tangent_dim} | {min(times):.2f} | "
-                        f"{statistics.median(times):.2f} |")
-            print(rows[-1], flush=True)
+            for label, extra in (("", ["--no-figure"]), (" + spectrum.png", [])):
+                times = [timed(command + extra) for _ in range(args.repeats)]
+                rows.append(f"| `lyap bag` {system.name}{label} | {system.tangent_dim} | {min(times):.2f} | "
+                            f"{statistics.median(times):.2f} |")
+                print(rows[-1], flush=True)
     load = os.getloadavg()[0]
     text = (f"`bench/bag_startup.py {' '.join(argv or sys.argv[1:])}` — {args.steps}-state recordings, "
             f"{args.repeats} fresh processes each; load average at the end {load:.1f} on {os.cpu_count()} cores.\n\n"

@@ -252,7 +252,7 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
             after = bench.counters()
             delta = {k: after[k] - before[k] for k in after}
             got = bench.spectra[first_spectrum:]
-            ends = sent_at[hop - 1::hop]
+            ends = sent_at[window - 1::hop]  # only full windows are published: the first after `window` states
             k = min(len(got), len(ends))
             latency = (np.asarray(got[:k]) - ends[:k]) * 1e3 if k else np.array([np.nan])
             q = max(1, k // 4)

@@ -37,6 +37,12 @@ BENCHMARKS = {
                 f"--out docs/bench_monitor_rate.md && {PY} bench/monitor_rate.py --robots spider quadruped "
                 "--backends fd-forward-x2 fd-forward fd --out docs/bench_monitor_rate.md --append",
                 "bench_monitor_rate.md", "Monitor end to end: sustained JointState rate and latency"),
+    "monitor_models": (f"{PY} bench/monitor_rate.py --models test/models/quad12.xml=bench/specs/quad12_pd.yaml "
+                       "test/models/arm7_gripper.xml=bench/specs/arm7_pd.yaml --backends fd-forward-x2 fd-x2 fd "
+                       "--out docs/bench_monitor_models.md",
+                       "bench_monitor_models.md", "Monitor on users' models (MJCF + controller spec, fd backend)"),
+    "bag_startup": (f"{PY} bench/bag_startup.py --out docs/bench_bag_startup.md",
+                    "bench_bag_startup.md", "`lyap bag` start-up on users' models (fd backend)"),
     "optimize": (f"{PY} bench/optimize.py --iterations 10 --quadruped-horizon 20 --quadruped-iterations 3 "
                  "--out docs/bench_optimize.md",
                  "bench_optimize.md", "Optimizer: seconds per Adam iteration, compile time, peak memory"),

@@ -43,6 +43,7 @@ def add_parser(sub) -> None:
     p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
     settings.add_arguments(p, MonitorSettings, defaults={"backend": "fd"})
     p.add_argument("--out", default="bag_out", help="directory for spectrum.csv/.json/.png")
+    p.add_argument("--no-figure", action="store_true", help="skip spectrum.png")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=run)
 
@@ -116,7 +117,8 @@ def run(args) -> int:
         **summary, "stamps_ns": result.stamps_ns, "generations": result.generations,
         "n_window": result.n_window, "exponents": result.exponents, "robustness": result.robustness,
         "cumulative": result.cumulative, "model_residual": result.model_residual}), indent=1))
-    plot(result, out / "spectrum.png", f"{system.name}: {args.recording}")
+    if not args.no_figure:
+        plot(result, out / "spectrum.png", f"{system.name}: {args.recording}")
     if args.json:
         print_json(summary)
         return 0
@@ -135,5 +137,5 @@ def run(args) -> int:
                else "the model explains the data")
     print(f"model residual (median one-step prediction error / step): {result.model_residual[-1]:.3g} "
           f"({verdict}; threshold {residual.THRESHOLD:g})")
-    print(f"wrote {out / 'spectrum.csv'}, {out / 'spectrum.json'}, {out / 'spectrum.png'}")
+    print(f"wrote {out / 'spectrum.csv'}, {out / 'spectrum.json'}" + ("" if args.no_figure else f", {out / 'spectrum.png'}"))
     return 0

@@ -13,13 +13,16 @@ import json
 import pathlib
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lyap_monitor import jacobians, mujoco_loss, optimize as opt
-from lyap_monitor import systems
+from lyap_monitor import jacobians, mujoco_loss, systems
 from lyap_monitor.cli import UsageError
 from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
+
+if TYPE_CHECKING:  # imported in the functions: `lyap <other command>` does not pay for optax and MJX
+    from lyap_monitor import optimize as opt
 
 N_FIGURE_TRAJECTORIES = 100
 
@@ -88,6 +91,7 @@ def results_json(system, result: opt.OptimizationResult, settings: dict, full=No
     ``full``: optional ``(nominal, optimized)`` Evaluations on the system's full
     default horizon, when the optimisation used a shorter one.
     """
+    from lyap_monitor import optimize as opt
     extra = {} if full is None else {"full_horizon": {
         "horizon_steps": system.default_steps,
         "nominal": _evaluation_json(full[0]), "optimized": _evaluation_json(full[1])}}
@@ -118,6 +122,7 @@ def table(system, n: opt.Evaluation, o: opt.Evaluation) -> str:
 
 
 def run(args) -> int:
+    from lyap_monitor import optimize as opt
     if (args.system is None) == (args.model is None):
         raise UsageError("give either a system name or --model FILE --controller SPEC")
     if args.model is not None:

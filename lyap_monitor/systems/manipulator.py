@@ -43,15 +43,19 @@ paper's Table.  Random starts: q and q̇ uniform within ±1 rad, ±1 rad/s.
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from lyap_monitor._mjx import mjx
 
+from lyap_monitor import _mjx
 from lyap_monitor.systems import mjx_robot
 from lyap_monitor.systems.base import ParamSpec, System, Task
+
+if TYPE_CHECKING:
+    from mujoco import mjx
 
 X_REF = (0.7, 0.7)  # Cartesian target [m]
 GYRATION_RADIUS = 0.01  # [m], regularising inertia m r² of each point mass
@@ -141,7 +145,7 @@ def _nominal_mj_model() -> mujoco.MjModel:
 @functools.cache
 def _nominal_mjx_model() -> mjx.Model:
     with jax.ensure_compile_time_eval():  # concrete arrays even if first called under a trace
-        return mjx.put_model(_nominal_mj_model())
+        return _mjx.load().put_model(_nominal_mj_model())
 
 
 def compile_model(params) -> mujoco.MjModel:

@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from lyap_monitor._mjx import mjx
+from lyap_monitor import _mjx
 
 from lyap_monitor import mujoco_log
 from lyap_monitor.errors import UserError
@@ -243,7 +243,7 @@ def put_mjx_model(mj_model: mujoco.MjModel, name: str):
     """``mjx.put_model(mj_model)``, or `MjxUnsupportedError` naming the feature MJX lacks."""
     try:
         with jax.ensure_compile_time_eval():
-            return mjx.put_model(mj_model)
+            return _mjx.load().put_model(mj_model)
     except NotImplementedError as exc:
         raise MjxUnsupportedError(
             f"the mjx backend cannot run model {name!r}: MJX does not implement {exc}; "
@@ -400,7 +400,7 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
     h = float(timestep)
     dt = h * substeps
     nq, nv, na = layout.nq, layout.nv, layout.na
-    template = mjx.make_data(mj_model)
+    template = _mjx.load().make_data(mj_model)
     quats = ([(qa + 3, va + 3) for qa, va in zip(layout.free_qpos, layout.free_dof)]
              + list(zip(layout.ball_qpos, layout.ball_dof)))
 
@@ -417,7 +417,7 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
             data = data.replace(act=x[nq + nv:nq + nv + na])
 
         def substep(d, _):
-            d_next = mjx.step(model, d)
+            d_next = _mjx.load().step(model, d)
             if quats:
                 d_next = d_next.replace(qpos=fix_quaternions(d.qpos, d_next.qpos, d_next.qvel))
             return d_next, None
