@@ -38,7 +38,7 @@ BENCHMARKS = {
                 "--backends fd-forward-x2 fd-forward fd --out docs/bench_monitor_rate.md --append",
                 "bench_monitor_rate.md", "Monitor end to end: sustained JointState rate and latency"),
     "monitor_models": (f"{PY} bench/monitor_rate.py --models test/models/quad12.xml=bench/specs/quad12_pd.yaml "
-                       "test/models/arm7_gripper.xml=bench/specs/arm7_pd.yaml --backends fd-forward-x2 fd-x2 fd "
+                       "test/models/arm7_gripper.xml=bench/specs/arm7_pd.yaml --backends fd-forward-x2 fd-forward "
                        "--out docs/bench_monitor_models.md",
                        "bench_monitor_models.md", "Monitor on users' models (MJCF + controller spec, fd backend)"),
     "bag_startup": (f"{PY} bench/bag_startup.py --out docs/bench_bag_startup.md",
