@@ -301,10 +301,12 @@ def _stl(vertices) -> bytes:
 
 @pytest.mark.slow
 def test_optimize_nominal_matches_independent_fd(tmp_path, capsys):
-    """``lyap optimize --model``: the nominal L_λ (MJX autodiff) and posture cost against the reference."""
+    """``lyap optimize --model --backend mjx``: the nominal L_λ (MJX autodiff) and posture cost against the reference.
+
+    (The default CPU backend, MuJoCo C, is checked the same way in test_optimize_user_model.py.)"""
     case, n = urdf_arm6(tmp_path), 20
     doc = _json_main(capsys, ["optimize", "--model", str(MODELS / case["file"]), "--controller", case["spec"],
-                              "--iterations", "1", "--horizon-steps", str(n), "--no-figures",
+                              "--iterations", "1", "--horizon-steps", str(n), "--no-figures", "--backend", "mjx",
                               "--out", str(tmp_path / "out"), "--json"])
     model = case["model"]
     states = ref.rollout(model, case["qpos0"], np.zeros(model.nv), np.zeros(0), case["ctrl_fn"], 1, n + 1)
