@@ -46,6 +46,8 @@ BENCHMARKS = {
     "optimize": (f"{PY} bench/optimize.py --iterations 10 --quadruped-horizon 20 --quadruped-iterations 3 "
                  "--out docs/bench_optimize.md",
                  "bench_optimize.md", "Optimizer: seconds per Adam iteration, compile time, peak memory"),
+    "optimize_node": (f"{PY} bench/optimize_node.py --robot quadruped --out docs/bench_optimize_node.md",
+                      "bench_optimize_node.md", "The optimizer node's ~/optimize with the quadruped's config"),
     "compile": (f"{PY} bench/compile.py --out docs/bench_compile.md",
                 "bench_compile.md", "Cold compile of the arm co-design's loss and gradient (issue 15)"),
     "samples": (f"{PY} bench/samples_rate.py --out docs/bench_samples_rate.md",
