@@ -155,33 +155,48 @@ class Probe:
             time.sleep(0.05)
         raise TimeoutError(f"no {what} within {timeout} s")
 
-    def call(self, srv_type, name: str, request, timeout: float = 30.0):
-        """Call a service and wait for the response (raises TimeoutError)."""
+    def call(self, srv_type, name: str, request, timeout: float = 30.0, resend_s: float | None = None):
+        """Call a service and wait for the response (raises TimeoutError).
+
+        ``resend_s``: for requests without side effects only (``get_parameters``), send the
+        request again every ``resend_s`` seconds until ``timeout``.  A first request
+        can be lost when the server's response writer has not yet matched this
+        client's reader, although ``wait_for_service`` already succeeded (seen
+        under load: no answer from a freshly started node's ``get_parameters``).
+        """
         client = self.node.create_client(srv_type, name)
         try:
+            start = time.monotonic()
             if not client.wait_for_service(timeout_sec=timeout):
                 raise TimeoutError(f"service {name} not available within {timeout} s")
-            future = client.call_async(request)
-            self.wait_for(future.done, timeout, f"answer from {name}")
-            return future.result()
+            while True:
+                future = client.call_async(request)
+                left = timeout - (time.monotonic() - start)
+                try:
+                    self.wait_for(future.done, max(0.0, min(left, resend_s or left)), f"answer from {name}")
+                    return future.result()
+                except TimeoutError:
+                    client.remove_pending_request(future)
+                    if resend_s is None or time.monotonic() - start >= timeout:
+                        raise TimeoutError(f"no answer from {name} within {timeout} s") from None
         finally:
             self.node.destroy_client(client)
 
-    def set_parameters(self, node_name: str, values: dict, timeout: float = 10.0):
+    def set_parameters(self, node_name: str, values: dict, timeout: float = 30.0):
         """``SetParameters`` on ``node_name``; returns the list of results."""
         request = SetParameters.Request(
             parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
         return self.call(SetParameters, f"/{node_name}/set_parameters", request, timeout).results
 
-    def set_raw_parameters(self, node_name: str, parameters, timeout: float = 10.0):
+    def set_raw_parameters(self, node_name: str, parameters, timeout: float = 30.0):
         """``SetParameters`` with prepared ``rcl_interfaces/Parameter`` messages."""
         request = SetParameters.Request(parameters=list(parameters))
         return self.call(SetParameters, f"/{node_name}/set_parameters", request, timeout).results
 
-    def get_parameters(self, node_name: str, names, timeout: float = 10.0) -> dict:
+    def get_parameters(self, node_name: str, names, timeout: float = 30.0) -> dict:
         """``GetParameters`` on ``node_name`` as ``{name: python value}``."""
         response = self.call(GetParameters, f"/{node_name}/get_parameters",
-                             GetParameters.Request(names=list(names)), timeout)
+                             GetParameters.Request(names=list(names)), timeout, resend_s=5.0)
         return {n: parameter_value_to_python(v) for n, v in zip(names, response.values)}
 
     def close(self) -> None:

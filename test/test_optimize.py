@@ -232,6 +232,7 @@ def arm():
     return systems.get("manipulator")
 
 
+@pytest.mark.slow  # 73-108 s of MJX compile on 2 cores; on a CPU the default backend is MuJoCo C (FD gradient)
 def test_arm_gradient_matches_central_differences(arm):
     """d loss / d u (all 10 box-mapped parameters) vs central differences, rel. err ≤ 1e-4."""
     keys = tuple(sorted(arm.params))

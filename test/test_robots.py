@@ -139,8 +139,8 @@ def _log_volume_loss(arm, n_steps):
     return loss
 
 
-@pytest.mark.slow  # 47 s of MJX forward-mode compile; the reverse-mode gradient of the same sum is checked by
-# test_optimize.py::test_arm_gradient_matches_central_differences in the default suite
+@pytest.mark.slow  # 47 s of MJX forward-mode compile; the MJX gradient of the loss is checked against central
+# differences in test_optimize.py (slow too: on a CPU the default optimiser backend is MuJoCo C)
 def test_arm_forward_sensitivity_of_robustness_sum_is_finite(arm):
     """d(Σ log|det dΦ|)/dθ over 100 steps by forward mode (jvp), wrt masses, lengths and gains.
 
