@@ -166,12 +166,7 @@ class JacobianFn:
         for i in rows:
             robot.load_c(data, states[i])
             data.ctrl[:] = ctrls[i]
-            m_acc, n_acc = np.eye(d), np.zeros((d, nu))
-            for _ in range(robot.substeps):
-                mujoco.mjd_transitionFD(model, data, self.eps, self.centred, a, b, None, None)
-                m_acc, n_acc = a @ m_acc, a @ n_acc + b
-                mujoco.mj_step(model, data)
-            out[i] = m_acc + n_acc @ dctrl[i]
+            out[i] = closed_loop_fd(model, data, robot.substeps, self.eps, self.centred, dctrl[i], a, b)
 
     # -- public ---------------------------------------------------------------
     def device_jacobians(self, states: jax.Array, params) -> jax.Array:
@@ -192,6 +187,21 @@ class JacobianFn:
         else:
             jac = self._fd(states, params)
         return Jacobians(jac, _finite(jac))
+
+
+def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, eps: float, centred: bool,
+                   dctrl: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """dΦ (d, d) of one control period from the state in ``data`` (ctrl set), leaving ``data`` one period on.
+
+    Per substep ``mjd_transitionFD`` gives ``A (d, d)``, ``B (d, nu)`` (written into the scratch
+    ``a``, ``b``), then ``mj_step`` advances; the chain rule composes them, and the held control's
+    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``.
+    """
+    for sub in range(substeps):
+        mujoco.mjd_transitionFD(model, data, eps, centred, a, b, None, None)
+        m_acc, n_acc = (a.copy(), b.copy()) if sub == 0 else (a @ m_acc, a @ n_acc + b)
+        mujoco.mj_step(model, data)
+    return m_acc + n_acc @ dctrl
 
 
 def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto",

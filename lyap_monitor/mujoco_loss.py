@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor.jacobians import has_contacts
+from lyap_monitor.jacobians import closed_loop_fd, has_contacts
 from lyap_monitor.systems.base import ParameterError, System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
 
@@ -200,11 +200,8 @@ class MujocoLoss:
                 model, data = models[j], datas[j]
                 robot.load_c(data, xs[j])
                 data.ctrl[:] = ctrl[j]
-                for sub in range(robot.substeps):
-                    mujoco.mjd_transitionFD(model, data, JACOBIAN_EPS, self.centred, a, b, None, None)
-                    m_acc, n_acc = (a.copy(), b.copy()) if sub == 0 else (a @ m_acc, a @ n_acc + b)
-                    mujoco.mj_step(model, data)
-                jac[j, i % block] = m_acc + n_acc @ dctrl[j]
+                jac[j, i % block] = closed_loop_fd(model, data, robot.substeps, JACOBIAN_EPS, self.centred,
+                                                   dctrl[j], a, b)
                 x = states[j, i]
                 x[:] = xs[j]
                 x[:robot.nq], x[robot.nq:robot.nq + robot.nv] = data.qpos, data.qvel
