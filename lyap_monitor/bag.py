@@ -99,7 +99,7 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
         raise BagError(f"{path}: cannot read recording ({type(exc).__name__}: {exc})") from None
 
 
-def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(backend="fd"),
+def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(),
             joint_topic: str = "/joint_states", odom_topic: str = "/odom") -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 

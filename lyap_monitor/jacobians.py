@@ -9,6 +9,14 @@ never dropped or repaired silently: it is returned as computed, flagged
 
 Backends
 --------
+``"auto"`` (what the monitor and ``lyap bag`` default to)
+    `resolve_backend`: ``"fd"`` for every MuJoCo robot when JAX runs on the
+    CPU, and on an accelerator for models MJX cannot run; ``"mjx"`` otherwise
+    (plain JAX systems, MuJoCo robots on an accelerator).  On a CPU the
+    ``"fd"`` backend compiles almost nothing (a node's start-up in seconds
+    instead of the MJX Jacobian's tracing and compile) and steps every model
+    MuJoCo can (docs/design.md#the-monitors-auto-backend).
+
 ``"mjx"``
     ``jacfwd`` of ``δ ↦ Φ(x ⊕ δ) ⊖ Φ(x)`` (`lyapunov.tangent_jacobian`),
     jit-compiled once per batch size; ``params`` are traced, so new values never
@@ -42,6 +50,7 @@ Backends
 """
 from __future__ import annotations
 
+import functools
 from concurrent.futures import ThreadPoolExecutor
 from typing import Mapping, NamedTuple
 
@@ -52,12 +61,38 @@ import numpy as np
 
 from lyap_monitor import lyapunov, parallel
 from lyap_monitor.systems.base import System
+from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
 
 BACKENDS = ("mjx", "fd")
+BACKEND_CHOICES = ("auto", *BACKENDS)  # what users may ask for; "auto" resolves to one of BACKENDS
 # Finite differences of the "fd" backend.  Forward costs about half of centred
 # and is less accurate per Jacobian, while windowed sums barely differ:
 # docs/bench_monitor_rate.md, "finite differences".
 FD_DIFFERENCES = ("centred", "forward")
+
+
+@functools.cache
+def mjx_unsupported(system: System) -> str:
+    """The feature of the robot's nominal model that MJX does not implement, or ``""`` if MJX can run it.
+
+    Cached per system (hashed by identity): building the MJX model costs up to seconds.
+    """
+    try:
+        system.robot.mjx_model_for(system.params)
+    except MjxUnsupportedError as exc:
+        return exc.feature
+    return ""
+
+
+def resolve_backend(system: System, backend: str) -> str:
+    """``"mjx"`` or ``"fd"`` for ``backend`` in `BACKEND_CHOICES` (see the module docstring for ``"auto"``)."""
+    if backend not in BACKEND_CHOICES:
+        raise ValueError(f"backend must be one of {BACKEND_CHOICES}; got {backend!r}")
+    if backend != "auto":
+        return backend
+    if system.robot is not None and (jax.default_backend() == "cpu" or mjx_unsupported(system)):
+        return "fd"
+    return "mjx"
 
 
 class Jacobians(NamedTuple):
@@ -89,14 +124,13 @@ class JacobianFn:
     """``fn(states (n, state_dim), params) -> Jacobians``; see the module docstring.
 
     Attributes:
-      system, backend, batch (resolved), centred, eps, threads.
+      system, backend and batch (both resolved), centred, eps, threads.
       n_traces: how many times the JAX part was traced (compiled); stays
         constant when only parameter values change.
     """
 
     def __init__(self, system: System, backend: str, batch: str, centred: bool, eps: float, threads: int):
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
+        backend = resolve_backend(system, backend)
         if backend == "fd" and system.robot is None:
             raise ValueError(f"the fd backend needs a MuJoCo robot; {system.name} is a plain system")
         if not (np.isfinite(eps) and eps > 0):
@@ -210,7 +244,7 @@ def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto
 
     Args:
       system: a registered `System` (``"fd"`` needs an MJX robot).
-      backend: ``"mjx"`` or ``"fd"``.
+      backend: ``"auto"``, ``"mjx"`` or ``"fd"`` (`resolve_backend`).
       batch: ``"auto"``, ``"vmap"`` or ``"map"`` (``"mjx"`` only).
       centred: centred (True) or forward (False) differences (``"fd"`` only).
       eps: finite-difference step in tangent units (``"fd"`` only).

@@ -24,8 +24,9 @@ class MonitorSettings:
                              lower=0, upper=10_000_000)
     max_gap_periods: float = setting(1.5, "largest stamp advance accepted without a restart",
                                      unit="periods dt", lower=1.01, upper=1e6)
-    backend: str = setting("mjx", "Jacobian backend (mjx: jitted jacfwd of the MJX step; "
-                           "fd: MuJoCo C finite differences)", choices=jacobians.BACKENDS)
+    backend: str = setting("auto", "Jacobian backend (fd: MuJoCo C finite differences; mjx: jitted "
+                           "jacfwd of the MJX step; auto: fd for MuJoCo robots on a CPU, else mjx)",
+                           choices=jacobians.BACKEND_CHOICES)
     fd_differences: str = setting("centred", "finite differences of the fd backend "
                                   "(forward: about half the cost, less accurate)",
                                   choices=jacobians.FD_DIFFERENCES)

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor.jacobians import closed_loop_fd, has_contacts
+from lyap_monitor.jacobians import closed_loop_fd, has_contacts, mjx_unsupported
 from lyap_monitor.systems.base import ParameterError, System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
 
@@ -87,19 +87,6 @@ def resolve_backend(system: System, backend: str) -> str:
                                       f"{feature}; use backend mujoco (--backend mujoco: MuJoCo C rollouts, "
                                       "which step every model MuJoCo can)")
     return backend
-
-
-@functools.cache
-def mjx_unsupported(system: System) -> str:
-    """The feature of the robot's nominal model that MJX does not implement, or ``""`` if MJX can run it.
-
-    Cached per system (hashed by identity): building the MJX model costs up to seconds.
-    """
-    try:
-        system.robot.mjx_model_for(system.params)
-    except MjxUnsupportedError as exc:
-        return exc.feature
-    return ""
 
 
 def default_threads() -> int:

@@ -3,6 +3,8 @@
 Compile-heavy checks (MJX Jacobians of the contact models beyond the resting
 spider) are marked slow.
 """
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -11,6 +13,9 @@ import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, lyapunov, systems
+from lyap_monitor.systems import closed_loop
+
+MODELS = pathlib.Path(__file__).parent / "models"
 
 
 def _rel(a, b):
@@ -108,6 +113,21 @@ def test_guarded_quaternion_integration_derivative_at_rest():
     w = jnp.array([0.3, -0.2, 0.5])
     np.testing.assert_allclose(jax.jit(mjx_robot.quat_integrate, static_argnums=2)(q, w, h),
                                jax.jit(mjx_math.quat_integrate, static_argnums=2)(q, w, h), atol=1e-15)
+
+
+def test_auto_backend_is_fd_for_robots_on_a_cpu_and_mjx_where_mjx_runs_on_an_accelerator(monkeypatch):
+    """The monitor's default: MuJoCo C FD for robots on a CPU; on an accelerator MJX unless the
+    model needs a feature MJX lacks; plain JAX systems always MJX; explicit choices are kept."""
+    arm, vdp = systems.get("manipulator"), systems.get("vanderpol")
+    implicit = closed_loop.load(MODELS / "arm7_gripper.xml")
+    assert jax.default_backend() == "cpu"
+    assert [jacobians.resolve_backend(s, "auto") for s in (arm, implicit, vdp)] == ["fd", "fd", "mjx"]
+    assert jacobians.make_jacobian_fn(arm, "auto").backend == "fd"
+    assert jacobians.resolve_backend(arm, "mjx") == "mjx" and jacobians.resolve_backend(arm, "fd") == "fd"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert [jacobians.resolve_backend(s, "auto") for s in (arm, implicit, vdp)] == ["mjx", "fd", "mjx"]
+    with pytest.raises(ValueError, match="backend must be one of"):
+        jacobians.resolve_backend(arm, "jax")
 
 
 def test_fd_backend_rejects_plain_systems():

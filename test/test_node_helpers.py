@@ -293,7 +293,7 @@ def test_settings_tables_validate_type_range_choices_and_cross_checks():
     assert MonitorSettings(max_gap_periods=2).max_gap_periods == 2.0  # int accepted for a float, as float
     assert isinstance(MonitorSettings(max_gap_periods=2).max_gap_periods, float)
     for values, fragment in [(dict(window=1), "outside [2, 10000000]"), (dict(hop=2.5), "must be an integer"),
-                             (dict(backend="jax"), "'jax' is not one of ['mjx', 'fd']"),
+                             (dict(backend="jax"), "'jax' is not one of ['auto', 'mjx', 'fd']"),
                              (dict(max_gap_periods=math.nan), "finite"),
                              (dict(window=100, hop=200), "hop 200 must not exceed window 100"),
                              (dict(method=True), "must be a str")]:
@@ -318,7 +318,7 @@ def test_node_tables_declare_every_setting_with_a_typed_value():
                 assert descriptor.integer_range[0].from_value == spec.lower
     d = params.settings_descriptor(*reversed(settings.specs(MonitorSettings)["max_gap_periods"]))
     assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (1.01, 1e6)
-    assert "one of mjx, fd" in settings.specs(MonitorSettings)["backend"][1].text()
+    assert "one of auto, mjx, fd" in settings.specs(MonitorSettings)["backend"][1].text()
 
 
 def test_updated_settings_is_all_or_nothing():

@@ -117,7 +117,7 @@ def test_spectrum_robustness_and_diagnostics(ros):
     vals = values_of(monitor_status(box))
     assert int(vals["windows_computed"]) >= 3
     assert int(vals["samples_received"]) > 0
-    assert vals["backend"] == "mjx"
+    assert vals["backend"] == "fd"  # the default "auto" on a CPU (the demo's test runs the mjx backend)
     assert int(vals["rejected_non_finite"]) == 0 and int(vals["dropped_jacobians"]) == 0
 
 

@@ -41,7 +41,7 @@ def add_parser(sub) -> None:
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
     p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
-    settings.add_arguments(p, MonitorSettings, defaults={"backend": "fd"})
+    settings.add_arguments(p, MonitorSettings)
     p.add_argument("--out", default="bag_out", help="directory for spectrum.csv/.json/.png")
     p.add_argument("--no-figure", action="store_true", help="skip spectrum.png")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")

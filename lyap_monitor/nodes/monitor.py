@@ -228,7 +228,7 @@ class Monitor(Node):
         self._warm_up()
         self.get_logger().info(
             f"ready: robot={self.system.name} d={self.system.tangent_dim} window={s.window} hop={s.hop} "
-            f"backend={s.backend} method={s.method} (compile {time.perf_counter() - start:.1f} s)")
+            f"backend={self._jacobians.backend} method={s.method} (compile {time.perf_counter() - start:.1f} s)")
         self._worker = threading.Thread(target=self._work, name="estimator", daemon=True)
         self._worker.start()
 
@@ -447,7 +447,7 @@ class Monitor(Node):
             "compute_latency_ms": f"{self._compute_ms:.3f}",
             "publish_latency_ms": f"{self._latency_ms:.3f}",
             "backlog_blocks": str(self._queue.qsize()),
-            "backend": self.settings.backend,
+            "backend": self._jacobians.backend,
             "method": self.settings.method,
         }
         return self.board.status(values)
