@@ -5,12 +5,15 @@
 For each model (an MJCF/URDF file ``=`` a controller spec), a short recording
 of its closed loop (MuJoCo C twin, ``--steps`` states as JointState, plus
 Odometry for a floating base) is written as an MCAP bag, then ``lyap bag``
-is run on it ``--repeats`` times as a fresh process with ``--window`` =
-``--hop`` = the whole recording.  Reported, in wall seconds of the fresh
-process: ``python -c "import lyap_monitor"`` alone, and the whole ``lyap
-bag --no-figure`` run (import, model build, reading the bag, the Jacobians
-of its states and the spectrum) — an upper bound on its start-up —, and the
-same with its figure (matplotlib).
+is run on it as a fresh process with ``--window`` = ``--hop`` = the whole
+recording: once with an empty compilation cache (a new temporary
+``LYAP_MONITOR_COMPILE_CACHE``: the first run on a machine), then
+``--repeats`` times with the cache that run filled (every later run).
+Reported, in wall seconds of the fresh process: ``python -c "import
+lyap_monitor"`` alone, and the whole ``lyap bag --no-figure`` run (import,
+model build, reading the bag, the Jacobians of its states and the spectrum)
+— an upper bound on its start-up —, and the same with its figure
+(matplotlib).
 """
 from __future__ import annotations
 
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
     from lyap_monitor.systems import closed_loop
     lyap = str(pathlib.Path(sys.executable).parent / "lyap")
     imports = [timed([sys.executable, "-c", "import lyap_monitor"]) for _ in range(args.repeats)]
-    rows = [f"| `import lyap_monitor` | — | {min(imports):.2f} | {statistics.median(imports):.2f} |"]
+    rows = [f"| `import lyap_monitor` | — | — | {min(imports):.2f} | {statistics.median(imports):.2f} |"]
     with tempfile.TemporaryDirectory() as tmp:
         for entry in args.models:
             model, _, spec = entry.partition("=")
@@ -71,14 +74,18 @@ def main(argv=None) -> int:
                        "--backend", "fd", "--window", str(args.steps), "--hop", str(args.steps),
                        "--transient", "0", "--out", str(pathlib.Path(tmp) / f"{system.name}-out"), "--json"]
             for label, extra in (("", ["--no-figure"]), (" + spectrum.png", [])):
-                times = [timed(command + extra) for _ in range(args.repeats)]
-                rows.append(f"| `lyap bag` {system.name}{label} | {system.tangent_dim} | {min(times):.2f} | "
-                            f"{statistics.median(times):.2f} |")
+                os.environ["LYAP_MONITOR_COMPILE_CACHE"] = tempfile.mkdtemp(dir=tmp)  # empty
+                cold = timed(command + extra)
+                warm = [timed(command + extra) for _ in range(args.repeats)]
+                rows.append(f"| `lyap bag` {system.name}{label} | {system.tangent_dim} | {cold:.2f} | "
+                            f"{min(warm):.2f} | {statistics.median(warm):.2f} |")
                 print(rows[-1], flush=True)
     load = os.getloadavg()[0]
     text = (f"`bench/bag_startup.py {' '.join(argv or sys.argv[1:])}` — {args.steps}-state recordings, "
-            f"{args.repeats} fresh processes each; load average at the end {load:.1f} on {os.cpu_count()} cores.\n\n"
-            "| run | d | min [s] | median [s] |\n|---|---|---|---|\n" + "\n".join(rows) + "\n")
+            f"one fresh process with an empty compilation cache, then {args.repeats} with the filled cache; "
+            f"load average at the end {load:.1f} on {os.cpu_count()} cores.\n\n"
+            "| run | d | empty cache [s] | filled cache min [s] | filled cache median [s] |\n"
+            "|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
     print(text)
     if args.out:
         pathlib.Path(args.out).write_text("# `lyap bag` start-up on users' models (fd backend)\n\n" + text)

@@ -7,6 +7,7 @@ program (same shapes, same jax/jaxlib, same XLA flags).  `default_dir` is
 ``$LYAP_MONITOR_COMPILE_CACHE`` if set, else ``$ROS_HOME/lyap_monitor/jax_cache``
 if ``ROS_HOME`` is set, else ``$XDG_CACHE_HOME/lyap_monitor/jax`` (default
 ``~/.cache/lyap_monitor/jax``).  An empty path turns the persistent cache off.
+The nodes and the ``lyap`` command share that directory.
 
 `CompileCounter` counts traces and XLA compiles in this process (the
 optimizer's diagnostics show them, so a test can check that a call after
@@ -23,6 +24,9 @@ from jax import monitoring
 
 ENV = "LYAP_MONITOR_COMPILE_CACHE"
 MIN_COMPILE_S = 0.2  # smaller programs compile about as fast as they load
+# The lyap command caches every program: its ~20 small estimator and controller programs
+# together took ~3 s per run to compile (docs/bench_bag_startup.md).
+CLI_MIN_COMPILE_S = 0.0
 _TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
@@ -38,8 +42,10 @@ def default_dir() -> str:
     return str(pathlib.Path(base) / "lyap_monitor" / "jax")
 
 
-def configure(path: str) -> None:
+def configure(path: str, min_compile_s: float = MIN_COMPILE_S) -> None:
     """Use ``path`` as JAX's persistent compilation cache ("" = none); call before the first compile.
+
+    Programs that compiled in less than ``min_compile_s`` seconds are not written.
 
     Raises:
       OSError: if the directory cannot be created.
@@ -50,7 +56,7 @@ def configure(path: str) -> None:
     pathlib.Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
 
 
 class CompileCounter:

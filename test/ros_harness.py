@@ -33,8 +33,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 
 BIN = pathlib.Path(sys.executable).parent
-COMPILE_CACHE = tempfile.mkdtemp(prefix="lyap-test-jax-cache-")
-os.environ["LYAP_MONITOR_COMPILE_CACHE"] = COMPILE_CACHE
+# test/conftest.py sets it for the session; a script importing this module alone gets its own
+COMPILE_CACHE = os.environ.setdefault("LYAP_MONITOR_COMPILE_CACHE", tempfile.mkdtemp(prefix="lyap-test-jax-cache-"))
 
 
 def private_domain(seed: int | None = None) -> int:

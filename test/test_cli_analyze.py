@@ -19,6 +19,28 @@ def _run_main(capsys, argv):
     return code, captured.out, captured.err
 
 
+def test_the_command_keeps_its_compiled_programs_in_the_cache_directory(tmp_path):
+    """A run fills ``$LYAP_MONITOR_COMPILE_CACHE``; a second run loads from it and gives the same
+    numbers; a directory that cannot be made costs only the cache (one warning line)."""
+    def analyze(cache):
+        env = {**os.environ, "LYAP_MONITOR_COMPILE_CACHE": str(cache)}
+        proc = subprocess.run(LYAP + ["analyze", "vanderpol", "--steps", "200", "--json"],
+                              capture_output=True, text=True, env=env, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
+    cache = tmp_path / "cache"
+    first, _ = analyze(cache)
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries  # every program is kept (no minimum compile time for the command)
+    second, _ = analyze(cache)
+    assert second["exponents"] == first["exponents"]
+    assert sorted(p.name for p in cache.iterdir()) == entries  # nothing new to compile
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    third, err = analyze(blocker / "cache")
+    assert third["exponents"] == first["exponents"] and "warning: no compilation cache" in err
+
+
 def test_analyze_manipulator_fd_json_subprocess():
     """The real entry point; the nominal arm's L_λ over 2 s is -21.24 1/s (same as the MJX QR test)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"}

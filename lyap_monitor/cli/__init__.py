@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _use_compile_cache()
     try:
         from lyap_monitor import parallel
         parallel.initialize_distributed()  # multi-host runs: see README "Several GPUs and hosts"
@@ -40,6 +41,17 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"lyap {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _use_compile_cache() -> None:
+    """JAX's persistent compilation cache in `compile_cache.default_dir` (``$LYAP_MONITOR_COMPILE_CACHE``;
+    ``""`` turns it off), so that a second run loads its programs; a directory that cannot be
+    created only costs the cache (one line on stderr)."""
+    from lyap_monitor import compile_cache
+    try:
+        compile_cache.configure(compile_cache.default_dir(), min_compile_s=compile_cache.CLI_MIN_COMPILE_S)
+    except OSError as exc:
+        print(f"lyap: warning: no compilation cache ({exc})", file=sys.stderr)
 
 
 if __name__ == "__main__":
