@@ -45,8 +45,8 @@ Backends
     controller's value at the period's start.  Each period starts from a
     zero solver warm start, like ``System.step``.  A Python loop over states,
     split into ``threads`` contiguous chunks run on that many threads (MuJoCo
-    releases the GIL; one ``mujoco.MjData`` per chunk; speed-up measured in
-    docs/bench_monitor_rate.md).
+    releases the GIL; the threads and one ``mujoco.MjData`` per thread are
+    kept across calls; speed-up measured in docs/bench_monitor_rate.md).
 """
 from __future__ import annotations
 
@@ -144,6 +144,8 @@ class JacobianFn:
         self._mjx_batched = jax.jit(self._mjx_batch)
         self._ctrl_terms = jax.jit(self._controller_terms)
         self._fd_models: dict[bytes, mujoco.MjModel] = {}
+        self._fd_datas: tuple[mujoco.MjModel | None, list[mujoco.MjData]] = (None, [])  # one per thread
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None  # kept: a start costs ms
 
     # -- MJX ------------------------------------------------------------------
     def _single(self, x, params):
@@ -175,25 +177,31 @@ class JacobianFn:
             self._fd_models = {key: robot.mj_model_for(params)}  # keep the latest only
         return self._fd_models[key]
 
+    def _fd_data(self, model: mujoco.MjModel) -> list[mujoco.MjData]:
+        """One scratch ``MjData`` per thread for ``model``, kept across calls (an allocation costs ~1.5 ms)."""
+        if self._fd_datas[0] is not model:
+            self._fd_datas = (model, [mujoco.MjData(model) for _ in range(self.threads)])
+        return self._fd_datas[1]
+
     def _fd(self, states: np.ndarray, params) -> np.ndarray:
         model = self._fd_model(params)
+        datas = self._fd_data(model)
         d = self.system.tangent_dim
         out = np.empty((states.shape[0], d, d))
         ctrls, dctrl = (np.asarray(arr) for arr in
                         self._ctrl_terms(jnp.asarray(states), _as_jax_params(params)))
         chunks = [c for c in np.array_split(np.arange(states.shape[0]), self.threads) if c.size]
         if len(chunks) == 1:
-            self._fd_rows(model, states, ctrls, dctrl, chunks[0], out)
+            self._fd_rows(model, datas[0], states, ctrls, dctrl, chunks[0], out)
         else:
-            with ThreadPoolExecutor(len(chunks)) as pool:
-                for done in [pool.submit(self._fd_rows, model, states, ctrls, dctrl, c, out) for c in chunks]:
-                    done.result()
+            for done in [self._pool.submit(self._fd_rows, model, data, states, ctrls, dctrl, c, out)
+                         for c, data in zip(chunks, datas)]:
+                done.result()
         return out
 
-    def _fd_rows(self, model, states, ctrls, dctrl, rows, out) -> None:
-        """Write the FD Jacobians of ``states[rows]`` into ``out[rows]`` (one MjData of its own)."""
+    def _fd_rows(self, model, data, states, ctrls, dctrl, rows, out) -> None:
+        """Write the FD Jacobians of ``states[rows]`` into ``out[rows]``, with ``data`` as scratch."""
         robot = self.system.robot
-        data = mujoco.MjData(model)
         d, nu = self.system.tangent_dim, robot.nu
         a = np.zeros((d, d))
         b = np.zeros((d, nu))
