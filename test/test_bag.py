@@ -160,7 +160,9 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
     simulator = None
     try:
         monitor.wait_for_log("ready", 300.0)
-        simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
+        # a quarter of real time: at load 7 a 1 kHz stream lost messages in this process's recorder
+        # (the stamps are simulation time, so the windows are the same)
+        simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco", rate_hz=250.0))
         probe.wait_for(lambda: len(spectra) >= 2, 120.0, "live windows")
         # the simulator's reset sends the stamps back: the monitor starts a new run while this
         # recorder is certainly matched, so the recording holds that run from its first state
@@ -204,9 +206,9 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
     by_stamp = {int(s): (g, e) for s, g, e in zip(offline.stamps_ns, offline.generations, offline.exponents)}
     compared = 0
     for stamp, _, exps in live:
-        gen, offline_exps = by_stamp[stamp]
-        if gen != 0:  # the recorder lost a message the monitor had: the runs differ from there on
-            break
+        if by_stamp.get(stamp, (1,))[0] != 0:  # the recording lost a message the monitor had:
+            break                               # the offline run restarted, its windows moved
+        offline_exps = by_stamp[stamp][1]
         np.testing.assert_allclose(offline_exps, exps, rtol=0, atol=1e-9)
         compared += 1
     print(f"\nlive vs offline: {compared} windows agree to 1e-9 (max |diff| "
