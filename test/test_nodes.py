@@ -350,10 +350,10 @@ def test_perturb_blow_up_and_reset(ros):
     probe.wait_for(simulator_error, 10.0, "simulator ERROR diagnostics")
     assert "non-finite" in [s for m in list(box["diagnostics"]) for s in m.status
                             if s.name == "simulator: manipulator"][-1].message
-    n = len(box["robustness"])
     time.sleep(0.5)
+    # (not the monitor's output: at load 7 it still published the windows of blocks queued before the stop)
     stopped = probe.listen(JointState, "/joint_states", 1.0, qos_profile_sensor_data)
-    assert stopped == [] and len(box["robustness"]) <= n + 1, "no stepping while in error"
+    assert stopped == [], "no stepping while in error"
     assert all(r.successful for r in probe.set_parameters("simulator", {"m": [0.5, 0.5], "Kd": [5.0, 5.0]}))
     assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
     msgs = probe.sample(JointState, "/joint_states", 20, 10.0, qos_profile_sensor_data)
