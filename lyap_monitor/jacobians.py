@@ -145,7 +145,8 @@ class JacobianFn:
         self._ctrl_terms = jax.jit(self._controller_terms)
         self._fd_models: dict[bytes, mujoco.MjModel] = {}
         self._fd_datas: tuple[mujoco.MjModel | None, list[mujoco.MjData]] = (None, [])  # one per thread
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None  # kept: a start costs ms
+        # kept across calls: a thread start costs ms here
+        self._pool = ThreadPoolExecutor(self.threads) if backend == "fd" and self.threads > 1 else None
 
     # -- MJX ------------------------------------------------------------------
     def _single(self, x, params):
