@@ -1,7 +1,7 @@
 """Tangent-space Jacobians: MJX autodiff vs MuJoCo C finite differences (issue 3).
 
-Compile-heavy checks (MJX Jacobians of the contact models beyond the resting
-spider) are marked slow.
+Compile-heavy checks (MJX Jacobians of the contact models, the resting
+spider included) are marked slow.
 """
 import pathlib
 
@@ -145,6 +145,7 @@ def test_contact_model_fd_jacobian_is_square(name, nv):
     assert np.isfinite(logdet)  # no spurious zero singular value from the quaternion
 
 
+@pytest.mark.slow  # 57 s of MJX compile on 2 cores (quiet); the monitor's CPU default is fd
 def test_resting_spider_mjx_equals_fd():
     """At |ω| = 0 exactly MJX's own quaternion autodiff is wrong; our step guards it
     (docs/design.md#free-joint-at-rest)."""

@@ -253,6 +253,7 @@ def test_arm_gradient_matches_central_differences(arm):
             assert abs(g - fd) <= 1e-4 * max(abs(g), 1e-3), (key, j, g, fd)
 
 
+@pytest.mark.slow  # 110 s of MJX compile on 2 cores (quiet); the CPU default is MuJoCo C (test_optimize_mujoco.py)
 def test_arm_short_codesign_improves_and_stays_feasible(arm):
     result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON,
                           n_starts=2, gradient="forward")

@@ -211,8 +211,8 @@ class Viewer:
     def sim_now(self) -> float:
         """The simulator's latest ``/clock`` [s] since the first full window's end.
 
-        Read after an action's service call returned, it is at or after the
-        step where the action took effect.
+        Read just before an action's service call, it is at or before the
+        step where the action takes effect.
         """
         deadline = time.monotonic() + 1.0
         while True:
@@ -399,8 +399,11 @@ class Story:
     def run(self, stages: list[Stage]) -> None:
         for stage in stages:
             if stage.act is not None:
+                # the stage begins when its action is asked for: read after the answer, a slow
+                # answer left windows that already held changed states in the previous stage
+                begun = self.viewer.sim_now()
                 text = stage.act()
-                event = demo_figure.Event(self.viewer.sim_now(), stage.name, text)
+                event = demo_figure.Event(begun, stage.name, text)
                 self.viewer.begin_stage(stage.name, event.t)
                 self.record.events.append(event)
                 print(f"[{event.t:6.1f} s] >>> {text}", flush=True)
