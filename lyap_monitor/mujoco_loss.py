@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from lyap_monitor import jacobians
 from lyap_monitor.jacobians import closed_loop_fd, has_contacts, mjx_unsupported
 from lyap_monitor.systems.base import ParameterError, System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
@@ -61,9 +62,10 @@ _DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
 def resolve_backend(system: System, backend: str) -> str:
     """``"mjx"`` or ``"mujoco"`` for ``system``.
 
-    ``"auto"`` picks MuJoCo C for every MuJoCo robot when JAX runs on the CPU,
-    and on an accelerator for models MJX cannot run (implicit integrator,
-    collision pairs or cone settings MJX lacks), else MJX.  On a CPU the C
+    ``"auto"`` is the monitor's rule (`lyap_monitor.jacobians.resolve_backend`):
+    MuJoCo C for every MuJoCo robot when JAX runs on the CPU, and on an
+    accelerator for models MJX cannot run (implicit integrator, collision pairs
+    or cone settings MJX lacks), else MJX.  On a CPU the C
     path compiles nothing and reaches the MJX path's result in less time for
     the iteration counts of the tasks (docs/design.md#auto-backend-on-a-cpu);
     on an accelerator MJX batches the rollouts.
@@ -75,9 +77,7 @@ def resolve_backend(system: System, backend: str) -> str:
     if backend not in BACKENDS:
         raise ParameterError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     if backend == "auto":
-        if system.robot is not None and (jax.default_backend() == "cpu" or mjx_unsupported(system)):
-            return "mujoco"
-        return "mjx"
+        return "mujoco" if jacobians.resolve_backend(system, "auto") == "fd" else "mjx"
     if backend == "mujoco" and system.robot is None:
         raise ParameterError(f"the mujoco backend needs a MuJoCo robot; {system.name} is a plain JAX system")
     if backend == "mjx" and system.robot is not None:
