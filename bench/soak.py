@@ -87,7 +87,7 @@ def run(args) -> dict:
     probe = Probe("soak")
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
     counter = StampCounter(system.dt)
-    probe.node.create_subscription(JointState, "/joint_states", counter, qos_profile_sensor_data)
+    probe.subscribe(JointState, "/joint_states", counter, qos_profile_sensor_data)
     samples, pushes, push_failures = [], 0, 0
     try:
         for p in (sim, mon):

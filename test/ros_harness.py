@@ -10,7 +10,12 @@
   launch file does (docs/design.md#shutdown-signals-and-os_exit), collecting its log.
 * `Probe` is a test-side node in an isolated ``rclpy.Context`` spun by a
   background executor, with blocking helpers for topics, services and
-  parameters.
+  parameters.  Its subscriptions and clients are created and destroyed only
+  between two turns of the executor: rclpy's executor builds its wait set from
+  the node's entity lists without a lock, and an entity destroyed from another
+  thread meanwhile raises ``InvalidHandle`` in the spinning thread, which then
+  ends and the probe hears nothing more (seen in fresh-clone suites: every
+  later test of the module failed on "no answer").
 """
 from __future__ import annotations
 
@@ -114,10 +119,17 @@ class Probe:
         self.node = Node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self._thread.start()
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the message boxes
+        self._entities = threading.Lock()  # held for one executor turn, or one create/destroy
+        self._closing = threading.Event()
         self._subscriptions: list = []
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._closing.is_set() and self.context.ok():
+            with self._entities:
+                self.executor.spin_once(timeout_sec=0.02)
 
     def collect(self, msg_type, topic: str, qos=10) -> list:
         """Subscribe; returns the list that incoming messages are appended to."""
@@ -126,8 +138,35 @@ class Probe:
         def on_msg(msg):
             with self._lock:
                 box.append(msg)
-        self._subscriptions.append(self.node.create_subscription(msg_type, topic, on_msg, qos))
+        self._subscriptions.append(self.subscribe(msg_type, topic, on_msg, qos))
         return box
+
+    def subscribe(self, msg_type, topic: str, callback: Callable, qos=10):
+        """A subscription of the probe node (created between executor turns)."""
+        with self._entities:
+            return self.node.create_subscription(msg_type, topic, callback, qos)
+
+    def publisher(self, msg_type, topic: str, qos=10):
+        """A publisher of the probe node (created between executor turns)."""
+        with self._entities:
+            return self.node.create_publisher(msg_type, topic, qos)
+
+    def client(self, srv_type, name: str):
+        """A service client of the probe node (created between executor turns)."""
+        with self._entities:
+            return self.node.create_client(srv_type, name)
+
+    def destroy(self, entity) -> None:
+        """Destroy a publisher or client of the probe node between executor turns."""
+        with self._entities:
+            if entity in self.node.publishers:
+                self.node.destroy_publisher(entity)
+            else:
+                self.node.destroy_client(entity)
+
+    def _unsubscribe_last(self) -> None:
+        with self._entities:
+            self.node.destroy_subscription(self._subscriptions.pop())
 
     def sample(self, msg_type, topic: str, count: int, timeout: float, qos=10) -> list:
         """Subscribe until ``count`` messages arrived, then unsubscribe; returns them."""
@@ -135,14 +174,14 @@ class Probe:
         try:
             self.wait_for(lambda: len(box) >= count, timeout, f"{count} messages on {topic}")
         finally:
-            self.node.destroy_subscription(self._subscriptions.pop())
+            self._unsubscribe_last()
         return list(box)
 
     def listen(self, msg_type, topic: str, seconds: float, qos=10) -> list:
         """Messages on ``topic`` during the next ``seconds`` (subscribes, then unsubscribes)."""
         box = self.collect(msg_type, topic, qos)
         time.sleep(seconds)
-        self.node.destroy_subscription(self._subscriptions.pop())
+        self._unsubscribe_last()
         return list(box)
 
     @staticmethod
@@ -164,7 +203,7 @@ class Probe:
         client's reader, although ``wait_for_service`` already succeeded (seen
         under load: no answer from a freshly started node's ``get_parameters``).
         """
-        client = self.node.create_client(srv_type, name)
+        client = self.client(srv_type, name)
         try:
             start = time.monotonic()
             if not client.wait_for_service(timeout_sec=timeout):
@@ -180,7 +219,7 @@ class Probe:
                     if resend_s is None or time.monotonic() - start >= timeout:
                         raise TimeoutError(f"no answer from {name} within {timeout} s") from None
         finally:
-            self.node.destroy_client(client)
+            self.destroy(client)
 
     def set_parameters(self, node_name: str, values: dict, timeout: float = 30.0):
         """``SetParameters`` on ``node_name``; returns the list of results."""
@@ -200,7 +239,8 @@ class Probe:
         return {n: parameter_value_to_python(v) for n, v in zip(names, response.values)}
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5.0)
+        self._closing.set()
         self._thread.join(timeout=5.0)
+        self.executor.shutdown(timeout_sec=5.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)

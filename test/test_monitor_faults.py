@@ -47,8 +47,8 @@ class Rig:
         self.probe = Probe()
         self.diagnostics = self.probe.collect(DiagnosticArray, "/diagnostics")
         self.spectra = self.probe.collect(Float64MultiArray, "/monitor/spectrum")
-        self.pub = self.probe.node.create_publisher(JointState, "/joint_states", 1000)
-        self.odom = self.probe.node.create_publisher(Odometry, "/odom", 1000)
+        self.pub = self.probe.publisher(JointState, "/joint_states", 1000)
+        self.odom = self.probe.publisher(Odometry, "/odom", 1000)
         self.k = 0  # next stamp, in steps
         self.dt_ns = int(round(self.system.dt * 1e9))
 

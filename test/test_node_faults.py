@@ -329,7 +329,7 @@ def compiled():
 @pytest.mark.slow
 def test_optimize_twice_concurrently(compiled):
     fake, _ = compiled
-    client = fake.probe.node.create_client(Trigger, "/optimizer/optimize")
+    client = fake.probe.client(Trigger, "/optimizer/optimize")
     assert client.wait_for_service(timeout_sec=10.0)
     first = client.call_async(Trigger.Request())
     time.sleep(0.5)
@@ -339,7 +339,7 @@ def test_optimize_twice_concurrently(compiled):
     report = json.loads(first.result().message)
     assert first.result().success and report["status"] == "applied", report
     assert {k: fake.values()[k] for k in GAINS} == report["params"]
-    fake.probe.node.destroy_client(client)
+    fake.probe.destroy(client)
 
 
 @pytest.mark.slow

@@ -136,7 +136,7 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
     probe, _, box = ros
     probe.wait_for(lambda: monitor_status(box) is not None, 10.0, "monitor diagnostics")
     before = values_of(monitor_status(box))
-    pub = probe.node.create_publisher(JointState, "/joint_states", 10)
+    pub = probe.publisher(JointState, "/joint_states", 10)
     bad = {
         "names": JointState(name=["q1", "elbow"], position=[0.0, 0.0], velocity=[0.0, 0.0]),
         "length": JointState(name=list(JOINTS), position=[0.0], velocity=[0.0, 0.0]),
@@ -172,7 +172,7 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
         probe.wait_for(lambda: increased_by(base, 3), 10.0, "rejections counted")
     except TimeoutError:
         pytest.fail(f"rejection counters {base} -> {values_of(monitor_status(box))}")
-    probe.node.destroy_publisher(pub)
+    probe.destroy(pub)
     # the window is unaffected: still OK and still publishing
     n = len(box["spectrum"])
     probe.wait_for(lambda: len(box["spectrum"]) > n + 2, 10.0, "spectra after rejections")
@@ -278,7 +278,7 @@ def test_optimize_applies_better_gains(ros):
     before_gains = probe.get_parameters("simulator", GAINS)
     before = float(np.median([r.data for r in list(box["robustness"])[-5:]]))
     start = time.monotonic()
-    client = probe.node.create_client(Trigger, "/optimizer/optimize")
+    client = probe.client(Trigger, "/optimizer/optimize")
     assert client.wait_for_service(timeout_sec=10.0)
     first = client.call_async(Trigger.Request())
     time.sleep(0.3)

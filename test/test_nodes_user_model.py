@@ -136,7 +136,7 @@ def test_urdf_arm_from_robot_description_topic(tmp_path):
     private_domain()
     probe = Probe()
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    description = probe.node.create_publisher(String, "/robot_description", qos)
+    description = probe.publisher(String, "/robot_description", qos)
     description.publish(String(data=(MODELS / "urdf_arm6.urdf").read_text()))
     stamps = probe.collect(Header, "/monitor/window_stamp")
     robustness = probe.collect(Float64, "/monitor/robustness")
