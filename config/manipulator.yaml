@@ -6,7 +6,7 @@
 /**/simulator:
   ros__parameters:
     robot: manipulator
-    backend: mjx          # or mujoco (MuJoCo C, same dynamics)
+    backend: auto         # MuJoCo C on a CPU (ready in seconds), MJX on a GPU; or mjx | mujoco
     realtime: true
     rate_hz: 1000.0       # = 1/dt: real time
     perturb_scale: 0.5    # rad/s, std. dev. of a ~/perturb push

@@ -7,7 +7,10 @@ rollout has unresolved steps (``aux["n_unresolved"] > 0``; see
 nothing is applied, Adam's state is kept, and the step scale ``s`` is halved
 for the next proposal (it returns to 1 after an accepted step).  The best
 accepted point is returned.  The starting point is checked by the same rule:
-if it fails, nothing is proposed.
+if it fails, nothing is proposed.  Nothing steps from the last proposal, so its
+gradient is never used: given ``value``, it is evaluated by ``value`` alone (a
+finite-difference gradient saves all but one of its 2K + 1 loss evaluations)
+and judged by its loss and resolution.
 """
 from __future__ import annotations
 
@@ -22,15 +25,17 @@ def _finite_tree(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(leaf)))) for leaf in jax.tree_util.tree_leaves(tree))
 
 
-def _grad_norm(grad) -> float:
+def _grad_norm(grad) -> float | None:
+    if grad is None:
+        return None
     return float(np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in jax.tree_util.tree_leaves(grad))))
 
 
 def _rejection_reason(loss, aux: dict, grad) -> str | None:
-    """Why a point cannot be used (``None`` if it can): non-finite loss or gradient, unresolved steps."""
+    """Why a point cannot be used (``None`` if it can): non-finite loss or gradient (if any), unresolved steps."""
     if not np.isfinite(float(loss)):
         return "loss not finite"
-    if not _finite_tree(grad):
+    if grad is not None and not _finite_tree(grad):
         return "gradient not finite"
     n_unresolved = int(aux.get("n_unresolved", 0))
     if n_unresolved > 0:
@@ -59,7 +64,8 @@ class Descent(NamedTuple):
 
 def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
             callback: Callable[[dict], None] | None = None,
-            should_stop: Callable[[], bool] | None = None, describe: Callable | None = None) -> Descent:
+            should_stop: Callable[[], bool] | None = None, describe: Callable | None = None,
+            value: Callable | None = None) -> Descent:
     """Adam on ``objective(u) -> (loss, aux, grad)`` with rejection of invalid steps (module docstring).
 
     ``aux`` holds ``cost``, ``robustness`` and optionally ``n_unresolved``.
@@ -74,6 +80,9 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
       callback: called with each history entry as it is made.
       should_stop: polled before each proposal; ``True`` ends the loop early.
       describe: ``(u, loss, aux) -> dict`` of extra history fields (params).
+      value: optional ``value(u) -> (loss, aux)``, the objective without its
+        gradient, for the last proposal (its history entry has
+        ``grad_norm: None``); default: ``objective`` there too.
 
     Returns:
       A `Descent`.
@@ -106,7 +115,10 @@ def descend(objective: Callable, u0, *, iterations: int, learning_rate: float,
             break
         updates, new_state = optimizer.update(grad, opt_state, u)
         proposal = optax.apply_updates(u, jax.tree_util.tree_map(lambda d: scale * d, updates))
-        p_loss, p_aux, p_grad = objective(proposal)
+        if value is not None and iteration == int(iterations):
+            (p_loss, p_aux), p_grad = value(proposal), None
+        else:
+            p_loss, p_aux, p_grad = objective(proposal)
         problem = _rejection_reason(p_loss, p_aux, p_grad)
         accepted = problem is None
         record(iteration, proposal, p_loss, p_aux, p_grad, accepted,

@@ -277,16 +277,28 @@ def make_objective(loss: MujocoLoss, params: Mapping[str, np.ndarray], from_unco
         flat = np.asarray(flat)
         k = flat.shape[0]
         shifts = step * np.concatenate([np.zeros((1, k)), np.eye(k), -np.eye(k)])
-        thetas = []
-        for delta in shifts:
-            theta = from_unconstrained(unravel(jnp.asarray(flat + delta)))
-            thetas.append({**params, **{key: np.asarray(v, dtype=np.float64) for key, v in theta.items()}})
-        results = loss(thetas)
+        results = loss([_full_params(params, from_unconstrained(unravel(jnp.asarray(flat + delta))))
+                        for delta in shifts])
         losses = np.array([r[0] for r in results])
         grad = {key: np.asarray(v) for key, v in
                 unravel(jnp.asarray((losses[1:k + 1] - losses[k + 1:]) / (2 * step))).items()}
         return losses[0], results[0][1], grad
     return objective
+
+
+def make_value(loss: MujocoLoss, params: Mapping[str, np.ndarray], from_unconstrained):
+    """``value(u) -> (loss, aux)`` for `optimize.descend`'s last proposal: one parameter set, no gradient.
+
+    Equals the first two outputs of `make_objective`'s ``objective(u)``.
+    """
+    def value(u):
+        theta = from_unconstrained({k: jnp.asarray(v) for k, v in u.items()})
+        return loss([_full_params(params, theta)])[0]
+    return value
+
+
+def _full_params(params: Mapping[str, np.ndarray], theta: Mapping) -> dict[str, np.ndarray]:
+    return {**params, **{key: np.asarray(v, dtype=np.float64) for key, v in theta.items()}}
 
 
 def simulate(system: System, params: Mapping[str, np.ndarray], x0, n_steps: int) -> np.ndarray:

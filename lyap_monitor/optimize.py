@@ -134,7 +134,8 @@ class OptimizationResult:
       nominal: the starting parameters.
       optimized: the best accepted parameters seen (may equal ``nominal``).
       history: one dict per iteration (0 = nominal): ``iteration, loss, cost,
-        robustness, robustness_per_step, grad_norm, accepted, reason, params``.
+        robustness, robustness_per_step, grad_norm, accepted, reason, params``
+        (``grad_norm`` is ``None`` for a last proposal evaluated without its gradient).
       status: ``"improved"``, ``"no_improvement"`` or ``"failed: <reason>"``.
     """
 
@@ -384,8 +385,9 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
             raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
         c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
                                         min_log_modulus=MIN_LOG_MODULUS)
-        objective = mujoco_loss.make_objective(c_loss, params, functools.partial(from_unconstrained, system),
-                                               mujoco_loss.fd_step(task))
+        to_theta = functools.partial(from_unconstrained, system)
+        objective = mujoco_loss.make_objective(c_loss, params, to_theta, mujoco_loss.fd_step(task))
+        value = mujoco_loss.make_value(c_loss, params, to_theta)
     else:
         fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
         _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient)
@@ -395,8 +397,9 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
             # Adam's state and proposals, and each new input sharding traces and compiles again.
             loss, aux, grad = value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
             return loss, aux, jax.tree_util.tree_map(np.asarray, grad)
+        value = None  # the value-and-gradient program serves the last proposal too: no second compile
     if wrap_objective is not None:
-        objective = wrap_objective(objective)
+        objective, value = wrap_objective(objective), None
 
     def full_params(u):
         theta = from_unconstrained(system, {k: jnp.asarray(v) for k, v in u.items()})
@@ -409,7 +412,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     u0 = {k: jnp.asarray(v) for k, v in to_unconstrained(system, params, keys).items()}
     outcome = descend(
         objective, u0, iterations=iterations, learning_rate=learning_rate,
-        callback=callback, should_stop=should_stop, describe=describe)
+        callback=callback, should_stop=should_stop, describe=describe, value=value)
     nominal = _evaluation(system, params, outcome.start_loss, outcome.start_aux)
     if outcome.failure:
         return OptimizationResult(nominal, nominal, outcome.history, f"failed: {outcome.failure}")

@@ -245,6 +245,22 @@ def test_simulator_step_takes_new_params_without_recompiling():
     assert not np.allclose(np.asarray(x1), np.asarray(x2))
 
 
+def test_simulator_auto_backend_steps_what_the_monitors_auto_differentiates(monkeypatch):
+    """``auto``: MuJoCo C on a CPU; on an accelerator MJX, unless the model needs a feature MJX lacks."""
+    import jax
+    from lyap_monitor.nodes.simulator import SimulatorSettings, resolve_backend
+    from lyap_monitor.systems import closed_loop
+    arm = systems.get("manipulator")
+    implicit = closed_loop.load(pathlib.Path(__file__).parent / "models" / "arm7_gripper.xml")
+    assert SimulatorSettings().backend == "auto"
+    assert [resolve_backend(s, "auto") for s in (arm, implicit)] == ["mujoco", "mujoco"]
+    assert resolve_backend(arm, "mjx") == "mjx" and resolve_backend(arm, "mujoco") == "mujoco"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert [resolve_backend(s, "auto") for s in (arm, implicit)] == ["mjx", "mujoco"]
+    with pytest.raises(systems.ParameterError, match="backend must be one of auto, mjx, mujoco; got 'jax'"):
+        resolve_backend(arm, "jax")
+
+
 @pytest.mark.parametrize("robot", systems.robot_names())
 def test_config_files_parse_as_ros_params_files(robot):
     """config/<robot>.yaml is accepted by rcl's --params-file parser for all three nodes."""

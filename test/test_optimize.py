@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flags)
-from lyap_monitor import box_map
+from lyap_monitor import box_map, descent
 from lyap_monitor import optimize as opt
 from lyap_monitor import systems
 from lyap_monitor.cli import main as lyap_main
@@ -168,6 +168,30 @@ def test_non_finite_step_is_rejected_and_not_applied(osc, what):
     for key in ("omega", "zeta"):
         np.testing.assert_allclose(u[2][key] - u[0][key], 0.5 * (u[1][key] - u[0][key]), rtol=1e-7)
     assert np.isfinite(result.optimized.loss) and result.status == "improved"
+
+
+def test_descend_evaluates_the_last_proposal_by_value_alone():
+    """On f(u) = |u - 1|²: the objective serves the nominal point and all proposals but the last, which
+    ``value`` evaluates (no gradient: grad_norm None); a non-finite ``value`` loss rejects it."""
+    calls = {"objective": 0, "value": 0}
+
+    def objective(u):
+        calls["objective"] += 1
+        r = u["x"] - 1.0
+        return float(np.sum(r ** 2)), {"cost": float(np.sum(r ** 2)), "robustness": 0.0}, {"x": 2.0 * r}
+
+    def value(u):
+        calls["value"] += 1
+        return objective(u)[:2]
+
+    out = descent.descend(objective, {"x": np.zeros(2)}, iterations=4, learning_rate=0.1, value=value)
+    assert calls == {"objective": 4 + 1, "value": 1}  # value's own objective call included
+    assert [h["grad_norm"] is None for h in out.history] == [False, False, False, False, True]
+    assert all(h["accepted"] for h in out.history) and out.best_loss < out.start_loss
+
+    nan_value = lambda u: (float("nan"), {"cost": float("nan"), "robustness": 0.0})  # noqa: E731
+    out = descent.descend(objective, {"x": np.zeros(2)}, iterations=2, learning_rate=0.1, value=nan_value)
+    assert [h["reason"] for h in out.history] == ["nominal", "accepted", "rejected: loss not finite"]
 
 
 def test_non_finite_nominal_fails_cleanly(osc):

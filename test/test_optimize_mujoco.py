@@ -112,6 +112,37 @@ def test_backend_choice():
         mujoco_loss.resolve_backend(arm, "gpu")
 
 
+def test_the_last_proposal_is_evaluated_by_its_loss_alone(arm):
+    """`make_value` is `make_objective` without the gradient; a C run evaluates its last proposal by it.
+
+    With 2 iterations: the nominal point and iteration 1 need gradients (Adam steps from them), the
+    last proposal only its loss, so its entry has no gradient norm, and re-evaluating the last
+    point with the gradient gives the same loss and aux.
+    """
+    keys = ("Kd", "Kp")
+    x0s = opt.initial_states(arm, 2, seed=0)
+    c_loss = _c_loss(arm, 50, x0s, threads=2)
+    to_theta = lambda v: opt.from_unconstrained(arm, v)  # noqa: E731
+    params = {k: np.asarray(v) for k, v in arm.params.items()}
+    objective = mujoco_loss.make_objective(c_loss, params, to_theta, mujoco_loss.fd_step(arm.task))
+    value = mujoco_loss.make_value(c_loss, params, to_theta)
+    u = {k: jnp.asarray(v) + 0.1 for k, v in opt.to_unconstrained(arm, params, keys).items()}
+    full_loss, full_aux, grad = objective(u)
+    loss, aux = value(u)
+    assert set(grad) == set(keys)
+    assert loss == pytest.approx(full_loss, rel=1e-12)
+    assert aux["cost"] == pytest.approx(full_aux["cost"], rel=1e-12)
+    assert aux["robustness"] == pytest.approx(full_aux["robustness"], rel=1e-12)
+
+    result = opt.optimize(arm, iterations=2, learning_rate=0.1, horizon_steps=50, n_starts=2, keys=keys,
+                          backend="mujoco", threads=2)
+    h = result.history
+    assert [e["grad_norm"] is None for e in h] == [False, False, True]
+    assert all(e["accepted"] for e in h)
+    last = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, {**params, **h[-1]["params"]}, keys).items()}
+    assert objective(last)[0] == pytest.approx(h[-1]["loss"], rel=1e-9)
+
+
 def test_arm_short_codesign_on_c_improves(arm):
     result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON, n_starts=2,
                           backend="mujoco", threads=2)

@@ -55,7 +55,8 @@ outside ``/``): OK, or WARN while the last call failed; message and value
 
 Topic ``~/progress`` (std_msgs/String): one JSON object per iteration with
 ``iteration, loss, cost, robustness [1/s], robustness_per_step, grad_norm,
-accepted, reason, params``.
+accepted, reason, params`` (``grad_norm`` null for a last proposal evaluated
+without its gradient).
 
 Parameters: `robot_source.ModelSettings` (read-only), `OptimizerSettings`
 (iterations, horizon_s [s], learning_rate, robustness_weight [s] (negative =

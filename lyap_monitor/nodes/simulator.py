@@ -11,8 +11,8 @@ Parameters
 robot_description, robot_description_topic, robot_description_wait_s: the
 user's own robot, read-only; its name is then the
 default of ``robot``), `SimulatorSettings`: robot (read-only), backend (read-only: ``mjx``, the
-jitted ``System.step`` the monitor differentiates, or ``mujoco``,
-``RobotInfo.step_c``, same dynamics), rate_hz (default 1/dt), realtime,
+jitted ``System.step``, ``mujoco``, ``RobotInfo.step_c``, same dynamics, or
+``auto``: `resolve_backend`), rate_hz (default 1/dt), realtime,
 perturb_scale (standard deviation of a ``~/perturb`` push on every velocity
 entry: rad/s for hinges, m/s and rad/s for a free base); ``initial_state``
 (read-only, ``state_dim`` values, default the robot's ``x0``);
@@ -65,13 +65,27 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from lyap_monitor import message_fields, systems
+from lyap_monitor import jacobians, message_fields, systems
 from lyap_monitor.nodes import params, robot_source, shutdown
 from lyap_monitor.nodes.status import status_name
 from lyap_monitor.settings import check, setting
 
 DEFAULT_ROBOT = "manipulator"
-BACKENDS = ("mjx", "mujoco")
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+def resolve_backend(system: systems.System, backend: str) -> str:
+    """``"mjx"`` or ``"mujoco"``; ``"auto"`` steps what the monitor's ``auto`` differentiates.
+
+    That is MuJoCo C where the monitor's ``auto`` is its MuJoCo C ``fd``
+    backend (every robot on a CPU, models MJX cannot run everywhere), else MJX
+    (docs/design.md#the-simulators-auto-backend).
+    """
+    if backend not in BACKENDS:
+        raise systems.ParameterError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
+    if backend != "auto":
+        return backend
+    return "mujoco" if jacobians.resolve_backend(system, "auto") == "fd" else "mjx"
 
 
 def make_mjx_stepper(system: systems.System):
@@ -85,11 +99,15 @@ class _CModel:
 
     def __init__(self, system: systems.System):
         self._robot = system.robot
+        self._theta = None
         self._hw = None
         self.model = None
         self.data = None
 
     def at(self, theta) -> "_CModel":
+        if theta is self._theta:  # the stepping loop keeps one θ object until an update
+            return self
+        self._theta = theta
         hw = tuple(np.asarray(theta[k]).tobytes() for k in self._robot.hardware_keys)
         if hw != self._hw:
             self.model = self._robot.mj_model_for(theta)
@@ -117,8 +135,9 @@ class SimulatorSettings:
 
     robot: str = setting(DEFAULT_ROBOT, f"robot to simulate: one of {', '.join(systems.robot_names())}, "
                          "or (the default with a model) the model's name")
-    backend: str = setting("mjx", "stepping backend (mjx: the jitted System.step the monitor differentiates; "
-                           "mujoco: MuJoCo C, same dynamics)", choices=BACKENDS)
+    backend: str = setting("auto", "stepping backend (mjx: the jitted System.step; mujoco: MuJoCo C, same "
+                           "dynamics; auto: mujoco where the monitor's auto is MuJoCo C, i.e. on a CPU, "
+                           "else mjx)", choices=BACKENDS)
     rate_hz: float = setting(1000.0, "steps per wall-clock second when realtime (default 1/dt: real time)",
                              unit="Hz", lower=1e-3, upper=1e6, read_only=False)
     realtime: bool = setting(True, "pace to rate_hz (true) or step as fast as possible (false)",
@@ -160,7 +179,7 @@ class Simulator(Node):
         self.theta = params.declare_robot_params(self, self.system)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        backend = self.settings.backend
+        backend = resolve_backend(self.system, self.settings.backend)
         self._step = make_mjx_stepper(self.system) if backend == "mjx" else _MujocoStepper(self.system)
         self._backend = backend
         self._efforts = _CModel(self.system)
@@ -202,10 +221,11 @@ class Simulator(Node):
                 f"initial_state must be {self.system.state_dim} finite values; got {params.show(values)}")
         return values
 
-    def _theta_for_backend(self, theta):
-        if self._backend == "mjx":
-            return {k: jnp.asarray(v) for k, v in theta.items()}
-        return theta
+    @staticmethod
+    def _theta_for_backend(theta):
+        """θ as JAX arrays, once per update: both steppers call the jitted controller with it each step
+        (numpy arguments would be converted at every call: 0.2 ms a step for the quadruped's nine)."""
+        return {k: jnp.asarray(v) for k, v in theta.items()}
 
     def set_parameters_atomically(self, parameter_list) -> SetParametersResult:
         """rclpy's batch update, with every rejection logged and counted.
