@@ -61,7 +61,7 @@ import numpy as np
 
 from lyap_monitor import lyapunov, parallel
 from lyap_monitor.systems.base import System
-from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
+from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, clear_divergence, diverged
 
 BACKENDS = ("mjx", "fd")
 BACKEND_CHOICES = ("auto", *BACKENDS)  # what users may ask for; "auto" resolves to one of BACKENDS
@@ -238,12 +238,16 @@ def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, ep
 
     Per substep ``mjd_transitionFD`` gives ``A (d, d)``, ``B (d, nu)`` (written into the scratch
     ``a``, ``b``), then ``mj_step`` advances; the chain rule composes them, and the held control's
-    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``.
+    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``.  All NaN where MuJoCo
+    flagged a diverging state meanwhile (`mjx_robot.diverged`: it auto-reset the data to qpos0).
     """
+    clear_divergence(data)
     for sub in range(substeps):
         mujoco.mjd_transitionFD(model, data, eps, centred, a, b, None, None)
         m_acc, n_acc = (a.copy(), b.copy()) if sub == 0 else (a @ m_acc, a @ n_acc + b)
         mujoco.mj_step(model, data)
+    if diverged(data):
+        return np.full_like(m_acc, np.nan)
     return m_acc + n_acc @ dctrl
 
 

@@ -49,14 +49,12 @@ import numpy as np
 from lyap_monitor import jacobians
 from lyap_monitor.jacobians import closed_loop_fd, has_contacts, mjx_unsupported
 from lyap_monitor.systems.base import ParameterError, System
-from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
+from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, diverged
 
 BACKENDS = ("auto", "mjx", "mujoco")
 EXACT_FD_STEP = 1e-4  # central-difference step in u for tasks with an exact (AD) MJX gradient
 JACOBIAN_EPS = 1e-6   # mjd_transitionFD step, tangent units
 JACOBIAN_BLOCK_ENTRIES = 2**22  # Jacobian entries held at once by MujocoLoss.rollouts (32 MB)
-_DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-             mujoco.mjtWarning.mjWARN_BADQACC)
 
 
 def resolve_backend(system: System, backend: str) -> str:
@@ -223,7 +221,7 @@ class MujocoLoss:
         finally:
             if pool is not None:
                 pool.shutdown()
-        failed = np.array([any(data.warning[w].number > 0 for w in _DIVERGED) for data in datas])
+        failed = np.array([diverged(data) for data in datas])
         failed |= ~np.all(np.isfinite(states), axis=(1, 2)) | ~np.all(np.isfinite(logdets), axis=1)
         return states, logdets, unresolved, failed
 

@@ -130,6 +130,17 @@ def test_auto_backend_is_fd_for_robots_on_a_cpu_and_mjx_where_mjx_runs_on_an_acc
         jacobians.resolve_backend(arm, "jax")
 
 
+def test_fd_jacobian_of_a_state_mujoco_resets_is_not_finite():
+    """MuJoCo C auto-resets a data with a bad qvel (|v| > 1e10) to qpos0 and steps on: that Jacobian
+    would be the rest pose's, so it is flagged non-finite; the next finite state is unaffected."""
+    arm = systems.get("manipulator")
+    states = np.array([[0.3, -0.2, 1e11, 0.0], [0.3, -0.2, 0.5, 0.1]])
+    fn = jacobians.make_jacobian_fn(arm, "fd")
+    res = fn(states, arm.params)
+    assert res.finite.tolist() == [False, True]
+    np.testing.assert_array_equal(res.jacobians[1], fn(states[1:], arm.params).jacobians[0])
+
+
 def test_fd_backend_rejects_plain_systems():
     with pytest.raises(ValueError, match="plain system"):
         jacobians.make_jacobian_fn(systems.get("vanderpol"), "fd")

@@ -261,6 +261,19 @@ def test_simulator_auto_backend_steps_what_the_monitors_auto_differentiates(monk
         resolve_backend(arm, "jax")
 
 
+def test_simulator_c_stepper_reports_divergence_instead_of_mujocos_reset():
+    """A state MuJoCo C would reset to qpos0 (bad qvel) steps to NaN, which stops the simulator with ERROR."""
+    import jax.numpy as jnp
+    from lyap_monitor.nodes.simulator import _MujocoStepper
+    arm = systems.get("manipulator")
+    stepper = _MujocoStepper(arm)
+    theta = {k: jnp.asarray(v) for k, v in arm.params.items()}
+    x_bad, _ = stepper(np.array([0.3, -0.2, 1e11, 0.0]), theta)
+    assert np.isnan(x_bad).all()
+    x_ok, _ = stepper(np.array([0.3, -0.2, 0.5, 0.1]), theta)  # the counters are cleared per step
+    assert np.isfinite(x_ok).all()
+
+
 @pytest.mark.parametrize("robot", systems.robot_names())
 def test_config_files_parse_as_ros_params_files(robot):
     """config/<robot>.yaml is accepted by rcl's --params-file parser for all three nodes."""

@@ -69,6 +69,7 @@ from lyap_monitor import jacobians, message_fields, systems
 from lyap_monitor.nodes import params, robot_source, shutdown
 from lyap_monitor.nodes.status import status_name
 from lyap_monitor.settings import check, setting
+from lyap_monitor.systems.mjx_robot import clear_divergence, diverged
 
 DEFAULT_ROBOT = "manipulator"
 BACKENDS = ("auto", "mjx", "mujoco")
@@ -124,8 +125,12 @@ class _MujocoStepper:
         self._c = _CModel(system)
 
     def __call__(self, x, theta):
+        """Non-finite ``x_next`` where MuJoCo flagged divergence (it would have reset to qpos0 and gone on)."""
         c = self._c.at(theta)
+        clear_divergence(c.data)
         x_next = self._robot.step_c(c.model, c.data, x, theta)
+        if diverged(c.data):
+            x_next = np.full_like(x_next, np.nan)
         return x_next, c.data.ctrl.copy()
 
 

@@ -250,6 +250,23 @@ def put_mjx_model(mj_model: mujoco.MjModel, name: str):
             "use backend fd (MuJoCo C, which steps every model MuJoCo can)", str(exc)) from None
 
 
+# MuJoCo C's divergence warnings: on any of them mj_step resets the data to qpos0 (auto-reset) and
+# goes on, so a diverging C rollout would continue from the model's rest pose with finite states.
+DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                       mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+def clear_divergence(mj_data: mujoco.MjData) -> None:
+    """Zero the counters of `DIVERGENCE_WARNINGS` in ``mj_data`` (before the steps `diverged` judges)."""
+    for w in DIVERGENCE_WARNINGS:
+        mj_data.warning[w].number = 0
+
+
+def diverged(mj_data: mujoco.MjData) -> bool:
+    """Whether MuJoCo C flagged a bad qpos, qvel or qacc (and auto-reset) since the counters were cleared."""
+    return any(mj_data.warning[w].number > 0 for w in DIVERGENCE_WARNINGS)
+
+
 @dataclasses.dataclass(frozen=True)
 class RobotInfo:
     """Robot-specific extras stored in ``System.robot``.
