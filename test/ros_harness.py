@@ -3,8 +3,9 @@
 * Every node started from here uses one fresh JAX persistent compilation
   cache directory per test session (``LYAP_MONITOR_COMPILE_CACHE``), never
   the user's: the first node of a kind compiles, later ones load.
-* `private_domain` picks a ``ROS_DOMAIN_ID`` in 1–101 for this test process
-  and sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` so runs stay isolated.
+* `private_domain` claims a ``ROS_DOMAIN_ID`` in 1–101 that no other test
+  process on the machine holds, and sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+  so runs stay isolated.
 * `NodeProcess` starts a node executable as its own process group
   (``start_new_session=True``) and stops it by signalling the group, as a
   launch file does (docs/design.md#shutdown-signals-and-os_exit), collecting its log.
@@ -19,6 +20,7 @@
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import pathlib
 import random
@@ -42,13 +44,30 @@ BIN = pathlib.Path(sys.executable).parent
 COMPILE_CACHE = os.environ.setdefault("LYAP_MONITOR_COMPILE_CACHE", tempfile.mkdtemp(prefix="lyap-test-jax-cache-"))
 
 
+_claimed_domains: list = []  # open, locked files: each claimed domain stays this process's until it exits
+
+
 def private_domain(seed: int | None = None) -> int:
-    """Choose a ROS domain in 1–101 and configure this process's environment for it."""
+    """Claim a ROS domain in 1–101 for this process and configure its environment for it.
+
+    A domain is claimed by an exclusive ``flock`` on a file in the temp
+    directory, held until the process exits, so two test processes on one
+    machine (two suites side by side) never share a domain: a shared one let
+    each suite's monitor count the other's JointStates.
+    """
     rng = random.Random(seed if seed is not None else os.getpid() * 1000 + time.time_ns() % 1000)
-    domain = rng.randint(1, 101)
-    os.environ["ROS_DOMAIN_ID"] = str(domain)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    return domain
+    for domain in rng.sample(range(1, 102), 101):
+        lock = open(os.path.join(tempfile.gettempdir(), f"lyap-monitor-ros-domain-{domain}.lock"), "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        _claimed_domains.append(lock)
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        return domain
+    raise RuntimeError("every ROS domain 1-101 is claimed by another test process")
 
 
 class NodeProcess:
