@@ -113,7 +113,9 @@ def has_contacts(system: System) -> bool:
 
 
 def _as_jax_params(params: Mapping) -> dict:
-    return {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
+    """float64 JAX arrays of ``params``; host values are converted by numpy and put (no XLA program)."""
+    return {k: v if isinstance(v, jax.Array) and v.dtype == jnp.float64 else jax.device_put(np.asarray(v, np.float64))
+            for k, v in params.items()}
 
 
 def _finite(jacobians: np.ndarray) -> np.ndarray:
@@ -142,7 +144,7 @@ class JacobianFn:
         self.centred, self.eps, self.threads = bool(centred), float(eps), int(threads)
         self.n_traces = 0
         self._mjx_batched = jax.jit(self._mjx_batch)
-        self._ctrl_terms = jax.jit(self._controller_terms)
+        self._ctrl_terms = jax.jit(self._controller_terms, compiler_options=lyapunov.SMALL_PROGRAM_OPTIONS)
         self._fd_models: dict[bytes, mujoco.MjModel] = {}
         self._fd_datas: tuple[mujoco.MjModel | None, list[mujoco.MjData]] = (None, [])  # one per thread
         # kept across calls: a thread start costs ms here
@@ -190,7 +192,7 @@ class JacobianFn:
         d = self.system.tangent_dim
         out = np.empty((states.shape[0], d, d))
         ctrls, dctrl = (np.asarray(arr) for arr in
-                        self._ctrl_terms(jnp.asarray(states), _as_jax_params(params)))
+                        self._ctrl_terms(jax.device_put(states), _as_jax_params(params)))
         chunks = [c for c in np.array_split(np.arange(states.shape[0]), self.threads) if c.size]
         if len(chunks) == 1:
             self._fd_rows(model, datas[0], states, ctrls, dctrl, chunks[0], out)

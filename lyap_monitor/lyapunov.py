@@ -36,6 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 
 METHODS = ("qr", "svd")
+# XLA options for the small programs that sit beside MuJoCo C (the streaming estimator, the fd
+# backend's controller derivative): XLA:CPU's legacy emitters compile them in about half the time
+# of its MLIR fusion emitters at the same or 12 % more run time (docs/design.md#small-programs-compile-options).
+SMALL_PROGRAM_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 class Spectrum(NamedTuple):
@@ -75,7 +79,7 @@ def _check_jacobians(jacobians, dt: float) -> jax.Array:
 
 def _check_basis(basis, d: int) -> jax.Array:
     if basis is None:
-        return jnp.eye(d)
+        return jax.device_put(np.eye(d))  # built by numpy and put: no XLA program to compile
     basis = jnp.asarray(basis, dtype=jnp.float64)
     if basis.shape != (d, d):
         raise ValueError(f"basis must have shape ({d}, {d}); got {tuple(basis.shape)}")
@@ -443,14 +447,15 @@ def stream_init(d: int, window: int, basis=None) -> StreamState:
     """Empty estimator for ``d``-dimensional tangent maps and windows of ``window`` steps."""
     if int(d) < 1 or int(window) < 1:
         raise ValueError(f"need d >= 1 and window >= 1; got d={d}, window={window}")
-    zeros_i = jnp.zeros((), dtype=jnp.int64)
+    d, window = int(d), int(window)
+    zeros = lambda *shape, dtype=np.float64: jax.device_put(np.zeros(shape, dtype))  # noqa: E731 (no XLA program)
     return StreamState(
-        basis=_check_basis(basis, int(d)),
-        ring=jnp.zeros((int(window), int(d))),
-        ring_valid=jnp.zeros(int(window), dtype=bool),
-        ring_pos=zeros_i, total=jnp.zeros(int(d)), n_used=zeros_i, n_dropped=zeros_i,
-        block=jnp.zeros(int(d)), block_n=zeros_i, block_steps=zeros_i, n_blocks=zeros_i,
-        block_mean=jnp.zeros(int(d) + 1), block_m2=jnp.zeros(int(d) + 1),
+        basis=_check_basis(basis, d),
+        ring=zeros(window, d), ring_valid=zeros(window, dtype=bool),
+        ring_pos=zeros(dtype=np.int64), total=zeros(d), n_used=zeros(dtype=np.int64),
+        n_dropped=zeros(dtype=np.int64), block=zeros(d), block_n=zeros(dtype=np.int64),
+        block_steps=zeros(dtype=np.int64), n_blocks=zeros(dtype=np.int64),
+        block_mean=zeros(d + 1), block_m2=zeros(d + 1),
     )
 
 
@@ -490,7 +495,7 @@ def _stream_step(state: StreamState, jacobian: jax.Array, method: str) -> Stream
     )
 
 
-@functools.partial(jax.jit, static_argnames="method")
+@functools.partial(jax.jit, static_argnames="method", compiler_options=SMALL_PROGRAM_OPTIONS)
 def _stream_scan(state: StreamState, jacobians: jax.Array, method: str) -> StreamState:
     return jax.lax.scan(lambda s, j: (_stream_step(s, j, method), None), state, jacobians)[0]
 

@@ -248,17 +248,21 @@ def test_simulator_step_takes_new_params_without_recompiling():
 def test_simulator_auto_backend_steps_what_the_monitors_auto_differentiates(monkeypatch):
     """``auto``: MuJoCo C on a CPU; on an accelerator MJX, unless the model needs a feature MJX lacks."""
     import jax
-    from lyap_monitor.nodes.simulator import SimulatorSettings, resolve_backend
+    from lyap_monitor.mujoco_loss import resolve_backend  # the simulator's choice, as the optimiser's
+    from lyap_monitor.nodes.simulator import BACKENDS, SimulatorSettings
     from lyap_monitor.systems import closed_loop
+    from lyap_monitor.systems.mjx_robot import MjxUnsupportedError
     arm = systems.get("manipulator")
     implicit = closed_loop.load(pathlib.Path(__file__).parent / "models" / "arm7_gripper.xml")
-    assert SimulatorSettings().backend == "auto"
+    assert SimulatorSettings().backend == "auto" and BACKENDS == ("auto", "mjx", "mujoco")
     assert [resolve_backend(s, "auto") for s in (arm, implicit)] == ["mujoco", "mujoco"]
     assert resolve_backend(arm, "mjx") == "mjx" and resolve_backend(arm, "mujoco") == "mujoco"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert [resolve_backend(s, "auto") for s in (arm, implicit)] == ["mjx", "mujoco"]
     with pytest.raises(systems.ParameterError, match="backend must be one of auto, mjx, mujoco; got 'jax'"):
         resolve_backend(arm, "jax")
+    with pytest.raises(MjxUnsupportedError, match="the mjx backend cannot run model"):
+        resolve_backend(implicit, "mjx")  # one line at the simulator's start, not MJX's traceback
 
 
 def test_simulator_c_stepper_reports_divergence_instead_of_mujocos_reset():

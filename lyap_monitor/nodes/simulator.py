@@ -12,7 +12,7 @@ robot_description, robot_description_topic, robot_description_wait_s: the
 user's own robot, read-only; its name is then the
 default of ``robot``), `SimulatorSettings`: robot (read-only), backend (read-only: ``mjx``, the
 jitted ``System.step``, ``mujoco``, ``RobotInfo.step_c``, same dynamics, or
-``auto``: `resolve_backend`), rate_hz (default 1/dt), realtime,
+``auto``: `lyap_monitor.mujoco_loss.resolve_backend`, the monitor's rule), rate_hz (default 1/dt), realtime,
 perturb_scale (standard deviation of a ``~/perturb`` push on every velocity
 entry: rad/s for hinges, m/s and rad/s for a free base); ``initial_state``
 (read-only, ``state_dim`` values, default the robot's ``x0``);
@@ -65,28 +65,14 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from lyap_monitor import jacobians, message_fields, systems
+from lyap_monitor import message_fields, mujoco_loss, systems
 from lyap_monitor.nodes import params, robot_source, shutdown
 from lyap_monitor.nodes.status import status_name
 from lyap_monitor.settings import check, setting
 from lyap_monitor.systems.mjx_robot import clear_divergence, diverged
 
 DEFAULT_ROBOT = "manipulator"
-BACKENDS = ("auto", "mjx", "mujoco")
-
-
-def resolve_backend(system: systems.System, backend: str) -> str:
-    """``"mjx"`` or ``"mujoco"``; ``"auto"`` steps what the monitor's ``auto`` differentiates.
-
-    That is MuJoCo C where the monitor's ``auto`` is its MuJoCo C ``fd``
-    backend (every robot on a CPU, models MJX cannot run everywhere), else MJX
-    (docs/design.md#the-simulators-auto-backend).
-    """
-    if backend not in BACKENDS:
-        raise systems.ParameterError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
-    if backend != "auto":
-        return backend
-    return "mujoco" if jacobians.resolve_backend(system, "auto") == "fd" else "mjx"
+BACKENDS = mujoco_loss.BACKENDS  # auto | mjx | mujoco: the optimiser's choice, by the same rule
 
 
 def make_mjx_stepper(system: systems.System):
@@ -184,7 +170,8 @@ class Simulator(Node):
         self.theta = params.declare_robot_params(self, self.system)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        backend = resolve_backend(self.system, self.settings.backend)
+        # auto: step what the monitor's auto differentiates (docs/design.md#the-simulators-auto-backend)
+        backend = mujoco_loss.resolve_backend(self.system, self.settings.backend)
         self._step = make_mjx_stepper(self.system) if backend == "mjx" else _MujocoStepper(self.system)
         self._backend = backend
         self._efforts = _CModel(self.system)
