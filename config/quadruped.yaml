@@ -29,6 +29,7 @@
     iterations: 10
     horizon_s: 2.0
     learning_rate: 0.05
+    gradient_differences: forward  # K + 1 = 10 rollouts per gradient instead of 19 (docs/design.md#forward-difference-gradients)
     simulator_node: simulator
     timeout_s: 10.0
     warm_up_robot: ""

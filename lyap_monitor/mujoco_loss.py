@@ -24,7 +24,10 @@ starts, but computed without XLA programs of the rollout:
   smoothing step ``Task.fd_step`` for tasks whose MJX gradient is ``"fd"``
   (the quadruped: the same smoothed gradient as the MJX path) and
   ``EXACT_FD_STEP`` otherwise (a close approximation of the exact gradient);
-* the ``(2K + 1) · S`` rollouts of one gradient (K box-mapped parameters, S
+  or, with ``differences="forward"``, ``(loss(u + h e_k) − loss(u)) / h``:
+  K + 1 instead of 2K + 1 loss evaluations, the gradient of the same
+  h-smoothed loss taken half a step on (docs/design.md#forward-difference-gradients);
+* the ``(2K + 1) · S`` (or ``(K + 1) · S``) rollouts of one gradient (K box-mapped parameters, S
   starts) advance in lockstep: one batched controller call per step for all
   of them, their C work split over ``threads`` threads (MuJoCo releases the
   GIL in ``mj_step`` and ``mjd_transitionFD``).
@@ -53,6 +56,7 @@ from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, diverged
 
 BACKENDS = ("auto", "mjx", "mujoco")
 EXACT_FD_STEP = 1e-4  # central-difference step in u for tasks with an exact (AD) MJX gradient
+GRADIENT_DIFFERENCES = ("central", "forward")  # finite-difference gradients in u: 2K + 1 or K + 1 losses
 JACOBIAN_EPS = 1e-6   # mjd_transitionFD step, tangent units
 JACOBIAN_BLOCK_ENTRIES = 2**22  # Jacobian entries held at once by MujocoLoss.rollouts (32 MB)
 
@@ -263,23 +267,44 @@ def fd_step(task) -> float:
     return task.fd_step if task.gradient == "fd" else EXACT_FD_STEP
 
 
-def make_objective(loss: MujocoLoss, params: Mapping[str, np.ndarray], from_unconstrained, step: float):
-    """``objective(u) -> (loss, aux, grad)`` for `optimize.descend`: central differences in ``u``.
+def fd_shifts(k: int, step: float, differences: str) -> np.ndarray:
+    """The points ``u + shift`` of a finite-difference gradient in ``k`` variables, ``(2k + 1 | k + 1, k)``.
+
+    Row 0 is ``u`` itself; then ``+step·e_i``, and for ``"central"`` ``−step·e_i``.
+    """
+    if differences not in GRADIENT_DIFFERENCES:
+        raise ParameterError(f"gradient differences must be one of {', '.join(GRADIENT_DIFFERENCES)}; "
+                             f"got {differences!r}")
+    rows = [np.zeros((1, k)), np.eye(k)] + ([-np.eye(k)] if differences == "central" else [])
+    return step * np.concatenate(rows)
+
+
+def fd_gradient(losses: np.ndarray, step: float, differences: str) -> np.ndarray:
+    """``(k,)`` gradient from the losses at `fd_shifts`' points (the same ``step`` and ``differences``)."""
+    k = (losses.shape[0] - 1) // (2 if differences == "central" else 1)
+    if differences == "central":
+        return (losses[1:k + 1] - losses[k + 1:]) / (2 * step)
+    return (losses[1:] - losses[0]) / step
+
+
+def make_objective(loss: MujocoLoss, params: Mapping[str, np.ndarray], from_unconstrained, step: float,
+                   differences: str = "central"):
+    """``objective(u) -> (loss, aux, grad)`` for `optimize.descend`: finite differences in ``u``.
 
     ``params``: all parameters (numpy); ``u`` holds the optimised keys only;
     ``from_unconstrained(u)`` maps them to θ.  One call evaluates ``2K + 1``
-    parameter sets (K = number of scalar entries of ``u``) in one `MujocoLoss` call.
+    (``"central"``) or ``K + 1`` (``"forward"``) parameter sets (K = number of
+    scalar entries of ``u``) in one `MujocoLoss` call (`fd_shifts`).
     """
     def objective(u):
         flat, unravel = jax.flatten_util.ravel_pytree({k: jnp.asarray(v) for k, v in u.items()})
         flat = np.asarray(flat)
-        k = flat.shape[0]
-        shifts = step * np.concatenate([np.zeros((1, k)), np.eye(k), -np.eye(k)])
+        shifts = fd_shifts(flat.shape[0], step, differences)
         results = loss([_full_params(params, from_unconstrained(unravel(jnp.asarray(flat + delta))))
                         for delta in shifts])
         losses = np.array([r[0] for r in results])
         grad = {key: np.asarray(v) for key, v in
-                unravel(jnp.asarray((losses[1:k + 1] - losses[k + 1:]) / (2 * step))).items()}
+                unravel(jnp.asarray(fd_gradient(losses, step, differences))).items()}
         return losses[0], results[0][1], grad
     return objective
 

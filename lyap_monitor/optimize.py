@@ -40,7 +40,9 @@ Gradients
   step ``Task.fd_step``: the gradient of the loss averaged over that
   interval, a smoothed gradient, for contact-rich rollouts whose exact
   gradient is useless (docs/design.md#smoothed-gradients-over-contact).  The
-  2K+1 rollouts of one iteration run as one batch.
+  2K+1 rollouts of one iteration run as one batch; ``gradient_differences=
+  "forward"`` takes ``(loss(u + h e_k) − loss(u)) / h`` instead, K+1 rollouts
+  (both backends; docs/design.md#forward-difference-gradients).
 
 For tasks with ``check_resolution`` a step is *unresolved* when an eigenvalue
 μ of ``dΦ`` has ``log|μ| < MIN_LOG_MODULUS`` or ``Re μ ≤ 0``; `descend`
@@ -202,7 +204,8 @@ def _merge(fixed, theta):
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradient: str):
+def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradient: str,
+              differences: str = "central"):
     """Jitted ``value(params, x0s, w)`` and ``value_and_grad(u, fixed, x0s, w)``.
 
     Cached per system object (`System` hashes by identity; the cache keeps it alive).
@@ -229,12 +232,11 @@ def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradien
     elif gradient == "fd":
         def value_and_grad(u, fixed, x0s, weight):
             flat, unravel = jax.flatten_util.ravel_pytree(u)
-            k = flat.shape[0]
-            shifts = task.fd_step * jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), -jnp.eye(k)])
+            shifts = jnp.asarray(mujoco_loss.fd_shifts(flat.shape[0], task.fd_step, differences))
             one = lambda d: loss_u(unravel(flat + d), fixed, x0s, weight)  # noqa: E731
             # not sharded: the loss already shards its starts (shard_map does not nest over one axis)
             losses, auxs = parallel.vmap_or_map(one, shifts, task.batch)
-            grad = unravel((losses[1:k + 1] - losses[k + 1:]) / (2 * task.fd_step))
+            grad = unravel(mujoco_loss.fd_gradient(losses, task.fd_step, differences))
             return losses[0], jax.tree_util.tree_map(lambda a: a[0], auxs), grad
     else:
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}; got {gradient!r}")
@@ -336,7 +338,8 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              callback: Callable[[dict], None] | None = None,
              should_stop: Callable[[], bool] | None = None, gradient: str | None = None,
              wrap_objective: Callable[[Callable], Callable] | None = None, backend: str = "auto",
-             threads: int | None = None, centred: bool | None = None) -> OptimizationResult:
+             threads: int | None = None, centred: bool | None = None,
+             gradient_differences: str = "central") -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
 
     Args:
@@ -363,6 +366,10 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
       threads: rollouts at once on the mujoco backend (default: all cores).
       centred: the mujoco backend's dΦ by centred (True) or forward (False)
         differences (default: forward for contact robots, centred otherwise).
+      gradient_differences: a finite-difference gradient's ``"central"``
+        (2K + 1 losses) or ``"forward"`` (K + 1) differences in ``u``: the
+        mujoco backend's, and the MJX path's ``"fd"`` gradient; an autodiff
+        gradient takes ``"central"`` only (it has no differences).
 
     Returns:
       An `OptimizationResult`; ``optimized`` is the best accepted point.
@@ -380,17 +387,24 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
     if gradient in ("reverse", "forward") and backend == "auto":
         backend = "mjx"  # an autodiff gradient asked for: the MJX path
-    if mujoco_loss.resolve_backend(system, backend) == "mujoco":
+    mujoco_loss.fd_shifts(1, 1.0, gradient_differences)  # ParameterError for an unknown name
+    c_path = mujoco_loss.resolve_backend(system, backend) == "mujoco"
+    if gradient_differences != "central" and not c_path and (gradient or task.gradient) != "fd":
+        raise ParameterError(f"gradient_differences={gradient_differences!r} needs a finite-difference gradient "
+                             f"(backend mujoco, or a task with gradient 'fd'); {system.name}'s MJX gradient is "
+                             f"{gradient or task.gradient!r}")
+    if c_path:
         if gradient not in (None, "fd"):
             raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
         c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
                                         min_log_modulus=MIN_LOG_MODULUS)
         to_theta = functools.partial(from_unconstrained, system)
-        objective = mujoco_loss.make_objective(c_loss, params, to_theta, mujoco_loss.fd_step(task))
+        objective = mujoco_loss.make_objective(c_loss, params, to_theta, mujoco_loss.fd_step(task),
+                                               gradient_differences)
         value = mujoco_loss.make_value(c_loss, params, to_theta)
     else:
         fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
-        _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient)
+        _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient, gradient_differences)
 
         def objective(u):
             # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into

@@ -143,6 +143,43 @@ def test_the_last_proposal_is_evaluated_by_its_loss_alone(arm):
     assert objective(last)[0] == pytest.approx(h[-1]["loss"], rel=1e-9)
 
 
+def test_forward_difference_gradient_uses_k_plus_one_losses(arm):
+    """``"forward"``: one loss call of K + 1 sets; g_k = (loss(u + h e_k) − loss(u)) / h, each loss
+    re-evaluated alone; it approximates the central gradient to O(h) (h = 1e-4, relative 1e-2 here)."""
+    keys = ("Kd", "Kp")
+    c_loss = _c_loss(arm, 50, opt.initial_states(arm, 1), threads=2)
+    sizes = []
+    counted = lambda params_list: sizes.append(len(params_list)) or c_loss(params_list)  # noqa: E731
+    to_theta = lambda v: opt.from_unconstrained(arm, v)  # noqa: E731
+    params = {k: np.asarray(v) for k, v in arm.params.items()}
+    step = mujoco_loss.fd_step(arm.task)
+    forward = mujoco_loss.make_objective(counted, params, to_theta, step, "forward")
+    central = mujoco_loss.make_objective(counted, params, to_theta, step)
+    value = mujoco_loss.make_value(c_loss, params, to_theta)
+    u = {k: jnp.asarray(v) + 0.1 for k, v in opt.to_unconstrained(arm, params, keys).items()}
+    loss, _, grad = forward(u)
+    k = sum(np.size(v) for v in u.values())
+    assert sizes == [k + 1]
+    assert loss == pytest.approx(value(u)[0], rel=1e-12)
+    for key in keys:
+        for i in range(np.size(u[key])):
+            shifted = {**u, key: u[key].at[i].add(step) if np.ndim(u[key]) else u[key] + step}
+            expected = (value(shifted)[0] - loss) / step
+            assert np.ravel(grad[key])[i] == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    _, _, g_central = central(u)
+    assert sizes[-1] == 2 * k + 1
+    for key in keys:
+        np.testing.assert_allclose(grad[key], g_central[key], rtol=1e-2, atol=1e-6)
+    with pytest.raises(systems.ParameterError, match="gradient differences must be one of central, forward"):
+        mujoco_loss.make_objective(c_loss, params, to_theta, step, "backward")(u)
+
+
+def test_forward_differences_on_an_autodiff_gradient_is_one_error(arm):
+    with pytest.raises(systems.ParameterError, match="needs a finite-difference gradient"):
+        opt.optimize(arm, iterations=1, learning_rate=0.1, horizon_steps=20, backend="mjx",
+                     gradient_differences="forward")
+
+
 def test_arm_short_codesign_on_c_improves(arm):
     result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON, n_starts=2,
                           backend="mujoco", threads=2)
@@ -162,6 +199,7 @@ def test_cli_on_c(tmp_path, capsys):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert json.loads(capsys.readouterr().out) == saved
     assert saved["settings"]["backend"] == "mujoco" and saved["settings"]["threads"] == 2
+    assert saved["settings"]["gradient_differences"] == "central"
     assert len(saved["history"]) == 2 and np.isfinite(saved["optimized"]["loss"])
     assert saved["full_horizon"]["horizon_steps"] == 2000
     assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(-21.24, abs=0.01)  # docs/optimize/README.md

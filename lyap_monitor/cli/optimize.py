@@ -52,6 +52,10 @@ def add_parser(sub) -> None:
     p.add_argument("--fd-differences", choices=jacobians.FD_DIFFERENCES, default=None,
                    help="mujoco backend: dPhi by centred or forward differences (default: forward for "
                         "contact robots, half the cost; centred otherwise)")
+    p.add_argument("--gradient-differences", choices=mujoco_loss.GRADIENT_DIFFERENCES, default="central",
+                   help="finite-difference gradient in the box-mapped parameters: central (2K+1 rollouts, "
+                        "default) or forward (K+1, about half the time); the mujoco backend and tasks with "
+                        "an fd gradient")
     p.add_argument("--seed", type=int, default=0, help="seed of the random initial states (default 0)")
     p.add_argument("--out", default="optimize_out", help="output directory for results.json and PNGs (default optimize_out)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -162,7 +166,7 @@ def run(args) -> int:
                           horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
                           n_starts=n_starts, robustness_weight=args.robustness_weight,
                           callback=ProgressBar(iterations), backend=backend, threads=threads,
-                          centred=centred)
+                          centred=centred, gradient_differences=args.gradient_differences)
     horizon = opt.default_horizon(system, args.horizon_steps)
     full = None
     if (system.robot is not None and horizon != system.default_steps
@@ -175,7 +179,7 @@ def run(args) -> int:
                      for ev in (result.nominal, result.optimized))
     settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
                 "horizon_steps": horizon, "keys": keys, "backend": backend, "threads": threads,
-                "fd_differences": differences,
+                "fd_differences": differences, "gradient_differences": args.gradient_differences,
                 "robustness_weight": (opt.default_weight(system) if args.robustness_weight is None
                                       else args.robustness_weight),
                 "wall_s": time.monotonic() - started}

@@ -43,7 +43,7 @@ thread two iterations of exactly what a call with the current settings runs
 for ``warm_up_robot`` (default: the model's name with a model, else
 ``manipulator``; on the mjx backend the loss-and-gradient program at
 ``horizon_s``, on both the jitted controller, task cost and Adam update), and
-"ready" is logged when it is done; a change of ``horizon_s`` runs it again.  With the persistent compilation cache
+"ready" is logged when it is done; a change of ``horizon_s`` or ``gradient_differences`` runs it again.  With the persistent compilation cache
 (`lyap_monitor.compile_cache`) a second start loads these programs.
 
 ``/diagnostics`` (1 Hz, status ``optimizer``, prefixed by the namespace
@@ -61,7 +61,7 @@ without its gradient).
 Parameters: `robot_source.ModelSettings` (read-only), `OptimizerSettings`
 (iterations, horizon_s [s], learning_rate, robustness_weight [s] (negative =
 the task's default), allow_robustness_loss, simulator_node, timeout_s [s],
-warm_up_robot, backend) and ``compile_cache_dir``.  An unusable model, spec
+warm_up_robot, backend, gradient_differences) and ``compile_cache_dir``.  An unusable model, spec
 or backend (``mjx`` for a model MJX cannot run) ends the node with one line,
 exit status 2.
 """
@@ -131,6 +131,10 @@ class OptimizerSettings:
     backend: str = setting("auto", "the loss: mjx (JAX autodiff), mujoco (MuJoCo C rollouts, FD gradient over "
                            "threads) or auto (mujoco for MuJoCo robots on a CPU and for models MJX cannot run)",
                            choices=mujoco_loss.BACKENDS)
+    gradient_differences: str = setting("central", "finite-difference gradient in the box-mapped gains: central "
+                                        "(2K + 1 rollouts) or forward (K + 1, about half the time; the mujoco "
+                                        "backend and tasks with an fd gradient)",
+                                        choices=mujoco_loss.GRADIENT_DIFFERENCES, read_only=False)
 
     def __post_init__(self):
         check(self)
@@ -212,7 +216,7 @@ class Optimizer(Node):
                               learning_rate=settings.learning_rate,
                               horizon_steps=self._horizon_steps(system, settings), keys=gain_keys(system),
                               robustness_weight=settings.weight(), should_stop=self._stop.is_set,
-                              backend=self._backend_of(system))
+                              backend=self._backend_of(system), gradient_differences=settings.gradient_differences)
         except Exception as exc:  # noqa: BLE001 - reported, and the node keeps serving
             self.get_logger().error(f"warm-up compile of {system.name} failed: {type(exc).__name__}: {exc}")
         finally:
@@ -254,14 +258,15 @@ class Optimizer(Node):
         return max(1, int(round(settings.horizon_s / system.dt)))
 
     def _on_set_parameters(self, parameters):
-        """Validate the whole batch, then apply it; a new horizon_s re-runs the warm-up (if idle)."""
+        """Validate the whole batch, then apply it; a new horizon_s or gradient_differences re-runs the warm-up (if idle)."""
         try:
             new = params.updated_settings(self.settings, parameters)
         except systems.ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        horizon_changed = new.horizon_s != self.settings.horizon_s
+        programs_changed = (new.horizon_s, new.gradient_differences) != (self.settings.horizon_s,
+                                                                          self.settings.gradient_differences)
         self.settings = new
-        if horizon_changed and new.warm_up_robot and self._state == "ready":
+        if programs_changed and new.warm_up_robot and self._state == "ready":
             self._start_warm_up()
         return SetParametersResult(successful=True)
 
@@ -367,7 +372,8 @@ class Optimizer(Node):
                                    learning_rate=settings.learning_rate,
                                    horizon_steps=self._horizon_steps(system, settings), keys=keys,
                                    robustness_weight=settings.weight(),
-                                   callback=progress, should_stop=self._stop.is_set, backend=backend)
+                                   callback=progress, should_stop=self._stop.is_set, backend=backend,
+                                   gradient_differences=settings.gradient_differences)
         unchanged = {k: params.ros_value(theta0[k], system.param_specs[k]) for k in keys}
         weight = optimize.default_weight(system) if settings.weight() is None else settings.weight()
         report = {"robot": robot, "backend": backend, "robustness_weight": weight,
