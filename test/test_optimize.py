@@ -124,6 +124,28 @@ def test_smoothed_fd_gradient_close_to_exact(osc):
     assert result.optimized.loss < result.nominal.loss
 
 
+def test_forward_difference_fd_gradient_on_mjx(osc):
+    """gradient="fd" with forward differences: g_k = (loss(u + h e_k) − loss(u)) / h from K + 1 losses,
+    each checked against the central program's loss at the shifted point (to 1e-9); an autodiff gradient
+    with forward differences is one error."""
+    keys = ("omega", "zeta")
+    h = osc.task.fd_step
+    u0 = {k: jnp.asarray(v) for k, v in box_map.to_unconstrained(osc, osc.params, keys).items()}
+    x0s = jnp.asarray(opt.initial_states(osc, 3, seed=1))
+    forward = opt._compiled(osc, OSC_HORIZON, keys, "fd", "forward")[1]
+    central = opt._compiled(osc, OSC_HORIZON, keys, "fd")[1]
+    loss, _, grad = forward(u0, {}, x0s, 0.1)
+    assert float(loss) == pytest.approx(float(central(u0, {}, x0s, 0.1)[0]), rel=1e-12)
+    for key in keys:
+        shifted = {**u0, key: u0[key] + h}
+        expected = (float(central(shifted, {}, x0s, 0.1)[0]) - float(loss)) / h
+        assert float(grad[key]) == pytest.approx(expected, rel=1e-9)
+    result = _run_osc(osc, iterations=3, gradient="fd", gradient_differences="forward")
+    assert result.optimized.loss < result.nominal.loss
+    with pytest.raises(systems.ParameterError, match="needs a finite-difference gradient"):
+        _run_osc(osc, iterations=1, gradient_differences="forward")  # the oscillator's task: reverse mode
+
+
 def test_only_selected_keys_move(osc):
     result = _run_osc(osc, keys=["zeta"], iterations=3)
     assert float(result.optimized.params["omega"]) == 2.0
