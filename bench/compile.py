@@ -8,7 +8,9 @@ and the loss (which must not depend on the compile options).  Rows:
 * ``shipped``: the program as `optimize.optimize` compiles it;
 * ``fusion emitters off``: the same program with XLA:CPU's legacy LLVM
   emitters instead of its MLIR fusion emitters (``xla_cpu_use_fusion_emitters``):
-  less compile time, slower evaluations (docs/design.md).
+  less compile time, slower evaluations (docs/design.md);
+* ``cheap LLVM passes``: ``xla_llvm_disable_expensive_passes``, alone and with
+  the legacy emitters.
 
     .venv/bin/python bench/compile.py [--horizon 2000] [--gradient reverse] [--out docs/bench_compile.md]
 
@@ -25,7 +27,10 @@ import subprocess
 import sys
 import time
 
-ROWS = {"shipped": {}, "fusion emitters off": {"xla_cpu_use_fusion_emitters": False}}
+ROWS = {"shipped": {}, "fusion emitters off": {"xla_cpu_use_fusion_emitters": False},
+        "cheap LLVM passes": {"xla_llvm_disable_expensive_passes": True},
+        "emitters off + cheap LLVM passes": {"xla_cpu_use_fusion_emitters": False,
+                                             "xla_llvm_disable_expensive_passes": True}}
 
 
 def measure(row: str, horizon: int, gradient: str) -> dict:
