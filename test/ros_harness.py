@@ -160,6 +160,11 @@ class Probe:
         self._subscriptions.append(self.subscribe(msg_type, topic, on_msg, qos))
         return box
 
+    def publishers_matched(self, topic: str) -> int:
+        """Publishers matched to the probe's subscriptions of ``topic`` (0 before DDS discovery; then no message is lost)."""
+        with self._entities:
+            return sum(sub.get_publisher_count() for sub in self._subscriptions if sub.topic_name == topic)
+
     def subscribe(self, msg_type, topic: str, callback: Callable, qos=10):
         """A subscription of the probe node (created between executor turns)."""
         with self._entities:

@@ -45,7 +45,6 @@ JOINTS = ("q1", "q2")
 def ros():
     private_domain()
     procs = {
-        "simulator": NodeProcess("simulator"),
         "monitor": NodeProcess("monitor", params=MONITOR),
         "optimizer": NodeProcess("optimizer", params=OPTIMIZER),
         # no simulator of that name: must fail cleanly after timeout_s; nothing to compile
@@ -62,6 +61,12 @@ def ros():
         "progress": probe.collect(String, "/optimizer/progress"),
     }
     try:
+        # The simulator starts once the monitor's topics reach the probe, so that no message of the first
+        # (filling) windows is lost to DDS discovery (test_only_full_windows_are_published counts them).
+        monitor_topics = ("/monitor/spectrum", "/monitor/spectrum_cumulative", "/monitor/window_stamp")
+        probe.wait_for(lambda: all(probe.publishers_matched(t) for t in monitor_topics), STARTUP_TIMEOUT,
+                       "the monitor's publishers matched to the probe")
+        procs["simulator"] = NodeProcess("simulator")
         # The optimizer's compile is the longest; tests that do not need it run meanwhile.
         startup = wait_all_ready({k: p for k, p in procs.items() if k != "optimizer"}, STARTUP_TIMEOUT)
         print(f"\nstart-up incl. JIT compile [s]: {startup}")
