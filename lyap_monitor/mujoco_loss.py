@@ -267,14 +267,20 @@ def fd_step(task) -> float:
     return task.fd_step if task.gradient == "fd" else EXACT_FD_STEP
 
 
+def check_gradient_differences(differences: str) -> str:
+    """``differences`` if it is one of `GRADIENT_DIFFERENCES`, else a `ParameterError`."""
+    if differences not in GRADIENT_DIFFERENCES:
+        raise ParameterError(f"gradient differences must be one of {', '.join(GRADIENT_DIFFERENCES)}; "
+                             f"got {differences!r}")
+    return differences
+
+
 def fd_shifts(k: int, step: float, differences: str) -> np.ndarray:
     """The points ``u + shift`` of a finite-difference gradient in ``k`` variables, ``(2k + 1 | k + 1, k)``.
 
     Row 0 is ``u`` itself; then ``+step·e_i``, and for ``"central"`` ``−step·e_i``.
     """
-    if differences not in GRADIENT_DIFFERENCES:
-        raise ParameterError(f"gradient differences must be one of {', '.join(GRADIENT_DIFFERENCES)}; "
-                             f"got {differences!r}")
+    check_gradient_differences(differences)
     rows = [np.zeros((1, k)), np.eye(k)] + ([-np.eye(k)] if differences == "central" else [])
     return step * np.concatenate(rows)
 

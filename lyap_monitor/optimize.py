@@ -387,7 +387,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
     if gradient in ("reverse", "forward") and backend == "auto":
         backend = "mjx"  # an autodiff gradient asked for: the MJX path
-    mujoco_loss.fd_shifts(1, 1.0, gradient_differences)  # ParameterError for an unknown name
+    mujoco_loss.check_gradient_differences(gradient_differences)
     c_path = mujoco_loss.resolve_backend(system, backend) == "mujoco"
     if gradient_differences != "central" and not c_path and (gradient or task.gradient) != "fd":
         raise ParameterError(f"gradient_differences={gradient_differences!r} needs a finite-difference gradient "
