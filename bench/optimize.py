@@ -34,7 +34,7 @@ import time
 # Per system: settings of the timed run (the CLI defaults unless stated).
 SETTINGS = {
     "manipulator": {"learning_rate": 0.2, "horizon_steps": 2000, "n_starts": 1},
-    "quadruped": {"learning_rate": 0.05, "horizon_steps": None, "n_starts": 1},  # fd gradient
+    "quadruped": {"learning_rate": 0.03, "horizon_steps": None, "n_starts": 1},  # fd gradient
 }
 
 
@@ -42,7 +42,7 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None, backen
             threads: int | None = None) -> dict:
     """Run `optimize` once for ``name`` and time it (called in a subprocess)."""
     import lyap_monitor  # noqa: F401
-    from lyap_monitor import mujoco_loss, optimize, systems
+    from lyap_monitor import optimize, systems
 
     system = systems.get(name)
     settings = dict(SETTINGS[name])
@@ -63,12 +63,19 @@ def measure(name: str, iterations: int, horizon_steps: int | None = None, backen
         "iterations": len(durations) - 1, "first_s": durations[0],
         "iter_min_s": per_iter[0], "iter_median_s": median,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "gradient": (f"central FD (h = {mujoco_loss.fd_step(optimize.task_of(system))})" if backend == "mujoco"
-                     else optimize.task_of(system).gradient), "status": result.status,
+        "gradient": _gradient_label(system, backend), "status": result.status,
         "device": __import__("jax").devices()[0].device_kind,
         "cost": [result.nominal.cost, result.optimized.cost],
         "robustness": [result.nominal.robustness, result.optimized.robustness],
     }
+
+
+def _gradient_label(system, backend: str) -> str:
+    """``"reverse"``, or e.g. ``"forward FD (h = 0.1)"`` for the finite-difference gradients."""
+    from lyap_monitor import optimize
+    task = optimize.task_of(system)
+    step = optimize.gradient_fd_step(system, backend)
+    return task.gradient if step is None else f"{task.gradient_differences} FD (h = {step:g})"
 
 
 def versions() -> str:

@@ -20,13 +20,15 @@ starts, but computed without XLA programs of the rollout:
   relative), forward differences for contact robots (half the cost; the
   quadruped's L_λ moves by ~0.2 %, see docs/design.md);
 * the gradient in the box-mapped parameters ``u`` is central differences,
-  ``g_k = (loss(u + h e_k) − loss(u − h e_k)) / 2h``, with ``h`` the task's
-  smoothing step ``Task.fd_step`` for tasks whose MJX gradient is ``"fd"``
-  (the quadruped: the same smoothed gradient as the MJX path) and
-  ``EXACT_FD_STEP`` otherwise (a close approximation of the exact gradient);
+  ``g_k = (loss(u + h e_k) − loss(u − h e_k)) / 2h``, with ``h`` (`fd_step`)
+  the task's smoothing step ``Task.fd_step`` for tasks whose MJX gradient is
+  ``"fd"`` (the quadruped: the same smoothed gradient as the MJX path) and
+  ``EXACT_FD_STEP`` otherwise (a close approximation of the exact gradient),
+  unless the caller gives ``h``;
   or, with ``differences="forward"``, ``(loss(u + h e_k) − loss(u)) / h``:
   K + 1 instead of 2K + 1 loss evaluations, the gradient of the same
-  h-smoothed loss taken half a step on (docs/design.md#forward-difference-gradients);
+  h-smoothed loss taken half a step on (docs/design.md#forward-difference-gradients;
+  the quadruped's default);
 * the ``(2K + 1) · S`` (or ``(K + 1) · S``) rollouts of one gradient (K box-mapped parameters, S
   starts) advance in lockstep: one batched controller call per step for all
   of them, their C work split over ``threads`` threads (MuJoCo releases the
@@ -262,9 +264,18 @@ class MujocoLoss:
         return cost + self.weight * lam, aux
 
 
-def fd_step(task) -> float:
-    """Central-difference step in ``u``: the task's smoothing step for ``"fd"`` tasks, else `EXACT_FD_STEP`."""
-    return task.fd_step if task.gradient == "fd" else EXACT_FD_STEP
+def fd_step(task, step: float | None = None) -> float:
+    """The finite-difference step in ``u``: ``step`` if given (checked), else the task's default.
+
+    The default is the task's smoothing step ``Task.fd_step`` for ``"fd"``
+    tasks, else `EXACT_FD_STEP`; a given ``step`` must be a positive number
+    (a `ParameterError` otherwise).
+    """
+    if step is None:
+        return task.fd_step if task.gradient == "fd" else EXACT_FD_STEP
+    if not (np.isfinite(step) and step > 0):
+        raise ParameterError(f"the finite-difference step must be a positive number; got {step!r}")
+    return float(step)
 
 
 def check_gradient_differences(differences: str) -> str:

@@ -36,13 +36,14 @@ Gradients
 * ``"forward"`` (`jax.jacfwd` over the optimised parameters), which works
   through MJX's iterative constraint solver (a ``while_loop``, which reverse
   mode cannot differentiate).
-* ``"fd"``: central differences of the loss in ``u`` with a deliberately large
-  step ``Task.fd_step``: the gradient of the loss averaged over that
-  interval, a smoothed gradient, for contact-rich rollouts whose exact
-  gradient is useless (docs/design.md#smoothed-gradients-over-contact).  The
-  2K+1 rollouts of one iteration run as one batch; ``gradient_differences=
-  "forward"`` takes ``(loss(u + h e_k) − loss(u)) / h`` instead, K+1 rollouts
-  (both backends; docs/design.md#forward-difference-gradients).
+* ``"fd"``: finite differences of the loss in ``u`` with a deliberately large
+  step ``h = Task.fd_step`` (or ``fd_step``): the gradient of the loss averaged
+  over that interval, a smoothed gradient, for contact-rich rollouts whose
+  exact gradient is useless (docs/design.md#smoothed-gradients-over-contact).
+  Central differences take 2K+1 rollouts, run as one batch;
+  ``gradient_differences="forward"`` takes ``(loss(u + h e_k) − loss(u)) / h``
+  instead, K+1 rollouts (both backends; the default is
+  ``Task.gradient_differences``; docs/design.md#forward-difference-gradients).
 
 For tasks with ``check_resolution`` a step is *unresolved* when an eigenvalue
 μ of ``dΦ`` has ``log|μ| < MIN_LOG_MODULUS`` or ``Re μ ≤ 0``; `descend`
@@ -205,8 +206,10 @@ def _merge(fixed, theta):
 
 @functools.lru_cache(maxsize=16)
 def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradient: str,
-              differences: str = "central"):
+              differences: str = "central", fd_step: float | None = None):
     """Jitted ``value(params, x0s, w)`` and ``value_and_grad(u, fixed, x0s, w)``.
+
+    ``differences`` and ``fd_step`` (default ``Task.fd_step``) shape the ``"fd"`` gradient only.
 
     Cached per system object (`System` hashes by identity; the cache keeps it alive).
     """
@@ -230,13 +233,15 @@ def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradien
             grad, (loss, aux) = jax.jacfwd(with_aux, has_aux=True)(u)
             return loss, aux, grad
     elif gradient == "fd":
+        step = task.fd_step if fd_step is None else fd_step
+
         def value_and_grad(u, fixed, x0s, weight):
             flat, unravel = jax.flatten_util.ravel_pytree(u)
-            shifts = jnp.asarray(mujoco_loss.fd_shifts(flat.shape[0], task.fd_step, differences))
+            shifts = jnp.asarray(mujoco_loss.fd_shifts(flat.shape[0], step, differences))
             one = lambda d: loss_u(unravel(flat + d), fixed, x0s, weight)  # noqa: E731
             # not sharded: the loss already shards its starts (shard_map does not nest over one axis)
             losses, auxs = parallel.vmap_or_map(one, shifts, task.batch)
-            grad = unravel(mujoco_loss.fd_gradient(losses, task.fd_step, differences))
+            grad = unravel(mujoco_loss.fd_gradient(losses, step, differences))
             return losses[0], jax.tree_util.tree_map(lambda a: a[0], auxs), grad
     else:
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}; got {gradient!r}")
@@ -332,6 +337,25 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
 # Optimisation
 # ---------------------------------------------------------------------------
 
+def gradient_fd_step(system: System, backend: str = "auto", fd_step: float | None = None,
+                     gradient: str | None = None) -> float | None:
+    """The step ``h`` in ``u`` of `optimize`'s finite-difference gradient for these arguments; ``None`` for autodiff.
+
+    ``fd_step`` (checked: a positive number, else a `ParameterError`), or by
+    default: on the mujoco backend `mujoco_loss.fd_step` (the task's smoothing
+    step, or `mujoco_loss.EXACT_FD_STEP` for tasks with an autodiff gradient),
+    on the MJX path with an ``"fd"`` gradient ``Task.fd_step``.
+    """
+    task = task_of(system)
+    if gradient in ("reverse", "forward") and backend == "auto":
+        backend = "mjx"
+    if mujoco_loss.resolve_backend(system, backend) == "mujoco":
+        return mujoco_loss.fd_step(task, fd_step)
+    if (gradient or task.gradient) == "fd":
+        return task.fd_step if fd_step is None else mujoco_loss.fd_step(task, fd_step)
+    return None
+
+
 def optimize(system: System, params0=None, *, iterations: int, learning_rate: float,
              horizon_steps: int | None = None, keys: Sequence[str] | None = None, seed: int = 0,
              n_starts: int = 1, robustness_weight: float | None = None,
@@ -339,7 +363,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              should_stop: Callable[[], bool] | None = None, gradient: str | None = None,
              wrap_objective: Callable[[Callable], Callable] | None = None, backend: str = "auto",
              threads: int | None = None, centred: bool | None = None,
-             gradient_differences: str = "central") -> OptimizationResult:
+             gradient_differences: str | None = None, fd_step: float | None = None) -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
 
     Args:
@@ -368,8 +392,12 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
         differences (default: forward for contact robots, centred otherwise).
       gradient_differences: a finite-difference gradient's ``"central"``
         (2K + 1 losses) or ``"forward"`` (K + 1) differences in ``u``: the
-        mujoco backend's, and the MJX path's ``"fd"`` gradient; an autodiff
-        gradient takes ``"central"`` only (it has no differences).
+        mujoco backend's, and the MJX path's ``"fd"`` gradient (default: the
+        task's ``Task.gradient_differences``); an autodiff gradient takes
+        ``"central"`` only (it has no differences).
+      fd_step: the step ``h`` of a finite-difference gradient in ``u`` (the
+        smoothing width over a rough loss; default: the task's, see
+        `mujoco_loss.fd_step`); an autodiff gradient takes none.
 
     Returns:
       An `OptimizationResult`; ``optimized`` is the best accepted point.
@@ -387,24 +415,25 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
     if gradient in ("reverse", "forward") and backend == "auto":
         backend = "mjx"  # an autodiff gradient asked for: the MJX path
-    mujoco_loss.check_gradient_differences(gradient_differences)
+    gradient_differences = mujoco_loss.check_gradient_differences(gradient_differences or task.gradient_differences)
     c_path = mujoco_loss.resolve_backend(system, backend) == "mujoco"
-    if gradient_differences != "central" and not c_path and (gradient or task.gradient) != "fd":
-        raise ParameterError(f"gradient_differences={gradient_differences!r} needs a finite-difference gradient "
-                             f"(backend mujoco, or a task with gradient 'fd'); {system.name}'s MJX gradient is "
-                             f"{gradient or task.gradient!r}")
+    step = gradient_fd_step(system, backend, fd_step, gradient)
+    for name, asked in (("fd_step", fd_step is not None), ("gradient_differences", gradient_differences != "central")):
+        if asked and step is None:
+            raise ParameterError(f"{name} needs a finite-difference gradient (backend mujoco, or a task with "
+                                 f"gradient 'fd'); {system.name}'s MJX gradient is {gradient or task.gradient!r}")
     if c_path:
         if gradient not in (None, "fd"):
             raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
         c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
                                         min_log_modulus=MIN_LOG_MODULUS)
         to_theta = functools.partial(from_unconstrained, system)
-        objective = mujoco_loss.make_objective(c_loss, params, to_theta, mujoco_loss.fd_step(task),
-                                               gradient_differences)
+        objective = mujoco_loss.make_objective(c_loss, params, to_theta, step, gradient_differences)
         value = mujoco_loss.make_value(c_loss, params, to_theta)
     else:
         fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
-        _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient, gradient_differences)
+        _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient, gradient_differences,
+                                      step)
 
         def objective(u):
             # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into

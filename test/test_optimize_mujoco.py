@@ -180,6 +180,36 @@ def test_forward_differences_on_an_autodiff_gradient_is_one_error(arm):
                      gradient_differences="forward")
 
 
+def test_fd_step_is_the_gradient_step(arm):
+    """``fd_step`` is the h of the C path's gradient: iteration 0's gradient norm equals that of
+    `make_objective` at the same h (1e-9), and differs from the default h's (a smoothed gradient)."""
+    keys = ("Kd", "Kp")
+    horizon = 50
+    result = opt.optimize(arm, iterations=0, learning_rate=0.1, horizon_steps=horizon, keys=keys,
+                          backend="mujoco", threads=2, fd_step=0.5)
+    c_loss = _c_loss(arm, horizon, opt.initial_states(arm, 1), threads=2)
+    params = {k: np.asarray(v) for k, v in arm.params.items()}
+    to_theta = lambda v: opt.from_unconstrained(arm, v)  # noqa: E731
+    u0 = {k: jnp.asarray(v) for k, v in opt.to_unconstrained(arm, params, keys).items()}
+    norms = {h: np.sqrt(sum(np.sum(np.asarray(g) ** 2) for g in
+                            mujoco_loss.make_objective(c_loss, params, to_theta, h)(u0)[2].values()))
+             for h in (0.5, mujoco_loss.fd_step(arm.task))}
+    assert result.history[0]["grad_norm"] == pytest.approx(norms[0.5], rel=1e-9)
+    assert abs(norms[0.5] / norms[mujoco_loss.EXACT_FD_STEP] - 1) > 1e-3
+    assert opt.gradient_fd_step(arm, "mujoco") == mujoco_loss.EXACT_FD_STEP
+    assert opt.gradient_fd_step(arm, "mjx") is None  # reverse mode: no step
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"backend": "mujoco", "fd_step": 0.0}, "finite-difference step must be a positive number"),
+    ({"backend": "mujoco", "fd_step": float("nan")}, "finite-difference step must be a positive number"),
+    ({"backend": "mjx", "fd_step": 0.1}, "fd_step needs a finite-difference gradient"),
+])
+def test_bad_fd_step_is_one_error(arm, kwargs, message):
+    with pytest.raises(systems.ParameterError, match=message):
+        opt.optimize(arm, iterations=1, learning_rate=0.1, horizon_steps=20, **kwargs)
+
+
 def test_arm_short_codesign_on_c_improves(arm):
     result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON, n_starts=2,
                           backend="mujoco", threads=2)
@@ -200,9 +230,17 @@ def test_cli_on_c(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out) == saved
     assert saved["settings"]["backend"] == "mujoco" and saved["settings"]["threads"] == 2
     assert saved["settings"]["gradient_differences"] == "central"
+    assert saved["settings"]["fd_step"] == mujoco_loss.EXACT_FD_STEP  # the arm's gradient is autodiff on MJX
     assert len(saved["history"]) == 2 and np.isfinite(saved["optimized"]["loss"])
     assert saved["full_horizon"]["horizon_steps"] == 2000
     assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(-21.24, abs=0.01)  # docs/optimize/README.md
+
+
+def test_cli_rejects_a_bad_fd_step(tmp_path, capsys):
+    assert lyap_main(["optimize", "manipulator", "--backend", "mujoco", "--fd-step", "-0.1", "--iterations", "1",
+                      "--horizon-steps", "20", "--out", str(tmp_path), "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert "finite-difference step must be a positive number" in err and len(err.strip().splitlines()) == 1
 
 
 def test_cli_rejects_mujoco_backend_for_plain_system(tmp_path, capsys):

@@ -52,10 +52,13 @@ def add_parser(sub) -> None:
     p.add_argument("--fd-differences", choices=jacobians.FD_DIFFERENCES, default=None,
                    help="mujoco backend: dPhi by centred or forward differences (default: forward for "
                         "contact robots, half the cost; centred otherwise)")
-    p.add_argument("--gradient-differences", choices=mujoco_loss.GRADIENT_DIFFERENCES, default="central",
-                   help="finite-difference gradient in the box-mapped parameters: central (2K+1 rollouts, "
-                        "default) or forward (K+1, about half the time); the mujoco backend and tasks with "
-                        "an fd gradient")
+    p.add_argument("--gradient-differences", choices=mujoco_loss.GRADIENT_DIFFERENCES, default=None,
+                   help="finite-difference gradient in the box-mapped parameters: central (2K+1 rollouts) or "
+                        "forward (K+1, about half the time); the mujoco backend and tasks with an fd "
+                        "gradient (default: the task's; forward for the quadruped)")
+    p.add_argument("--fd-step", type=float, default=None,
+                   help="step h of the finite-difference gradient in the box-mapped parameters, its "
+                        "smoothing width over a rough loss (default: the task's; 0.1 for the quadruped)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random initial states (default 0)")
     p.add_argument("--out", default="optimize_out", help="output directory for results.json and PNGs (default optimize_out)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -156,6 +159,11 @@ def run(args) -> int:
     if backend == "mujoco":
         differences = args.fd_differences or ("forward" if jacobians.has_contacts(system) else "centred")
     centred = differences == "centred"
+    gradient_differences = args.gradient_differences or task.gradient_differences
+    fd_step = opt.gradient_fd_step(system, backend, args.fd_step)  # checked before any work
+    if args.fd_step is not None and fd_step is None:
+        raise UsageError(f"--fd-step needs a finite-difference gradient (--backend mujoco); {system.name}'s MJX "
+                         f"gradient is {task.gradient!r}")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     first = (f"MuJoCo C rollouts on {threads} threads" if backend == "mujoco"
@@ -166,7 +174,8 @@ def run(args) -> int:
                           horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
                           n_starts=n_starts, robustness_weight=args.robustness_weight,
                           callback=ProgressBar(iterations), backend=backend, threads=threads,
-                          centred=centred, gradient_differences=args.gradient_differences)
+                          centred=centred, gradient_differences=gradient_differences,
+                          fd_step=args.fd_step)
     horizon = opt.default_horizon(system, args.horizon_steps)
     full = None
     if (system.robot is not None and horizon != system.default_steps
@@ -179,7 +188,8 @@ def run(args) -> int:
                      for ev in (result.nominal, result.optimized))
     settings = {"iterations": iterations, "learning_rate": lr, "n_starts": n_starts, "seed": args.seed,
                 "horizon_steps": horizon, "keys": keys, "backend": backend, "threads": threads,
-                "fd_differences": differences, "gradient_differences": args.gradient_differences,
+                "fd_differences": differences, "gradient_differences": gradient_differences,
+                "fd_step": fd_step,
                 "robustness_weight": (opt.default_weight(system) if args.robustness_weight is None
                                       else args.robustness_weight),
                 "wall_s": time.monotonic() - started}

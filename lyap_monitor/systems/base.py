@@ -84,9 +84,12 @@ class Task:
         perturbations (`lyap_monitor.parallel.batch_mode`).
       check_resolution: reject proposals with unresolved steps; off for
         contact models, whose impacts are legitimately near-singular.
-      fd_step: central-difference step in the unconstrained variable for
+      fd_step: finite-difference step in the unconstrained variable for
         ``gradient="fd"`` (about a relative change of the parameter near its
-        lower bound).
+        lower bound): the width over which the gradient smooths the loss.
+      gradient_differences: default ``"central"`` (2K + 1 losses) or
+        ``"forward"`` (K + 1) differences of a finite-difference gradient
+        (`lyap_monitor.mujoco_loss.fd_shifts`).
     """
 
     cost: Callable
@@ -100,6 +103,7 @@ class Task:
     batch: str = "vmap"
     check_resolution: bool = True
     fd_step: float = 0.05
+    gradient_differences: str = "central"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

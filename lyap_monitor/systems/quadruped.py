@@ -41,8 +41,10 @@ m/s) and ``z_i`` the base height [m]: the squared errors in units of 0.1 m/s
 and 0.1 m (dimensionless).  Default ``w = dt = 0.01`` s: L_λ per step, as
 for the arm.  (With unit weights and L_λ per second, −700 s⁻¹ at the
 baseline, the task terms, ~0.08, would not count.)  Smoothed finite-difference
-gradient (docs/design.md#smoothed-gradients-over-contact); random starts
-within ±0.05 rad and ±0.1 rad/s on the joints, the base untouched.
+gradient (docs/design.md#smoothed-gradients-over-contact): forward differences
+with step h = 0.1 in the box-mapped parameters, Adam step size 0.03, the
+settings chosen by measurement (docs/design.md#the-quadrupeds-optimiser-settings);
+random starts within ±0.05 rad and ±0.1 rad/s on the joints, the base untouched.
 """
 from __future__ import annotations
 
@@ -137,8 +139,8 @@ def make_task(dt: float) -> Task:
         cost=task_cost,
         description="100 * [(mean forward velocity - 0.4 m/s)^2 + mean (base height - 0.3 m)^2]"
                     " (errors in units of 0.1 m/s and 0.1 m)",
-        robustness_weight=dt, start_spread=start_spread(), gradient="fd", iterations=15, learning_rate=0.05,
-        batch="auto", check_resolution=False)
+        robustness_weight=dt, start_spread=start_spread(), gradient="fd", iterations=15, learning_rate=0.03,
+        batch="auto", check_resolution=False, fd_step=0.1, gradient_differences="forward")
 
 
 @functools.cache
