@@ -236,11 +236,16 @@ def test_cli_on_c(tmp_path, capsys):
     assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(-21.24, abs=0.01)  # docs/optimize/README.md
 
 
-def test_cli_rejects_a_bad_fd_step(tmp_path, capsys):
-    assert lyap_main(["optimize", "manipulator", "--backend", "mujoco", "--fd-step", "-0.1", "--iterations", "1",
-                      "--horizon-steps", "20", "--out", str(tmp_path), "--no-figures"]) == 2
+@pytest.mark.parametrize("flags, message", [
+    (["--backend", "mujoco", "--fd-step", "-0.1"], "finite-difference step must be a positive number"),
+    (["--backend", "mjx", "--fd-step", "0.1"], "--fd-step needs a finite-difference gradient"),
+    (["--backend", "mjx", "--gradient-differences", "forward"], "--gradient-differences forward needs a"),
+])
+def test_cli_rejects_a_bad_gradient_setting_before_any_work(tmp_path, capsys, flags, message):
+    assert lyap_main(["optimize", "manipulator", *flags, "--iterations", "1", "--horizon-steps", "20",
+                      "--out", str(tmp_path), "--no-figures"]) == 2
     err = capsys.readouterr().err
-    assert "finite-difference step must be a positive number" in err and len(err.strip().splitlines()) == 1
+    assert message in err and len(err.strip().splitlines()) == 1
 
 
 def test_cli_rejects_mujoco_backend_for_plain_system(tmp_path, capsys):

@@ -161,9 +161,11 @@ def run(args) -> int:
     centred = differences == "centred"
     gradient_differences = args.gradient_differences or task.gradient_differences
     fd_step = opt.gradient_fd_step(system, backend, args.fd_step)  # checked before any work
-    if args.fd_step is not None and fd_step is None:
-        raise UsageError(f"--fd-step needs a finite-difference gradient (--backend mujoco); {system.name}'s MJX "
-                         f"gradient is {task.gradient!r}")
+    for flag, asked in (("--fd-step", args.fd_step is not None), ("--gradient-differences forward",
+                                                                  gradient_differences != "central")):
+        if asked and fd_step is None:
+            raise UsageError(f"{flag} needs a finite-difference gradient (--backend mujoco); {system.name}'s MJX "
+                             f"gradient is {task.gradient!r}")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     first = (f"MuJoCo C rollouts on {threads} threads" if backend == "mujoco"
