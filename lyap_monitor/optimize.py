@@ -24,7 +24,7 @@ into the parameter bounds (`lyap_monitor.box_map`).
 
 Backends: ``"mjx"``, the differentiable JAX rollout below, or ``"mujoco"``,
 the same loss on MuJoCo C rollouts with finite-difference Jacobians and a
-central-difference gradient over threads (`lyap_monitor.mujoco_loss`; no
+finite-difference gradient over threads (`lyap_monitor.mujoco_loss`; no
 compilation of the rollout).  ``"auto"`` picks MuJoCo C for MuJoCo robots
 when JAX runs on the CPU and for models MJX cannot run, MJX on accelerators
 (`mujoco_loss.resolve_backend`).
@@ -384,7 +384,7 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
       wrap_objective: optional ``f -> f'`` applied to the
         ``objective(u) -> (loss, aux, grad)`` (for tests: inject failures).
       backend: ``"mjx"``, ``"mujoco"`` (MuJoCo C rollouts, FD Jacobians and a
-        central-difference gradient, `lyap_monitor.mujoco_loss`) or ``"auto"``
+        finite-difference gradient, `lyap_monitor.mujoco_loss`) or ``"auto"``
         (MuJoCo C for MuJoCo robots when JAX runs on the CPU and for models
         MJX cannot run, else MJX).
       threads: rollouts at once on the mujoco backend (default: all cores).
