@@ -236,6 +236,23 @@ def test_cli_on_c(tmp_path, capsys):
     assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(-21.24, abs=0.01)  # docs/optimize/README.md
 
 
+def test_cli_takes_the_quadrupeds_gradient_defaults(tmp_path, capsys):
+    """Without flags the quadruped's gradient is its task's (forward differences, h = 0.1): the same first
+    gradient as asking for them explicitly, and the settings record them."""
+    rc = lyap_main(["optimize", "quadruped", "--iterations", "0", "--horizon-steps", "5", "--backend", "mujoco",
+                    "--threads", "2", "--out", str(tmp_path), "--json", "--no-figures"])
+    assert rc == 0
+    saved = json.loads(capsys.readouterr().out)
+    assert (saved["settings"]["gradient_differences"], saved["settings"]["fd_step"]) == ("forward", 0.1)
+    quad = systems.get("quadruped")
+    explicit = opt.optimize(quad, iterations=0, learning_rate=0.03, horizon_steps=5, backend="mujoco", threads=2,
+                            gradient_differences="forward", fd_step=0.1)
+    central = opt.optimize(quad, iterations=0, learning_rate=0.03, horizon_steps=5, backend="mujoco", threads=2,
+                           gradient_differences="central", fd_step=0.1)
+    assert saved["history"][0]["grad_norm"] == pytest.approx(explicit.history[0]["grad_norm"], rel=1e-12)
+    assert saved["history"][0]["grad_norm"] != pytest.approx(central.history[0]["grad_norm"], rel=1e-6)
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--backend", "mujoco", "--fd-step", "-0.1"], "finite-difference step must be a positive number"),
     (["--backend", "mjx", "--fd-step", "0.1"], "--fd-step needs a finite-difference gradient"),
