@@ -24,12 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pathlib
 import platform
 import resource
 import subprocess
 import sys
 import time
+
+import report  # bench/report.py
 
 # Per system: settings of the timed run (the CLI defaults unless stated).
 SETTINGS = {
@@ -142,12 +143,7 @@ def main(argv=None) -> int:
                               capture_output=True, text=True, check=True)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), file=sys.stderr)
-    command = "python bench/optimize.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = markdown(rows, command.strip())
-    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(args.out).write_text(text)
-    print(text)
-    return 0
+    return report.write_table(markdown(rows, report.command_line("optimize.py", argv).strip()), args.out)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,8 @@ import subprocess
 import sys
 import time
 
+import report  # bench/report.py
+
 # the rows of docs/bench_optimize_settings.md (the task's defaults: forward:0.03:0.1)
 DEFAULT_SETTINGS = ("central:0.05:0.05", "forward:0.05:0.05", "forward:0.03:0.05", "forward:0.05:0.1",
                     "forward:0.03:0.1", "central:0.05:0.1", "forward:0.02:0.1", "forward:0.04:0.1",
@@ -123,12 +125,7 @@ def main(argv=None) -> int:
                     print(json.dumps(rows[setting]), file=sys.stderr, flush=True)
                 else:
                     print(f"{setting}: exit status {proc.returncode}", file=sys.stderr, flush=True)
-    command = "python bench/optimize_settings.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = markdown([rows[s] for s in args.settings if s in rows], command.strip())
-    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(args.out).write_text(text)
-    print(text)
-    return 0
+    return report.write_table(markdown([rows[s] for s in args.settings if s in rows], report.command_line("optimize_settings.py", argv).strip()), args.out)
 
 
 if __name__ == "__main__":
