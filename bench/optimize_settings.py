@@ -125,7 +125,9 @@ def main(argv=None) -> int:
                     print(json.dumps(rows[setting]), file=sys.stderr, flush=True)
                 else:
                     print(f"{setting}: exit status {proc.returncode}", file=sys.stderr, flush=True)
-    return report.write_table(markdown([rows[s] for s in args.settings if s in rows], report.command_line("optimize_settings.py", argv).strip()), args.out)
+    table = markdown([rows[s] for s in args.settings if s in rows],
+                     report.command_line("optimize_settings.py", argv).strip())
+    return report.write_table(table, args.out)
 
 
 if __name__ == "__main__":

@@ -337,6 +337,13 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
 # Optimisation
 # ---------------------------------------------------------------------------
 
+def _backend_of(system: System, backend: str, gradient: str | None) -> str:
+    """``"mjx"`` or ``"mujoco"``: `mujoco_loss.resolve_backend`, where an autodiff ``gradient`` makes ``"auto"`` MJX."""
+    if gradient in ("reverse", "forward") and backend == "auto":
+        backend = "mjx"  # an autodiff gradient asked for: the MJX path
+    return mujoco_loss.resolve_backend(system, backend)
+
+
 def gradient_fd_step(system: System, backend: str = "auto", fd_step: float | None = None,
                      gradient: str | None = None) -> float | None:
     """The step ``h`` in ``u`` of `optimize`'s finite-difference gradient for these arguments; ``None`` for autodiff.
@@ -347,9 +354,7 @@ def gradient_fd_step(system: System, backend: str = "auto", fd_step: float | Non
     on the MJX path with an ``"fd"`` gradient ``Task.fd_step``.
     """
     task = task_of(system)
-    if gradient in ("reverse", "forward") and backend == "auto":
-        backend = "mjx"
-    if mujoco_loss.resolve_backend(system, backend) == "mujoco":
+    if _backend_of(system, backend, gradient) == "mujoco":
         return mujoco_loss.fd_step(task, fd_step)
     if (gradient or task.gradient) == "fd":
         return task.fd_step if fd_step is None else mujoco_loss.fd_step(task, fd_step)
@@ -413,10 +418,8 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     horizon = _horizon(system, task, horizon_steps)
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
-    if gradient in ("reverse", "forward") and backend == "auto":
-        backend = "mjx"  # an autodiff gradient asked for: the MJX path
     gradient_differences = mujoco_loss.check_gradient_differences(gradient_differences or task.gradient_differences)
-    c_path = mujoco_loss.resolve_backend(system, backend) == "mujoco"
+    c_path = _backend_of(system, backend, gradient) == "mujoco"
     step = gradient_fd_step(system, backend, fd_step, gradient)
     for name, asked in (("fd_step", fd_step is not None), ("gradient_differences", gradient_differences != "central")):
         if asked and step is None:
