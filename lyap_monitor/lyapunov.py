@@ -245,14 +245,32 @@ def tangent_jacobian(step_fn: Callable, x: jax.Array, retract=None, difference=N
     """``dΦ(x)`` in the tangent space: ``d/dδ [Φ(x ⊕ δ) ⊖ Φ(x)]`` at ``δ = 0``.
 
     With ``retract``/``difference`` left out, the state space is Euclidean and
-    this is ``jax.jacfwd(step_fn)(x)``.
+    this is ``jax.jacfwd(step_fn)(x)``.  (`step_and_tangent_jacobian` without its ``Φ(x)``.)
+    """
+    return step_and_tangent_jacobian(step_fn, x, retract, difference)[1]
+
+
+def step_and_tangent_jacobian(step_fn: Callable, x: jax.Array, retract=None,
+                              difference=None) -> tuple[jax.Array, jax.Array]:
+    """``(Φ(x) (n,), dΦ(x) (d, d))`` from one evaluation of the step and its tangents.
+
+    ``dΦ(x)`` is `tangent_jacobian`'s, by the chain rule: with ``y = Φ(x)``,
+    ``d/dδ [Φ(x ⊕ δ) ⊖ y] = D₁(⊖)(y, y) · d/dδ Φ(x ⊕ δ)``, so the step runs
+    once (its primal shared by the ``d`` tangents) and ``⊖`` is differentiated
+    on its own: a smaller program (docs/design.md#compile-time-of-the-co-design-loss-issue-15-item-5).
+    On the state manifold it is the definition, and so are its derivatives
+    along the manifold and in the step's parameters; off it (a quaternion of
+    norm ≠ 1, which ``x ⊕ 0`` normalises) the two extensions differ.
     """
     if retract is None:
-        return jax.jacfwd(step_fn)(x)
-    x_next = step_fn(x)
-    n_tangent = difference(x_next, x_next).shape[0]
-    return jax.jacfwd(lambda delta: difference(step_fn(retract(x, delta)), x_next))(
+        jac, x_next = jax.jacfwd(lambda y: (step_fn(y),) * 2, has_aux=True)(x)
+        return x_next, jac
+    n_tangent = difference(x, x).shape[0]
+    moved, x_next = jax.jacfwd(lambda delta: (step_fn(retract(x, delta)),) * 2, has_aux=True)(
         jnp.zeros(n_tangent, dtype=x.dtype))
+    minus_next = lambda a: difference(a, x_next)  # noqa: E731
+    jac = jax.vmap(lambda column: jax.jvp(minus_next, (x_next,), (column,))[1], in_axes=1, out_axes=1)(moved)
+    return x_next, jac
 
 
 def _bind(step_fn, params):
@@ -289,9 +307,9 @@ def _qr_fused(step_fn, params, x0, basis, n_steps, retract, difference):
 
     def body(carry, _):
         x, q = carry
-        jac = tangent_jacobian(step_fn, x, retract, difference)
+        x_next, jac = step_and_tangent_jacobian(step_fn, x, retract, difference)
         q, log_r, valid = _qr_step(q, jac)
-        return (step_fn(x), q), (log_r, valid)
+        return (x_next, q), (log_r, valid)
     (x_final, basis), (rows, valid) = jax.lax.scan(body, (x0, basis), None, length=n_steps)
     return x_final, basis, rows, valid
 

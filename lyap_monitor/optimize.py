@@ -31,8 +31,11 @@ when JAX runs on the CPU and for models MJX cannot run, MJX on accelerators
 
 Gradients
 ---------
-* ``"reverse"`` (`jax.grad`) with `jax.checkpoint` around each step, so memory
-  is O(states) not O(states × XLA temporaries); for smooth robots (the arm).
+* ``"reverse"`` (`jax.grad`), for smooth robots (the arm): the rollout's
+  ``log|det dΦ|`` terms carry a hand-written adjoint (`lyap_monitor.logdet_rollout`):
+  each step's first and second derivatives in forward mode, a linear
+  recursion backwards, memory O(states × (n + P)); the same gradient as
+  ``jax.grad`` through the scan, from an XLA program a third the size.
 * ``"forward"`` (`jax.jacfwd` over the optimised parameters), which works
   through MJX's iterative constraint solver (a ``while_loop``, which reverse
   mode cannot differentiate).
@@ -64,15 +67,19 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import mujoco_loss, parallel, systems
+from lyap_monitor import logdet_rollout, mujoco_loss, parallel, systems
 from lyap_monitor.box_map import from_unconstrained, to_unconstrained
 from lyap_monitor.descent import descend
 from lyap_monitor.errors import UserError
-from lyap_monitor.lyapunov import rollout, tangent_jacobian
+from lyap_monitor.lyapunov import rollout
 from lyap_monitor.systems.base import ParameterError, System, Task, validate_params
 
 GRADIENT_MODES = ("reverse", "forward", "fd")
 MIN_LOG_MODULUS = -1.0  # smallest admissible log|eigenvalue| of dΦ per step (resolution check)
+# XLA:CPU options of the reverse gradient's program: the legacy LLVM emitters instead of the MLIR
+# fusion emitters, optimisation level 1.  For the arm: XLA's compile about half, each evaluation a
+# quarter faster, the same loss and gradient (docs/design.md#compile-time-of-the-co-design-loss-issue-15-item-5).
+REVERSE_CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1}
 
 
 # ---------------------------------------------------------------------------
@@ -152,44 +159,18 @@ class OptimizationResult:
 # The differentiable rollout loss
 # ---------------------------------------------------------------------------
 
-def rollout_terms(system: System, params, x0, horizon_steps: int, *, checkpoint: bool = True,
-                  check_resolution: bool = False):
-    """States ``x_1..x_N`` ``(N, n)``, ``log|det dΦ(x_i)|`` and whether step i is resolved.
-
-    Resolved (``(N,)`` bool, not differentiated; all True unless
-    ``check_resolution``): every eigenvalue μ of ``dΦ(x_i)`` has
-    ``log|μ| ≥ MIN_LOG_MODULUS`` and ``Re μ > 0`` (module docstring).
-
-    Each step is wrapped in `jax.checkpoint` (when ``checkpoint``) so that a
-    reverse-mode gradient stores only the states.
-    """
-    def body(x, _):
-        step = lambda y: system.step(y, params)  # noqa: E731
-        jac = tangent_jacobian(step, x, system.retract, system.difference)
-        _, logdet = jnp.linalg.slogdet(jac)
-        if check_resolution:
-            mu = jnp.linalg.eigvals(jax.lax.stop_gradient(jac))
-            resolved = jnp.all((jnp.log(jnp.abs(mu)) >= MIN_LOG_MODULUS) & (mu.real > 0))
-        else:
-            resolved = jnp.array(True)
-        x_next = step(x)
-        return x_next, (x_next, logdet, resolved)
-
-    if checkpoint:
-        body = jax.checkpoint(body)
-    _, (states, logdets, resolved) = jax.lax.scan(body, x0, None, length=horizon_steps)
-    return states, logdets, resolved
-
-
-def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, weight):
+def _loss_terms(system: System, task: Task, params, x0s, horizon_steps: int, weight, adjoint: bool):
     """``(loss, aux)`` averaged over the starts ``x0s (S, n)``, sharded over every device.
+
+    ``adjoint``: the rollout's hand-written reverse-mode gradient (`logdet_rollout`).
 
     ``aux``: ``cost``, ``robustness`` (L_λ [1/s]), ``n_unresolved`` (unresolved
     steps over all starts; 0 when the task does not check) and the task's ``metrics``.
     """
     def one(params_, x0):
-        states, logdets, resolved = rollout_terms(system, params_, x0, horizon_steps,
-                                                  check_resolution=task.check_resolution)
+        states, logdets, resolved = logdet_rollout.rollout_terms(
+            system, params_, x0, horizon_steps, check_resolution=task.check_resolution,
+            min_log_modulus=MIN_LOG_MODULUS, adjoint=adjoint)
         cost, metrics = task.cost(x0, states, params_, system.dt)
         return cost, jnp.mean(logdets) / system.dt, jnp.sum(~resolved), metrics
 
@@ -215,15 +196,15 @@ def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradien
     """
     task = task_of(system)
 
-    def value(params, x0s, weight):
-        return _loss_terms(system, task, params, x0s, horizon_steps, weight)
+    def value(params, x0s, weight, adjoint=False):
+        return _loss_terms(system, task, params, x0s, horizon_steps, weight, adjoint)
 
-    def loss_u(u, fixed, x0s, weight):
-        return value(_merge(fixed, from_unconstrained(system, u)), x0s, weight)
+    def loss_u(u, fixed, x0s, weight, adjoint=False):
+        return value(_merge(fixed, from_unconstrained(system, u)), x0s, weight, adjoint)
 
     if gradient == "reverse":
         def value_and_grad(u, fixed, x0s, weight):
-            (loss, aux), grad = jax.value_and_grad(loss_u, has_aux=True)(u, fixed, x0s, weight)
+            (loss, aux), grad = jax.value_and_grad(loss_u, has_aux=True)(u, fixed, x0s, weight, True)
             return loss, aux, grad
     elif gradient == "forward":
         def value_and_grad(u, fixed, x0s, weight):
@@ -245,7 +226,8 @@ def _compiled(system: System, horizon_steps: int, keys: tuple[str, ...], gradien
             return losses[0], jax.tree_util.tree_map(lambda a: a[0], auxs), grad
     else:
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}; got {gradient!r}")
-    return jax.jit(value), jax.jit(value_and_grad)
+    options = REVERSE_CPU_COMPILER_OPTIONS if gradient == "reverse" and jax.default_backend() == "cpu" else None
+    return jax.jit(value), jax.jit(value_and_grad, compiler_options=options)
 
 
 def initial_states(system: System, n_starts: int, seed: int = 0, spread=None) -> np.ndarray:

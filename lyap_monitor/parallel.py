@@ -65,9 +65,15 @@ def vmap_or_map(fn: Callable, xs, batch: str):
     """``fn`` over the leading axis of the pytree ``xs`` on one device: ``jax.vmap`` or ``jax.lax.map``.
 
     ``batch`` is resolved by `resolve_batch` (contacts assumed).  Traceable;
-    not sharded (for work inside an already sharded function).
+    not sharded (for work inside an already sharded function).  A batch of
+    one calls ``fn`` once, with no batching transformation to trace through
+    (the co-design loss of one start traces in half the time,
+    docs/design.md#compile-time-of-the-co-design-loss-issue-15-item-5).
     """
-    return jax.vmap(fn)(xs) if resolve_batch(batch) == "vmap" else jax.lax.map(fn, xs)
+    mode = resolve_batch(batch)
+    if _batch_size((xs,)) == 1:
+        return jax.tree.map(lambda a: a[None], fn(jax.tree.map(lambda a: a[0], xs)))
+    return jax.vmap(fn)(xs) if mode == "vmap" else jax.lax.map(fn, xs)
 
 
 def _resolve_inner(inner: str, mesh: Mesh) -> str:

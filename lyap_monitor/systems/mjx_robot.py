@@ -59,6 +59,7 @@ import numpy as np
 from lyap_monitor import _mjx
 
 from lyap_monitor import mujoco_log
+from lyap_monitor.dead_code import without_dead_code
 from lyap_monitor.errors import UserError
 from lyap_monitor.systems.base import ParamSpec, System, Task
 
@@ -448,7 +449,7 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
             tail = tail.at[-1].add(dt)
         return jnp.concatenate([data.qpos, data.qvel, data.act if na else data.qvel[:0], tail])
 
-    return step
+    return without_dead_code(step)
 
 
 def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_names: tuple[str, ...],
