@@ -5,7 +5,8 @@ trace + lower (wall), XLA compile (wall and CPU seconds of the process), the
 optimised program's HLO instruction count, the first and a warm evaluation,
 the loss and the gradient's norm (neither may depend on the compile options).
 The cold start is trace + lower + compile: what a first ``~/optimize`` call
-or ``lyap optimize manipulator --backend mjx`` waits before its first step.
+or ``lyap optimize manipulator --backend mjx`` waits before its first step,
+beyond importing MJX and building the arm's model (done before the clock starts).
 Rows, all the same program (the hand-written adjoint of `lyap_monitor.logdet_rollout`):
 
 * ``shipped``: as `optimize.optimize` compiles it on the CPU, with
@@ -41,8 +42,9 @@ def measure(row: str, horizon: int) -> dict:
     import numpy as np
 
     import lyap_monitor  # noqa: F401
-    from lyap_monitor import optimize, systems
+    from lyap_monitor import _mjx, optimize, systems
     from lyap_monitor.box_map import to_unconstrained
+    from lyap_monitor.systems import manipulator
 
     assert not jax.config.jax_compilation_cache_dir, "a persistent compilation cache is set"
     arm = systems.get("manipulator")
@@ -52,6 +54,8 @@ def measure(row: str, horizon: int) -> dict:
         value_and_grad = jax.jit(value_and_grad.__wrapped__, compiler_options=ROWS[row])
     u0 = {k: jnp.asarray(v) for k, v in to_unconstrained(arm, arm.params, keys).items()}
     args = (u0, {}, jnp.asarray(arm.x0)[None], optimize.default_weight(arm))
+    _mjx.load()  # importing mujoco.mjx (about 1 s) and building the nominal mjx.Model are not compile time
+    manipulator._nominal_mjx_model()
     t0 = time.perf_counter()
     lowered = value_and_grad.lower(*args)
     t1, c1 = time.perf_counter(), time.process_time()

@@ -123,8 +123,12 @@ def test_spectrum_robustness_and_diagnostics(ros):
     assert int(vals["windows_computed"]) >= 3
     assert int(vals["samples_received"]) > 0
     assert vals["backend"] == "fd"  # the default "auto" on a CPU (the demo's test runs the mjx backend)
-    simulator = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
-    assert values_of(simulator[-1])["backend"] == "mujoco"  # its "auto" on a CPU: what the monitor differentiates
+    def simulator_statuses():
+        return [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
+    # the simulator reports once a second: under load its first report can come after the monitor's
+    probe.wait_for(lambda: simulator_statuses(), 10.0, "simulator diagnostics")
+    # its "auto" on a CPU: what the monitor differentiates
+    assert values_of(simulator_statuses()[-1])["backend"] == "mujoco"
     assert int(vals["rejected_non_finite"]) == 0 and int(vals["dropped_jacobians"]) == 0
 
 
