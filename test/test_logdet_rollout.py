@@ -5,8 +5,8 @@ gradient is compared with ``jax.grad`` and ``jax.jacfwd`` through the plain
 scan to 1e-10 (rounding), on Van der Pol (nonlinear in x and θ) and on a
 smooth test map on a floating-base robot's state manifold (quaternion
 coordinates, so the ambient-coordinate recursion and the tangent-space
-Jacobian are both exercised).  The arm's shipped gradient is compared with
-central differences of its loss.
+Jacobian are both exercised).  The arm's shipped gradient against central
+differences of its loss: test/test_optimize.py.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import lyap_monitor  # noqa: F401  (float64, XLA flags)
-from lyap_monitor import box_map, logdet_rollout, lyapunov, systems
+from lyap_monitor import logdet_rollout, lyapunov, systems
 from lyap_monitor import optimize as opt
 from lyap_monitor.systems import mjx_robot
 
@@ -109,27 +109,3 @@ def test_step_and_tangent_jacobian_is_the_definition():
     flat = {name: jax.flatten_util.ravel_pytree(d)[0] for name, d in derivatives.items()}
     assert float(jnp.max(jnp.abs(flat["definition"]))) > 1e-3
     np.testing.assert_allclose(flat["one primal"], flat["definition"], rtol=1e-10, atol=1e-12)
-
-
-def test_arm_gradient_matches_central_differences():
-    """The arm's shipped (reverse, adjoint) gradient over all 10 box-mapped parameters vs central differences.
-
-    100 steps from two starts; relative error ≤ 1e-5 (h = 1e-5: truncation
-    and rounding both below 1e-7 of these derivatives).
-    """
-    arm = systems.get("manipulator")
-    keys = tuple(sorted(arm.params))
-    _, value_and_grad = opt._compiled(arm, 100, keys, "reverse")
-    x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
-    u0 = {k: jnp.asarray(v) for k, v in box_map.to_unconstrained(arm, arm.params, keys).items()}
-    weight = opt.default_weight(arm)
-    loss, aux, grad = value_and_grad(u0, {}, x0s, weight)
-    assert np.isfinite(float(loss)) and float(aux["robustness"]) < 0
-    h = 1e-5
-    for key in keys:
-        for j in range(2):
-            shifted = [{k: v.at[j].add(s * h) if k == key else v for k, v in u0.items()} for s in (1, -1)]
-            plus, minus = (float(value_and_grad(u, {}, x0s, weight)[0]) for u in shifted)
-            fd = (plus - minus) / (2 * h)
-            g = float(grad[key][j])
-            assert abs(g - fd) <= 1e-5 * max(abs(g), 1e-3), (key, j, g, fd)

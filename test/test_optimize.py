@@ -278,11 +278,18 @@ def arm():
     return systems.get("manipulator")
 
 
-@pytest.mark.slow  # 73-108 s of MJX compile on 2 cores; on a CPU the default backend is MuJoCo C (FD gradient)
-def test_arm_gradient_matches_central_differences(arm):
-    """d loss / d u (all 10 box-mapped parameters) vs central differences, rel. err ≤ 1e-4."""
+@pytest.mark.parametrize("mode", [
+    "reverse",  # the arm's own gradient, the hand-written adjoint: 25-50 s of compile on 2 cores
+    pytest.param("forward", marks=pytest.mark.slow),  # 73-108 s of compile on 2 cores
+])
+def test_arm_gradient_matches_central_differences(arm, mode):
+    """d loss / d u (all 10 box-mapped parameters, 100 steps, two starts) vs central differences.
+
+    Relative error ≤ 1e-5 (h = 1e-5: truncation and rounding both below 1e-7
+    of these derivatives).  The MJX path; on a CPU the default backend is MuJoCo C.
+    """
     keys = tuple(sorted(arm.params))
-    _, value_and_grad = opt._compiled(arm, ARM_HORIZON, keys, "forward")
+    _, value_and_grad = opt._compiled(arm, ARM_HORIZON, keys, mode)
     x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
     u0 = {k: jnp.asarray(v) for k, v in box_map.to_unconstrained(arm, arm.params, keys).items()}
     weight = opt.default_weight(arm)
@@ -291,12 +298,11 @@ def test_arm_gradient_matches_central_differences(arm):
     h = 1e-5
     for key in keys:
         for j in range(2):
-            plus = {k: v.at[j].add(h) if k == key else v for k, v in u0.items()}
-            minus = {k: v.at[j].add(-h) if k == key else v for k, v in u0.items()}
-            fd = (float(value_and_grad(plus, {}, x0s, weight)[0])
-                  - float(value_and_grad(minus, {}, x0s, weight)[0])) / (2 * h)
+            shifted = [{k: v.at[j].add(s * h) if k == key else v for k, v in u0.items()} for s in (1, -1)]
+            plus, minus = (float(value_and_grad(u, {}, x0s, weight)[0]) for u in shifted)
+            fd = (plus - minus) / (2 * h)
             g = float(grad[key][j])
-            assert abs(g - fd) <= 1e-4 * max(abs(g), 1e-3), (key, j, g, fd)
+            assert abs(g - fd) <= 1e-5 * max(abs(g), 1e-3), (key, j, g, fd)
 
 
 @pytest.mark.slow  # 110 s of MJX compile on 2 cores (quiet); the CPU default is MuJoCo C (test_optimize_mujoco.py)
