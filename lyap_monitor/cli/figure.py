@@ -98,10 +98,10 @@ def _mjx_log_det_program(system_name: str, n_steps: int, batch: str):
 
     def one(params):
         def body(x, _):
-            jac = lyapunov.tangent_jacobian(lambda y: system.step(y, params), x,
-                                            system.retract, system.difference)
+            x_next, jac = lyapunov.step_and_tangent_jacobian(lambda y: system.step(y, params), x,
+                                                             system.retract, system.difference)
             logdet = jnp.linalg.slogdet(jac)[1]
-            return system.step(x, params), (logdet, x[2])
+            return x_next, (logdet, x[2])
         _, (logdets, heights) = jax.lax.scan(body, jnp.asarray(system.x0), None, length=n_steps)
         ok = jnp.isfinite(logdets)
         return jnp.where(ok, logdets, 0.0).sum() / jnp.maximum(ok.sum(), 1), (~ok).sum(), heights
