@@ -81,9 +81,6 @@ def _scan_terms(system, params, x0, horizon_steps, check_resolution, min_log_mod
 def _rollout_with_adjoint(system, horizon_steps: int, check_resolution: bool, min_log_modulus: float):
     """The `jax.custom_vjp` function ``(params, x0) -> (states, logdets, resolved)`` of these settings."""
 
-    def primal_step(params, x):
-        return step_terms(system, params, x, check_resolution, min_log_modulus)
-
     @jax.custom_vjp
     def rollout_fn(params, x0):
         return _scan_terms(system, params, x0, horizon_steps, check_resolution, min_log_modulus)
@@ -93,7 +90,7 @@ def _rollout_with_adjoint(system, horizon_steps: int, check_resolution: bool, mi
         n = x0.shape[0]
 
         def pair(z):  # z = (x, θ): (x_next, logdet), with resolved as aux
-            x_next, logdet, resolved = primal_step(unravel(z[n:]), z[:n])
+            x_next, logdet, resolved = step_terms(system, unravel(z[n:]), z[:n], check_resolution, min_log_modulus)
             return jnp.concatenate([x_next, logdet[None]]), (x_next, logdet, resolved)
 
         def body(x, _):
