@@ -303,3 +303,27 @@ def test_bad_controller_spec_value_is_a_one_line_error(tmp_path, capsys, extra, 
     err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
                           "--controller", str(tmp_path / "pd.yaml")])
     assert fragment in err
+
+
+def test_figure_draws_a_constant_series_flat():
+    """A window L_λ constant up to rounding gets an axis wider than its spread by the floor; real variation keeps autoscale."""
+    from lyap_monitor.cli import bag as cli_bag
+    n = 6
+    constant = -1444.41366638 + np.array([0.0, 4e-10, 1e-10, 3e-10, 0.0, 2e-10])  # the issue's tenth-digit "swing"
+    exponents = np.column_stack([np.full(n, -2.0), np.full(n, -3.0)])
+    result = bag.Analysis(stamps_ns=np.arange(n) * 100_000_000, generations=np.zeros(n, int), exponents=exponents,
+                          robustness=constant, cumulative=exponents, n_window=np.full(n, 1000), counters={},
+                          non_finite_jacobians=0, model_residual=np.zeros(n))
+    fig = cli_bag.draw(result, "constant")
+    try:
+        lo, hi = fig.axes[1].get_ylim()
+        floor = cli_bag.FLAT_RELATIVE * 1444.41366638
+        assert lo <= constant.min() - 0.99 * floor and hi >= constant.max() + 0.99 * floor, (lo, hi)
+        assert hi - lo >= 2 * 0.99 * floor > 1e6 * np.ptp(constant)
+    finally:
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+    assert cli_bag.flat_limits(np.zeros(3)) == (-cli_bag.FLAT_ABSOLUTE, cli_bag.FLAT_ABSOLUTE)
+    varying = np.array([-17.25, -34.69, -0.17])
+    assert cli_bag.flat_limits(varying) is None  # a real change keeps matplotlib's range
+    assert cli_bag.flat_limits([np.nan, np.inf]) is None

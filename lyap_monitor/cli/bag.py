@@ -31,6 +31,12 @@ from lyap_monitor.cli import UsageError
 from lyap_monitor import residual
 from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
 
+# A window estimate varying by less than this fraction of its magnitude (or this many 1/s near 0) is drawn
+# flat: far above float64 rounding of a window's mean of log|det| terms, far below any change of the
+# robot (docs/bag.md#the-figures-axis-range).
+FLAT_RELATIVE = 1e-6
+FLAT_ABSOLUTE = 1e-9
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
@@ -61,7 +67,28 @@ def table(result: bag.Analysis) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
+def flat_limits(values, relative: float = FLAT_RELATIVE, absolute: float = FLAT_ABSOLUTE) -> tuple[float, float] | None:
+    """y-limits ``(lo, hi)`` that draw ``values`` as flat when they vary by less than their own error, else ``None``.
+
+    The floor is ``max(relative · max|values|, absolute)`` (same unit as the
+    values): when the finite values spread over less than it, the axis spans
+    the floor on either side of their middle, so a change in the 10th digit
+    is not drawn as a swing; otherwise ``None`` (matplotlib's own range).
+    """
+    finite = np.asarray(values, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        return None
+    lo, hi = float(finite.min()), float(finite.max())
+    floor = max(relative * max(abs(lo), abs(hi)), absolute)
+    if hi - lo >= floor:
+        return None
+    middle = 0.5 * (lo + hi)
+    return middle - floor, middle + floor
+
+
+def draw(result: bag.Analysis, title: str):
+    """The figure of ``spectrum.png``: window λ_j and L_λ over the stamps (a matplotlib Figure)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -82,12 +109,22 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     ax1.set_title(title)
     ax2.plot(t, result.robustness, color="k", lw=1.2)
     ax2.set_ylabel("L_λ [1/s]")
-    for ax in (ax1, ax2):
+    for ax, values in ((ax1, result.exponents), (ax2, result.robustness)):
         ax.ticklabel_format(axis="y", useOffset=False, style="plain")  # values as they are, no "+1.5e3"
+        limits = flat_limits(values)
+        if limits is not None:
+            ax.set_ylim(*limits)
     ax2.set_xlabel("stamp [s]")
     for restart in t[1:][np.diff(result.generations) != 0]:
         for ax in (ax1, ax2):
             ax.axvline(restart, color="r", ls=":", lw=0.8)
+    return fig
+
+
+def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
+    """Write `draw`'s figure to ``path`` (PNG)."""
+    import matplotlib.pyplot as plt
+    fig = draw(result, title)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
