@@ -11,7 +11,13 @@ model and the controller spec reproduce the data; ``r ≳ 1`` means the
 prediction misses by as much as the state moves in a step, so the spectrum
 describes another system.  A window's residual is the median of its ``r_i``.
 `THRESHOLD` is where the monitor warns "model does not explain the data".
-Pairs whose stamps are not one period apart (a bridged gap) are skipped.
+Pairs whose stamps are not one period apart (a bridged gap) are skipped; a
+window's median needs `MIN_PAIRS`, so one pair (a push: a real, unmodelled
+impulse) never sets it.  θ may change while the data flow (`Residuals.set_params`):
+the change happened between two states the stream does not mark, so each
+pair within `CHANGE_SPAN_S` of where the change was learned is judged by
+whichever of the old and the new θ explains it best, and the window keeps
+its earlier ratios (docs/design.md#the-model-residual-across-a-parameter-change).
 `REST` bounds the denominator of a robot (nearly) at rest, so it is judged
 by its absolute one-step error there: the same closed loop stepped by MJX
 and by MuJoCo C differs by float round-off (the manipulator settling:
@@ -22,6 +28,7 @@ doubled link masses at rest: about 1e-2 per step).
 from __future__ import annotations
 
 import collections
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +39,25 @@ import numpy as np
 THRESHOLD = 0.5
 # Smallest denominator [tangent norm per step: rad, m, rad/s, m/s mixed]; see the module docstring.
 REST = 1e-9
+# Fewest ratios of a window with a median: with three or more, one outlying pair cannot set it.
+MIN_PAIRS = 3
+# [s of stamps] on either side of the newest state when a θ change is learned, where pairs may
+# belong to the old or the new θ: the change and the states arrive on separate topics (the
+# monitor learns θ from /parameter_events), measured up to 0.2 s apart on a loaded machine.
+CHANGE_SPAN_S = 1.0
+
+
+class _Model(NamedTuple):
+    """θ with its MuJoCo model, scratch data and the JAX copy the controller takes."""
+
+    params: dict
+    theta: dict
+    model: mujoco.MjModel
+    data: mujoco.MjData
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a is b or (a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a))
 
 
 class Residuals:
@@ -39,34 +65,57 @@ class Residuals:
 
     Args:
       system: a robot `System` (with ``robot``).
-      params: θ used for the predictions.
+      params: θ used for the predictions (`set_params` changes it).
       window: how many of the latest per-step ratios the median covers (``None``: all).
     """
 
     def __init__(self, system, params, window: int | None):
-        robot = system.robot
-        self._robot, self._params = robot, params
-        self._model = robot.mj_model_for(params)
-        self._data = mujoco.MjData(self._model)
+        self._robot = system.robot
         self._dt_ns = system.dt * 1e9
         self._ratios: collections.deque = collections.deque(maxlen=None if window is None else int(window))
+        self._appended = 0  # ratios appended since the window began (index of the next one)
+        # (index, stamp [ns] of x_next, x, x_next) of the pairs within CHANGE_SPAN_S of the newest
+        self._recent: collections.deque = collections.deque()
         self._generation = None
-        self._last: tuple[np.ndarray, np.ndarray, int] | None = None
-        self._dq = np.empty(robot.nv)
-        self._ctrl = jax.jit(jax.vmap(robot.controller, in_axes=(0, None)))
-        self._theta = {k: jnp.asarray(v) for k, v in params.items()}
+        self._last: tuple[np.ndarray, int] | None = None  # the newest state and its stamp [ns]
+        self._dq = np.empty(self._robot.nv)
+        self._ctrl = jax.jit(jax.vmap(self._robot.controller, in_axes=(0, None)))
+        self._current = self._model(params)
+        self._previous: _Model | None = None
+        self._previous_until_ns = -np.inf  # pairs up to this stamp may still be of the previous θ
 
-    def _diff(self, a: np.ndarray, b: np.ndarray) -> float:
+    def _model(self, params) -> _Model:
+        model = self._robot.mj_model_for(params)
+        return _Model(params, {k: jnp.asarray(v) for k, v in params.items()}, model, mujoco.MjData(model))
+
+    def _diff(self, model: mujoco.MjModel, a: np.ndarray, b: np.ndarray) -> float:
         """``‖a ⊖ b‖`` over the tangent coordinates."""
         r = self._robot
-        mujoco.mj_differentiatePos(self._model, self._dq, 1.0, b[:r.nq], a[:r.nq])
+        mujoco.mj_differentiatePos(model, self._dq, 1.0, b[:r.nq], a[:r.nq])
         n = r.nq + r.nv + r.na
         return float(np.sqrt(self._dq @ self._dq + np.sum((a[r.nq:n] - b[r.nq:n]) ** 2)))
 
-    def ratio(self, x: np.ndarray, x_next: np.ndarray, ctrl: np.ndarray) -> float:
-        """``r`` of one pair, ``ctrl`` = the controller's output at ``x``."""
-        predicted = self._robot.step_c(self._model, self._data, x, self._params, ctrl)
-        return self._diff(x_next, predicted) / max(self._diff(x_next, x), REST)
+    def _ratio(self, m: _Model, x: np.ndarray, x_next: np.ndarray, ctrl: np.ndarray) -> float:
+        """``r`` of one pair under ``m``'s θ, ``ctrl`` = its controller's output at ``x``."""
+        predicted = self._robot.step_c(m.model, m.data, x, m.params, ctrl)
+        return self._diff(m.model, x_next, predicted) / max(self._diff(m.model, x_next, x), REST)
+
+    def set_params(self, params) -> None:
+        """Predict with ``params`` from now on; a change re-judges the recent pairs (module docstring)."""
+        if _same(params, self._current.params):
+            return
+        new = self._model(params)
+        if self._recent:
+            xs = np.stack([x for _, _, x, _ in self._recent])
+            ctrls = np.asarray(self._ctrl(jnp.asarray(xs), new.theta))
+            first = self._appended - len(self._ratios)  # index of the window's oldest ratio
+            for (index, _, x, x_next), ctrl in zip(self._recent, ctrls):
+                value = self._ratio(new, x, x_next, ctrl)
+                if index >= first and np.isfinite(value) and value < self._ratios[index - first]:
+                    self._ratios[index - first] = value
+        self._previous, self._current = self._current, new
+        newest = self._last[1] if self._last is not None else -np.inf
+        self._previous_until_ns = newest + CHANGE_SPAN_S * 1e9
 
     def update(self, generation: int, states: np.ndarray, stamps_ns: np.ndarray) -> float:
         """Add a block ``(hop, state_dim)`` with its stamps [ns]; the window's median ratio (NaN if none).
@@ -74,16 +123,31 @@ class Residuals:
         A new generation (the stream restarted) starts an empty window.
         """
         if generation != self._generation:
-            self._generation, self._last = generation, None
+            self._generation, self._last, self._appended = generation, None, 0
             self._ratios.clear()
-        ctrls = np.asarray(self._ctrl(jnp.asarray(states), self._theta))
-        for x, ctrl, stamp in zip(states, ctrls, stamps_ns):
-            if self._last is not None and abs(stamp - self._last[2] - self._dt_ns) < 0.5 * self._dt_ns:
-                value = self.ratio(self._last[0], x, self._last[1])
-                if np.isfinite(value):
-                    self._ratios.append(value)
-            self._last = (np.array(x), ctrl, int(stamp))
+            self._recent.clear()
+        xs, stamps = np.asarray(states, dtype=np.float64), np.asarray(stamps_ns, dtype=np.int64)
+        if self._last is not None:
+            xs, stamps = np.concatenate([self._last[0][None], xs]), np.concatenate([[self._last[1]], stamps])
+        models = [self._current]
+        if self._previous is not None and stamps[0] <= self._previous_until_ns:
+            models.append(self._previous)
+        ctrls = [np.asarray(self._ctrl(jnp.asarray(xs), m.theta)) for m in models]
+        for i in range(1, len(xs)):
+            if abs(stamps[i] - stamps[i - 1] - self._dt_ns) < 0.5 * self._dt_ns:
+                values = [v for v in (self._ratio(m, xs[i - 1], xs[i], c[i - 1]) for m, c in zip(models, ctrls))
+                          if np.isfinite(v)]
+                if values:
+                    self._append(min(values), int(stamps[i]), xs[i - 1], xs[i])
+        self._last = (np.array(xs[-1]), int(stamps[-1]))
         return self.median()
+
+    def _append(self, value: float, stamp_ns: int, x: np.ndarray, x_next: np.ndarray) -> None:
+        self._ratios.append(value)
+        self._recent.append((self._appended, stamp_ns, np.array(x), np.array(x_next)))
+        self._appended += 1
+        while self._recent[0][1] < stamp_ns - CHANGE_SPAN_S * 1e9:
+            self._recent.popleft()
 
     @property
     def count(self) -> int:
@@ -91,5 +155,5 @@ class Residuals:
         return len(self._ratios)
 
     def median(self) -> float:
-        """The window's median ratio (NaN if none)."""
-        return float(np.median(self._ratios)) if self._ratios else float("nan")
+        """The window's median ratio (NaN with fewer than `MIN_PAIRS`)."""
+        return float(np.median(self._ratios)) if len(self._ratios) >= MIN_PAIRS else float("nan")

@@ -157,6 +157,18 @@ def test_story_effects_match_the_independent_values(story, reference):
     assert np.allclose([float(r["L_lambda_per_s"]) for r in back], reference[5.0], rtol=1e-3)
 
 
+def test_story_never_says_the_exact_model_does_not_explain_the_data(story):
+    """The push and the gain changes are the simulator's own model: no "model does not explain" in any window.
+
+    The monitor learns each gain from /parameter_events, not at the step it took effect; the
+    residual judges the pairs around the change by both gains (lyap_monitor.residual).  A wrong
+    model still warns: test/test_residual.py, test/test_nodes_user_model.py (the heavy arm).
+    """
+    stdout, _, rows = story
+    assert "model does not explain" not in stdout, [l for l in stdout.splitlines() if "model does not" in l]
+    assert not [r for r in rows if "model does not explain" in r["text"]]
+
+
 def test_picture_and_csv_hold_the_story(story):
     _, out, rows = story
     png = (out / "demo.png").read_bytes()

@@ -200,7 +200,6 @@ class Monitor(Node):
         self._lambda1 = float("nan")
         self._full_windows = 0
         self._residuals: residual.Residuals | None = None
-        self._residuals_theta = None
         self._residual = float("nan")
         self._started_restart_logged = False
 
@@ -390,13 +389,14 @@ class Monitor(Node):
         """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
 
         Only the first `RESIDUAL_PAIRS` pairs of each block are evaluated (the
-        median covers those of the window's blocks); a new θ starts a new
-        residual window (the old predictions were of another model).
+        median covers those of the window's blocks); a new θ (the block's) is
+        given to the tracker, which judges the pairs around the change by the
+        old and the new θ and keeps the window (`residual.Residuals.set_params`).
         """
-        if self._residuals is None or self._residuals_theta is not theta:
+        if self._residuals is None:
             blocks = max(1, self.settings.window // self.settings.hop)
             self._residuals = residual.Residuals(self.system, theta, blocks * RESIDUAL_PAIRS)
-            self._residuals_theta = theta
+        self._residuals.set_params(theta)
         n = RESIDUAL_PAIRS + 1  # the first pairs of the block: a sample of the window
         value = self._residuals.update(generation, states[:n], stamps[:n])
         if np.isfinite(value) and value > residual.THRESHOLD:
