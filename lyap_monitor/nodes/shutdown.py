@@ -24,6 +24,7 @@ from lyap_monitor.errors import UserError
 # What a node's construction raises for bad user input: our own checks, and rclpy's
 # refusal of a --ros-args/params-file value of the wrong type or outside its range.
 STARTUP_USER_ERRORS = (UserError, InvalidParameterTypeException, InvalidParameterValueException)
+SPIN_TURN_S = 0.1  # longest wait of one executor turn [s]: how late the executor thread notices it is to leave
 
 
 class Interrupted(Exception):
@@ -64,22 +65,36 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
                       on_stop: Callable[[], None] | None = None) -> None:
     """Spin ``executor`` in a thread until ``stop`` is set, then tear down.
 
-    Order: ``on_stop`` (e.g. join the node's worker threads), executor
-    shutdown, destroy every node, ``rclpy.try_shutdown``.  The main thread
-    only waits on the event (with a timeout, so Python signal handlers run).
+    Order: ``on_stop`` (e.g. join the node's worker threads) while the
+    executor still serves, then the executor thread is asked to leave and
+    joined, then executor shutdown, destroy every node, ``rclpy.try_shutdown``.
+    The executor thread turns ``spin_once`` until asked to leave: rclpy 7.1's
+    ``Executor.shutdown`` does not wait for a thread inside ``spin`` and
+    destroys the guard condition that thread waits on, which raised
+    ``InvalidHandle`` there (docs/design.md#shutdown-signals-and-os_exit).
+    The main thread only waits on the event (with a timeout, so Python signal
+    handlers run).
     """
     nodes = list(nodes)
     for node in nodes:
         executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, name="executor", daemon=True)
+    leaving = threading.Event()
+
+    def spin() -> None:
+        while not leaving.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=SPIN_TURN_S)
+
+    spinner = threading.Thread(target=spin, name="executor", daemon=True)
     spinner.start()
     while not stop.wait(0.2):
         if not spinner.is_alive():  # the executor died (context shut down elsewhere)
             break
     if on_stop is not None:
         on_stop()
-    executor.shutdown(timeout_sec=5.0)
+    leaving.set()
+    executor.wake()
     spinner.join(timeout=5.0)
+    executor.shutdown(timeout_sec=5.0)
     for node in nodes:
         node.destroy_node()
     rclpy.try_shutdown()
