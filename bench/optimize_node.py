@@ -6,7 +6,9 @@ Starts ``simulator`` and ``optimizer`` with ``config/<robot>.yaml`` (the
 node defaults of that robot, as ``ros2 launch`` gives them) on a private ROS
 domain, waits for both to be ready, then times each ``~/optimize`` call from
 request to response and reports the answer's status, backend, cost and L_λ
-before and after, and the XLA compiles the call caused.
+before and after (the optimiser's rollout from x0, the answer's
+``robustness_quantity``), the gains it changed, and the XLA compiles the call
+caused.
 """
 from __future__ import annotations
 
@@ -23,6 +25,12 @@ sys.path.insert(0, str(ROOT / "test"))
 from std_srvs.srv import Trigger  # noqa: E402
 
 from ros_harness import NodeProcess, Probe, private_domain  # noqa: E402
+
+
+def _changes(changes: dict) -> str:
+    """``Kd [5, 5] → [9.1, 7.3]; ...`` (3 significant digits)."""
+    show = lambda v: json.dumps(float(f"{v:.3g}") if isinstance(v, float) else [float(f"{x:.3g}") for x in v])  # noqa: E731
+    return "; ".join(f"{k} {show(c['before'])} → {show(c['after'])}" for k, c in changes.items()) or "none"
 
 
 def main(argv=None) -> int:
@@ -49,7 +57,7 @@ def main(argv=None) -> int:
             rows.append(f"| {args.robot} | {call} | {wall:.1f} | {report['status']} | {report.get('backend', '?')} | "
                         f"{before.get('cost', float('nan')):.4g} → {after.get('cost', float('nan')):.4g} | "
                         f"{before.get('robustness', float('nan')):.4g} → {after.get('robustness', float('nan')):.4g} | "
-                        f"{report.get('compiled_during_call')} |")
+                        f"{_changes(report.get('changes', {}))} | {report.get('compiled_during_call')} |")
             print(rows[-1], flush=True)
     finally:
         probe.close()
@@ -59,7 +67,7 @@ def main(argv=None) -> int:
             f"ready after {sim_ready:.1f} s, optimizer after {opt_ready:.1f} s; load average at the end "
             f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores.\n\n"
             "| robot | call | wall [s] | status | backend | cost before → after | L_λ [1/s] before → after | "
-            "compiled during call |\n|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
+            "gains changed | compiled during call |\n|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
     print(text)
     if args.out:
         pathlib.Path(args.out).write_text("# The optimizer node's `~/optimize` with a robot's config\n\n" + text)

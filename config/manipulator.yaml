@@ -26,9 +26,12 @@
     error_lambda1: 1.0
 /**/optimizer:
   ros__parameters:
-    iterations: 20
+    # one ~/optimize: 12 Adam steps on the gains, both task cost and L_lambda better (measured in
+    # docs/bench_optimize_node.md; choice in docs/design.md#the-optimizer-nodes-defaults)
+    iterations: 12
     horizon_s: 1.0
-    learning_rate: 0.05
+    learning_rate: 0.1
+    robustness_weight: -1.0  # s; negative: the task's weight for the gains alone (0.03 s for the arm)
     simulator_node: simulator
     timeout_s: 10.0
     warm_up_robot: manipulator

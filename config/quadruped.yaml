@@ -26,7 +26,7 @@
     error_lambda1: 5.0
 /**/optimizer:
   ros__parameters:
-    iterations: 10
+    iterations: 5         # cost and L_lambda both better from the 1st iteration on; 5 fit a call in 60 s
     horizon_s: 2.0
     learning_rate: 0.05
     gradient_differences: forward  # K + 1 = 10 rollouts per gradient instead of 19 (docs/design.md#forward-difference-gradients)

@@ -24,6 +24,8 @@
     warn_lambda1: 0.5
     error_lambda1: 5.0
 /**/optimizer:
+  # the spider has no optimisation task (lyap_monitor.systems.spider): ~/optimize answers "failed",
+  # naming the robots that have one
   ros__parameters:
     iterations: 10
     horizon_s: 0.5

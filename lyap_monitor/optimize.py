@@ -108,6 +108,12 @@ def default_weight(system: System) -> float:
     return task_of(system).robustness_weight
 
 
+def gains_weight(system: System) -> float:
+    """``w`` [s] for optimising the controller gains alone: ``Task.gains_robustness_weight``, else the default."""
+    task = task_of(system)
+    return task.robustness_weight if task.gains_robustness_weight is None else task.gains_robustness_weight
+
+
 # ---------------------------------------------------------------------------
 # Results
 # ---------------------------------------------------------------------------

@@ -390,8 +390,9 @@ def test_status_board_keeps_each_condition():
     assert board.status({}).message == "a; b"
 
 
-def entry(iteration, loss, robustness, accepted=True):
-    return {"iteration": iteration, "loss": loss, "cost": loss, "robustness": robustness, "accepted": accepted}
+def entry(iteration, loss, robustness, accepted=True, cost=None):
+    return {"iteration": iteration, "loss": loss, "cost": loss if cost is None else cost, "robustness": robustness,
+            "accepted": accepted}
 
 
 def test_constrained_best_never_trades_robustness_unless_allowed():
@@ -402,6 +403,26 @@ def test_constrained_best_never_trades_robustness_unless_allowed():
     assert constrained_best(history, True)["iteration"] == 1  # lowest loss overall (accepted)
     assert constrained_best(history[:2], False) is None  # only a less robust iterate: no improvement
     assert constrained_best([entry(0, 1.0, -20.0), entry(1, 1.0, -25.0)], False) is None  # loss not lower
+
+
+def test_constrained_best_never_trades_the_task_cost_unless_allowed():
+    from lyap_monitor.nodes.optimizer import constrained_best
+    # iteration 1: lower loss and more robust, but a worse task (a heavy weight lets L_lambda buy cost)
+    history = [entry(0, 0.5, -25.0, cost=0.8), entry(1, -1.0, -111.0, cost=1.7), entry(2, -0.6, -40.0, cost=0.35)]
+    assert constrained_best(history, False)["iteration"] == 2
+    assert constrained_best(history, True)["iteration"] == 1
+    assert constrained_best(history[:2], False) is None
+
+
+def test_the_answer_names_what_changed_and_by_how_much():
+    from lyap_monitor.nodes.optimizer import changes, deltas
+    assert changes({"Kp": [20.0, 20.0], "Kd": [5.0, 5.0]}, {"Kp": [20.0, 20.0], "Kd": [9.5, 6.0]}) == {
+        "Kd": {"before": [5.0, 5.0], "after": [9.5, 6.0]}}
+    before = {"loss": 0.8, "cost": 0.8, "robustness": -25.0, "robustness_per_step": -0.025}
+    after = {"loss": 0.2, "cost": 0.6, "robustness": -40.0, "robustness_per_step": -0.04}
+    d = deltas(before, after)
+    assert d["robustness"] == -15.0 and d["cost"] == pytest.approx(-0.2) and d["cost_relative"] == pytest.approx(-0.25)
+    assert d["robustness_per_step"] == pytest.approx(-0.015) and d["loss"] == pytest.approx(-0.6)
 
 
 # --- package files ----------------------------------------------------------------------------

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
 import math
 import signal
 import time
@@ -459,35 +460,47 @@ def test_two_robots_in_two_namespaces_do_not_cross_talk():
         assert [p.stop() for p in procs.values()] == [0] * 4
 
 
-@pytest.mark.slow
-def test_optimize_with_the_node_defaults_never_makes_the_arm_less_robust():
-    """The issue's case: the task's default weight lets the cost win; the node must not sell that as robust."""
+def test_optimize_on_the_default_launch_makes_the_arm_more_robust_at_no_task_cost():
+    """Issue 24: simulator and optimizer with config/manipulator.yaml (what ``ros2 launch`` gives), one call.
+
+    The call must apply gains whose L_lambda is more negative and whose task cost is not higher,
+    say what changed and by how much, and the simulator must run the gains it names.  Its before
+    and after values are recomputed here on the MuJoCo C loss (lyap_monitor.optimize.evaluate)
+    from the gains read back from the simulator.
+    """
+    from lyap_monitor import optimize, systems
+    config = str(pathlib.Path(__file__).resolve().parents[1] / "config" / "manipulator.yaml")
     private_domain()
-    procs = {"simulator": NodeProcess("simulator"), "optimizer": NodeProcess("optimizer")}
+    procs = {"simulator": NodeProcess("simulator", params_file=config),
+             "optimizer": NodeProcess("optimizer", params_file=config)}
     probe = Probe()
     try:
         procs["simulator"].wait_for_log("ready", STARTUP_TIMEOUT)
-        print(f"\noptimizer ready after {procs['optimizer'].wait_for_log('ready', 900.0):.1f} s")
+        print(f"\noptimizer ready after {procs['optimizer'].wait_for_log('ready', OPTIMIZER_READY_TIMEOUT):.1f} s")
         before = probe.get_parameters("simulator", GAINS)
-        response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=900.0)
+        start = time.monotonic()
+        response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=600.0)
+        print(f"default launch, {time.monotonic() - start:.1f} s: {response.message}")
         report = json.loads(response.message)
-        print(f"defaults: {report}")
-        assert report["status"] in ("applied", "no_improvement"), report
-        assert report["after"]["robustness"] <= report["before"]["robustness"], report
-        assert report["compiled_during_call"]["traces"] == 0, report
         after = probe.get_parameters("simulator", GAINS)
-        if report["status"] == "applied":
-            assert report["after"]["loss"] < report["before"]["loss"]
-            for k in GAINS:
-                np.testing.assert_array_equal(np.asarray(after[k]), report["params"][k])
-        else:
-            for k in GAINS:
-                np.testing.assert_array_equal(np.asarray(after[k]), np.asarray(before[k]))
-        # allowing the trade: the call may now return the cheaper, less robust gains it found
-        assert probe.set_parameters("optimizer", {"allow_robustness_loss": True})[0].successful
-        traded = json.loads(probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=900.0).message)
-        print(f"allow_robustness_loss: {traded}")
-        assert traded["status"] in ("applied", "no_improvement"), traded
     finally:
         probe.close()
         assert [p.stop() for p in procs.values()] == [0, 0]
+    assert response.success and report["status"] == "applied", report
+    assert report["after"]["robustness"] < report["before"]["robustness"], report
+    assert report["after"]["cost"] <= report["before"]["cost"], report
+    assert report["delta"]["robustness"] == pytest.approx(report["after"]["robustness"] - report["before"]["robustness"])
+    assert "x0" in report["robustness_quantity"] and "not the monitor" in report["robustness_quantity"]
+    assert report["changes"], report
+    for k in GAINS:
+        np.testing.assert_array_equal(np.asarray(after[k]), report["params"][k])
+        if k in report["changes"]:
+            assert report["changes"][k] == {"before": list(before[k]), "after": list(after[k])}
+        else:
+            np.testing.assert_array_equal(np.asarray(after[k]), np.asarray(before[k]))
+    arm = systems.get("manipulator")
+    for side, gains in (("before", before), ("after", after)):
+        ev = optimize.evaluate(arm, {k: np.asarray(v) for k, v in gains.items()}, horizon_steps=report["horizon_steps"],
+                               robustness_weight=report["robustness_weight"], backend="mujoco")
+        assert ev.robustness == pytest.approx(report[side]["robustness"], rel=1e-9), side
+        assert ev.cost == pytest.approx(report[side]["cost"], rel=1e-9), side

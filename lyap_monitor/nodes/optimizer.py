@@ -6,20 +6,26 @@ Service ``~/optimize`` (std_srvs/Trigger):
 2. runs `lyap_monitor.optimize.optimize` on that robot over the controller
    gains only (``ParamSpec.kind == "gain"``; hardware stays as it is),
    ``iterations`` Adam steps on rollouts of ``horizon_s`` seconds from x0,
-   minimising ``cost + w·L_λ``, on ``backend`` as resolved once per robot
+   minimising ``cost + w·L_λ`` (``w``: ``robustness_weight``, by default the
+   task's weight for the gains alone, `lyap_monitor.optimize.gains_weight`),
+   on ``backend`` as resolved once per robot
    (`lyap_monitor.mujoco_loss.resolve_backend`: ``auto`` = MuJoCo C for
    every MuJoCo robot on a CPU and for models MJX cannot run);
-3. picks the accepted iterate of lowest loss among those whose L_λ is not
-   above the start's (`constrained_best`; ``allow_robustness_loss: true``
-   drops that condition), so a call never makes the robot less robust unless
-   asked to; if there is one, writes all its gains in one
+3. picks the accepted iterate of lowest loss among those whose L_λ and task
+   cost are not above the start's (`constrained_best`; ``allow_robustness_loss: true``
+   drops both conditions), so a call never makes the robot less robust or
+   worse at its task unless asked to; if there is one, writes all its gains in one
    ``<simulator_node>/set_parameters_atomically`` request, so the simulator
    takes all of them or none;
 4. answers with ``message`` = a JSON object: ``status`` (``applied``,
    ``no_improvement``, ``failed``, ``busy``), ``reason``, ``robot``,
-   ``backend`` (``mjx`` or ``mujoco``), ``robustness_weight`` [s], ``before``/``after`` = ``{loss, cost,
-   robustness [1/s], robustness_per_step}``, ``params`` = the gains applied
-   (or, without improvement, the unchanged ones), and
+   ``backend`` (``mjx`` or ``mujoco``), ``robustness_weight`` [s], ``horizon_steps``,
+   ``robustness_quantity`` (what ``robustness`` is: L_λ of the optimiser's
+   rollout of ``horizon_s`` from x0, not the monitor's live window),
+   ``before``/``after`` = ``{loss, cost, robustness [1/s], robustness_per_step}``,
+   ``delta`` = after − before of those and ``cost_relative``, ``params`` = the
+   gains applied (or, without improvement, the unchanged ones), ``changes`` =
+   ``{gain: {before, after}}`` of the gains that changed, and
    ``compiled_during_call`` (jaxpr traces and XLA compiles the call caused:
    zero after the warm-up).
 
@@ -90,6 +96,10 @@ from lyap_monitor.nodes.status import status_name
 from lyap_monitor.settings import check, setting
 
 DEFAULT_ROBOT = "manipulator"
+# What the answer's L_lambda is (docs/design.md#the-optimizer-nodes-defaults): not the monitor's live window.
+ROBUSTNESS_QUANTITY = ("L_lambda [1/s] of the optimiser's own rollout: mean log|det dPhi|/dt over {steps} steps "
+                       "({seconds:g} s, horizon_s) from the robot's start state x0 under the task, not the "
+                       "monitor's window of the running robot")
 
 
 class SimulatorUnavailable(RuntimeError):
@@ -111,13 +121,13 @@ def evaluation_summary(ev: optimize.Evaluation) -> dict:
 class OptimizerSettings:
     """The optimizer's settings; all but simulator_node and warm_up_robot can change between calls."""
 
-    iterations: int = setting(20, "Adam iterations per call", lower=0, upper=100_000, read_only=False)
+    iterations: int = setting(12, "Adam iterations per call", lower=0, upper=100_000, read_only=False)
     horizon_s: float = setting(1.0, "rollout horizon of the loss", unit="s", lower=1e-3, upper=1e4,
                                read_only=False)
-    learning_rate: float = setting(0.05, "Adam step size on the box-mapped gains", lower=1e-6, upper=10.0,
+    learning_rate: float = setting(0.1, "Adam step size on the box-mapped gains", lower=1e-6, upper=10.0,
                                    read_only=False)
-    robustness_weight: float = setting(-1.0, "w in loss = cost + w·L_lambda; negative: the task's default "
-                                       "(lyap_monitor.optimize.default_weight)", unit="s",
+    robustness_weight: float = setting(-1.0, "w in loss = cost + w·L_lambda; negative: the task's weight for "
+                                       "the gains alone (lyap_monitor.optimize.gains_weight)", unit="s",
                                        lower=-1.0, upper=1e6, read_only=False)
     allow_robustness_loss: bool = setting(False, "accept gains with a larger L_lambda than before when "
                                           "they lower the loss (trade robustness for cost)", read_only=False)
@@ -139,22 +149,35 @@ class OptimizerSettings:
     def __post_init__(self):
         check(self)
 
-    def weight(self) -> float | None:
-        """``robustness_weight`` for `lyap_monitor.optimize.optimize` (``None``: the task's default)."""
-        return None if self.robustness_weight < 0 else self.robustness_weight
+    def weight(self, system: systems.System) -> float:
+        """``w`` [s] for ``system``: ``robustness_weight``, or if negative `lyap_monitor.optimize.gains_weight`."""
+        return optimize.gains_weight(system) if self.robustness_weight < 0 else self.robustness_weight
 
 
 def constrained_best(history: list[dict], allow_robustness_loss: bool) -> dict | None:
-    """The accepted iterate of lowest loss below the start's, with L_λ not above the start's.
+    """The accepted iterate of lowest loss below the start's, with L_λ and the task cost not above the start's.
 
     ``history`` is `lyap_monitor.optimize.optimize`'s (entry 0 = the start);
-    with ``allow_robustness_loss`` the L_λ condition is dropped.  ``None``
-    when no iterate qualifies.
+    with ``allow_robustness_loss`` the L_λ and cost conditions are dropped
+    (the loss alone decides).  ``None`` when no iterate qualifies.
     """
     start = history[0]
     candidates = [e for e in history[1:] if e["accepted"] and e["loss"] < start["loss"]
-                  and (allow_robustness_loss or e["robustness"] <= start["robustness"])]
+                  and (allow_robustness_loss or (e["robustness"] <= start["robustness"]
+                                                 and e["cost"] <= start["cost"]))]
     return min(candidates, key=lambda e: e["loss"]) if candidates else None
+
+
+def changes(before: dict, after: dict) -> dict:
+    """``{name: {"before", "after"}}`` of the parameters whose values differ (ROS values: floats or lists)."""
+    return {k: {"before": before[k], "after": after[k]} for k in after if not np.array_equal(before[k], after[k])}
+
+
+def deltas(before: dict, after: dict) -> dict:
+    """``after − before`` of ``loss``, ``cost``, ``robustness`` [1/s] and ``robustness_per_step``, and the cost's relative change."""
+    out = {k: after[k] - before[k] for k in ("loss", "cost", "robustness", "robustness_per_step")}
+    out["cost_relative"] = out["cost"] / abs(before["cost"]) if before["cost"] else float("nan")
+    return out
 
 
 class Optimizer(Node):
@@ -215,7 +238,7 @@ class Optimizer(Node):
             optimize.optimize(system, iterations=min(2, settings.iterations),
                               learning_rate=settings.learning_rate,
                               horizon_steps=self._horizon_steps(system, settings), keys=gain_keys(system),
-                              robustness_weight=settings.weight(), should_stop=self._stop.is_set,
+                              robustness_weight=settings.weight(system), should_stop=self._stop.is_set,
                               backend=self._backend_of(system), gradient_differences=settings.gradient_differences)
         except Exception as exc:  # noqa: BLE001 - reported, and the node keeps serving
             self.get_logger().error(f"warm-up compile of {system.name} failed: {type(exc).__name__}: {exc}")
@@ -371,35 +394,40 @@ class Optimizer(Node):
         result = optimize.optimize(system, theta0, iterations=settings.iterations,
                                    learning_rate=settings.learning_rate,
                                    horizon_steps=self._horizon_steps(system, settings), keys=keys,
-                                   robustness_weight=settings.weight(),
+                                   robustness_weight=settings.weight(system),
                                    callback=progress, should_stop=self._stop.is_set, backend=backend,
                                    gradient_differences=settings.gradient_differences)
         unchanged = {k: params.ros_value(theta0[k], system.param_specs[k]) for k in keys}
-        weight = optimize.default_weight(system) if settings.weight() is None else settings.weight()
-        report = {"robot": robot, "backend": backend, "robustness_weight": weight,
+        horizon = self._horizon_steps(system, settings)
+        report = {"robot": robot, "backend": backend, "robustness_weight": settings.weight(system),
+                  "horizon_steps": horizon,
+                  "robustness_quantity": ROBUSTNESS_QUANTITY.format(steps=horizon, seconds=horizon * system.dt),
                   "before": evaluation_summary(result.nominal), "iterations": len(result.history) - 1}
         if result.status.startswith("failed"):
-            return {**report, "after": report["before"], "params": unchanged, "status": "failed",
-                    "reason": result.status}
+            return {**report, "after": report["before"], "params": unchanged, "changes": {},
+                    "delta": deltas(report["before"], report["before"]), "status": "failed", "reason": result.status}
         best = constrained_best(result.history, settings.allow_robustness_loss)
         if best is None:
             why = ("no accepted iterate lowered the loss" if settings.allow_robustness_loss else
-                   "no accepted iterate lowered the loss without raising L_lambda "
+                   "no accepted iterate lowered the loss without raising L_lambda or the task cost "
                    "(allow_robustness_loss: false)")
-            return {**report, "after": report["before"], "params": unchanged, "status": "no_improvement",
-                    "reason": why}
+            return {**report, "after": report["before"], "params": unchanged, "changes": {},
+                    "delta": deltas(report["before"], report["before"]), "status": "no_improvement", "reason": why}
         gains = {k: params.ros_value(np.asarray(best["params"][k]), system.param_specs[k]) for k in keys}
         after = {k: float(best[k]) for k in ("loss", "cost", "robustness", "robustness_per_step")}
-        report = {**report, "after": after, "params": gains, "best_iteration": best["iteration"]}
+        report = {**report, "after": after, "params": gains, "changes": changes(unchanged, gains),
+                  "delta": deltas(report["before"], after), "best_iteration": best["iteration"]}
         if not (all(np.isfinite(list(after.values())))
                 and all(np.isfinite(np.asarray(g)).all() for g in gains.values())):
             return {**report, "status": "failed", "reason": "result not finite"}
         refused = self._write_simulator(gains)
         if refused:
             return {**report, "status": "failed", "reason": "simulator rejected the gains: " + refused}
-        return {**report, "status": "applied", "reason": f"iteration {best['iteration']}: loss "
-                f"{report['before']['loss']:.6g} -> {after['loss']:.6g}, L_lambda "
-                f"{report['before']['robustness']:.6g} -> {after['robustness']:.6g} 1/s"}
+        b, d = report["before"], report["delta"]
+        return {**report, "status": "applied", "reason": (
+            f"iteration {best['iteration']}: task cost {b['cost']:.4g} -> {after['cost']:.4g} "
+            f"({100 * d['cost_relative']:+.1f} %), L_lambda {b['robustness']:.4g} -> {after['robustness']:.4g} 1/s "
+            f"({d['robustness']:+.4g} 1/s); changed {', '.join(report['changes']) or 'nothing'}")}
 
     def stop(self) -> None:
         """Ask a running optimisation to stop at its next iteration."""

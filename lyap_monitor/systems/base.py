@@ -90,6 +90,9 @@ class Task:
       gradient_differences: default ``"central"`` (2K + 1 losses) or
         ``"forward"`` (K + 1) differences of a finite-difference gradient
         (`lyap_monitor.mujoco_loss.fd_shifts`).
+      gains_robustness_weight: ``w`` [s] of an optimisation of the controller
+        gains alone (the optimizer node's default; ``None``: ``robustness_weight``),
+        for tasks whose default ``w`` counts on hardware parameters to move L_λ.
     """
 
     cost: Callable
@@ -104,6 +107,7 @@ class Task:
     check_resolution: bool = True
     fd_step: float = 0.05
     gradient_differences: str = "central"
+    gains_robustness_weight: float | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

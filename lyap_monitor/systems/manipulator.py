@@ -38,7 +38,10 @@ Optimisation task (`TASK`)
 Cost: time-averaged squared end-effector distance to x_ref,
 ``mean_{s,i=1..N} |x_ee(q_i) − x_ref|²`` [m²], with the current link lengths.
 Default ``w = dt = 1e-3`` s: the loss adds L_λ per step, the unit of the
-paper's Table.  Random starts: q and q̇ uniform within ±1 rad, ±1 rad/s.
+paper's Table.  Over the gains alone (the optimizer node) ``w = 0.03`` s: with
+1e-3 the cost decides every step and L_λ rises
+(docs/design.md#the-optimizer-nodes-defaults).  Random starts: q and q̇
+uniform within ±1 rad, ±1 rad/s.
 """
 from __future__ import annotations
 
@@ -134,7 +137,8 @@ def task_cost(x0, states, params, dt):
 TASK = Task(
     cost=task_cost,
     description=f"time-averaged squared end-effector distance to x_ref=({X_REF[0]:g}, {X_REF[1]:g}) m [m^2]",
-    robustness_weight=1e-3, start_spread=np.ones(4), gradient="reverse", iterations=30, learning_rate=0.2)
+    robustness_weight=1e-3, start_spread=np.ones(4), gradient="reverse", iterations=30, learning_rate=0.2,
+    gains_robustness_weight=0.03)
 
 
 @functools.cache
