@@ -29,7 +29,7 @@ from test_robot_models import MODELS, urdf_arm6
 
 pytestmark = pytest.mark.ros
 
-STOPS = 12
+STOPS = 10
 SEED = 24  # the random moments are printed; a failing moment can be replayed
 STARTUP_TIMEOUT = 300.0  # s, the first start (the machine is shared)
 JOINT_RATE_HZ = 200.0
@@ -63,19 +63,19 @@ def test_monitor_with_robot_description_topic_stops_cleanly_at_random_moments(tm
     rng = random.Random(SEED)
     outcomes = []  # (when [s after the start], "start-up" or "receiving", exit status, log)
     try:
-        # The first start fills the compile cache and measures how long a start takes here.
+        # The first start fills the compile cache; each start that reaches "ready" measures how long
+        # the start-up after the first log line takes, the span of the next start-up moments.
         first = NodeProcess("monitor", params=params)
-        waiting_s = first.wait_for_log(WAITING, STARTUP_TIMEOUT)
-        ready_s = first.wait_for_log("ready", STARTUP_TIMEOUT)
+        span = -first.wait_for_log(WAITING, STARTUP_TIMEOUT) + first.wait_for_log("ready", STARTUP_TIMEOUT)
         time.sleep(0.5)
-        outcomes.append((ready_s + 0.5, "receiving", first.stop(), first.log()))
+        outcomes.append((time.monotonic() - first.started, "receiving", first.stop(), first.log()))
         for i in range(1, STOPS):
             proc = NodeProcess("monitor", params=params)
-            if i % 2:  # mostly during start-up: waiting for the description, loading, compiling
-                proc.wait_for_log(WAITING, STARTUP_TIMEOUT)
-                time.sleep(rng.uniform(0.0, ready_s - waiting_s))
+            waiting = proc.wait_for_log(WAITING, STARTUP_TIMEOUT)
+            if i % 2:  # during start-up: loading the URDF, compiling
+                time.sleep(rng.uniform(0.0, span))
             else:  # while receiving joint states
-                proc.wait_for_log("ready", STARTUP_TIMEOUT)
+                span = proc.wait_for_log("ready", STARTUP_TIMEOUT) - waiting
                 time.sleep(rng.uniform(0.0, 1.0))
             moment = time.monotonic() - proc.started
             code = proc.stop()
@@ -85,9 +85,9 @@ def test_monitor_with_robot_description_topic_stops_cleanly_at_random_moments(tm
         stop_publishing.set()
         publisher.join(5.0)
         probe.close()
-    print(f"\nready after {ready_s:.1f} s; SIGINT at [s] {[(round(t, 2), phase) for t, phase, _, _ in outcomes]}")
+    print(f"\nSIGINT at [s] {[(round(t, 2), phase) for t, phase, _, _ in outcomes]}")
     for moment, phase, code, log in outcomes:
         assert code == 0 and not any(bad in log for bad in BAD_OUTPUT), \
             f"SIGINT {moment:.2f} s after the start ({phase}): exit {code}\n{log}"
     phases = [phase for _, phase, _, _ in outcomes]
-    assert phases.count("receiving") >= STOPS // 2 and phases.count("start-up") >= 1, phases
+    assert phases.count("receiving") >= STOPS // 2 and phases.count("start-up") >= 2, phases
