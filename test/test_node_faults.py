@@ -317,7 +317,7 @@ def compiled():
     private_domain()
     fake = FakeSimulator()
     opt = NodeProcess("optimizer", params=dict(simulator_node="fakesim", horizon_s=0.3, iterations=3,
-                                               learning_rate=0.2, robustness_weight=1.0, timeout_s=10.0))
+                                               learning_rate=0.2, robustness_weight=0.03, timeout_s=10.0))
     try:
         print(f"\noptimizer warm-up compile: {opt.wait_for_log('ready', 600.0):.1f} s")
         yield fake, opt

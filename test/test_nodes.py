@@ -36,8 +36,9 @@ STARTUP_TIMEOUT = 300.0  # s; three JIT compiles share two cores with other test
 # load average of 16 on 2 cores (08:30 UTC, five suites at once); a later process loads it from the cache
 OPTIMIZER_READY_TIMEOUT = 900.0
 MONITOR = dict(window=500, hop=100, transient=100)
-# w = 1 s: the loss is dominated by L_lambda, so the gains must become more robust
-OPTIMIZER = dict(horizon_s=0.3, iterations=4, learning_rate=0.2, timeout_s=10.0, robustness_weight=1.0)
+# w = 0.03 s over 0.3 s: every iterate has a lower task cost and a more negative L_lambda (cost 1.62 -> 1.46,
+# L_lambda -41.5 -> -88.3 1/s; with w = 1 s the cost rises and the guard applies nothing: docs/bench_optimize_node.md)
+OPTIMIZER = dict(horizon_s=0.3, iterations=4, learning_rate=0.2, timeout_s=10.0, robustness_weight=0.03)
 GAINS = ("Kp", "Kd", "Kc")
 JOINTS = ("q1", "q2")
 
