@@ -21,7 +21,9 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
-  <!-- mujoco, mujoco-mjx, jax, optax and rosbags have no rosdep keys: pip install them (see README). -->
+  <!-- jax, jaxlib, mujoco, mujoco-mjx, optax, rosbags and tqdm have no rosdep keys: pip install -r requirements.txt
+       into a venv made with system site packages, then build with that venv's `python -m colcon build`
+       (docs/install.md). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

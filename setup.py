@@ -15,6 +15,9 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+        # The README's example robots and controller specs, for `$(ros2 pkg prefix lyap_monitor)/share/...`.
+        (f"share/{PACKAGE}/models", sorted(glob("test/models/*.xml") + glob("test/models/*.urdf"))),
+        (f"share/{PACKAGE}/specs", sorted(glob("bench/specs/*.yaml"))),
     ],
     python_requires=">=3.11",
     install_requires=[
@@ -27,6 +30,7 @@ setup(
         "matplotlib>=3.8,<4",
         "pyyaml>=6,<7",
         "rosbags>=0.11,<0.12",
+        "tqdm>=4.66,<5",
     ],
     extras_require={
         # A real ROS 2 Jazzy install brings rclpy and the messages itself.

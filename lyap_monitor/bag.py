@@ -15,7 +15,7 @@ messages with the ROS 2 Jazzy typestore of ``rosbags`` (no rclpy).
 from __future__ import annotations
 
 import pathlib
-from typing import Iterable, NamedTuple
+from typing import Callable, Iterable, NamedTuple
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -99,8 +99,18 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
         raise BagError(f"{path}: cannot read recording ({type(exc).__name__}: {exc})") from None
 
 
+def message_count(path, topics: Iterable[str]) -> int | None:
+    """Messages on ``topics`` in the recording, from its metadata (None if it cannot be read: `messages` says why)."""
+    try:
+        with AnyReader([resolve(path)], default_typestore=TYPESTORE) as reader:
+            return sum(c.msgcount for c in reader.connections if c.topic in set(topics))
+    except Exception:  # noqa: BLE001  (rosbags raises many types for damaged files; reported by `messages`)
+        return None
+
+
 def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(),
-            joint_topic: str = "/joint_states", odom_topic: str = "/odom") -> Analysis:
+            joint_topic: str = "/joint_states", odom_topic: str = "/odom",
+            progress: Callable[[int], object] | None = None) -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 
     Args:
@@ -110,6 +120,7 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
       settings: window, hop, transient [steps], max_gap_periods [periods],
         backend, fd_differences, fd_threads, method: the monitor's settings.
       joint_topic, odom_topic: topic names (odometry only for a floating base).
+      progress: called with the number of messages read since its last call, after each window and at the end.
 
     Raises:
       BagError: missing topic, unreadable recording, joint names of another
@@ -123,8 +134,9 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
                                         threads=s.fd_threads)
     est = samples.EMPTY_WINDOW
     tracker = residual.Residuals(system, theta, s.window)
-    rows, non_finite = [], 0
+    rows, non_finite, unreported = [], 0, 0
     for topic, msg in messages(resolve(path), topics, why):
+        unreported += 1
         block = (stream.add_joint_state_message(msg) if topic == joint_topic
                  else stream.add_odometry_message(msg))
         if block is None:
@@ -135,6 +147,11 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
         rows.append((int(block.stamps[-1]), block.generation, np.sort(result.exponents)[::-1],
                      result.sum, np.sort(result.cumulative)[::-1], result.n_window,
                      tracker.update(block.generation, block.states, block.stamps)))
+        if progress is not None:
+            progress(unreported)
+            unreported = 0
+    if progress is not None:
+        progress(unreported)
     counters = stream.counters()
     if not rows:
         raise _no_data(stream, system, layout, joint_topic,

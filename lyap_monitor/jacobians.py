@@ -60,15 +60,11 @@ import mujoco
 import numpy as np
 
 from lyap_monitor import lyapunov, parallel
+from lyap_monitor.choices import FD_DIFFERENCES  # noqa: F401  (re-exported: centred or forward)
+from lyap_monitor.choices import JACOBIAN_BACKEND_CHOICES as BACKEND_CHOICES  # "auto" + BACKENDS
+from lyap_monitor.choices import JACOBIAN_BACKENDS as BACKENDS  # ("mjx", "fd")
 from lyap_monitor.systems.base import System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, clear_divergence, diverged
-
-BACKENDS = ("mjx", "fd")
-BACKEND_CHOICES = ("auto", *BACKENDS)  # what users may ask for; "auto" resolves to one of BACKENDS
-# Finite differences of the "fd" backend.  Forward costs about half of centred
-# and is less accurate per Jacobian, while windowed sums barely differ:
-# docs/bench_monitor_rate.md, "finite differences".
-FD_DIFFERENCES = ("centred", "forward")
 
 
 @functools.cache

@@ -35,7 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-METHODS = ("qr", "svd")
+from lyap_monitor.choices import METHODS  # noqa: F401  (re-exported: "qr", "svd")
+
 # XLA options for the small programs that sit beside MuJoCo C (the streaming estimator, the fd
 # backend's controller derivative): XLA:CPU's legacy emitters compile them in about half the time
 # of its MLIR fusion emitters at the same or 12 % more run time (docs/design.md#small-programs-compile-options).

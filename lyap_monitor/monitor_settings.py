@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from lyap_monitor import jacobians, lyapunov
+from lyap_monitor import choices
 from lyap_monitor.settings import check, setting
 from lyap_monitor.systems.base import ParameterError
 
@@ -26,14 +26,14 @@ class MonitorSettings:
                                      unit="periods dt", lower=1.01, upper=1e6)
     backend: str = setting("auto", "Jacobian backend (fd: MuJoCo C finite differences; mjx: jitted "
                            "jacfwd of the MJX step; auto: fd for MuJoCo robots on a CPU, else mjx)",
-                           choices=jacobians.BACKEND_CHOICES)
+                           choices=choices.JACOBIAN_BACKEND_CHOICES)
     fd_differences: str = setting("centred", "finite differences of the fd backend "
                                   "(forward: about half the cost, less accurate)",
-                                  choices=jacobians.FD_DIFFERENCES)
+                                  choices=choices.FD_DIFFERENCES)
     fd_threads: int = setting(1, "threads sharing the fd backend's Jacobians of a block "
                               "(MuJoCo releases the GIL)", lower=1, upper=64)
     method: str = setting("qr", "qr: Lyapunov exponents; svd: the paper's per-step estimator "
-                          "(only the sum is meaningful)", choices=lyapunov.METHODS)
+                          "(only the sum is meaningful)", choices=choices.METHODS)
 
     def __post_init__(self):
         check(self)

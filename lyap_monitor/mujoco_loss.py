@@ -52,13 +52,13 @@ import mujoco
 import numpy as np
 
 from lyap_monitor import jacobians
+from lyap_monitor.choices import GRADIENT_DIFFERENCES  # noqa: F401  (re-exported: 2K + 1 or K + 1 losses)
+from lyap_monitor.choices import LOSS_BACKENDS as BACKENDS  # ("auto", "mjx", "mujoco")
 from lyap_monitor.jacobians import closed_loop_fd, has_contacts, mjx_unsupported
 from lyap_monitor.systems.base import ParameterError, System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, diverged
 
-BACKENDS = ("auto", "mjx", "mujoco")
 EXACT_FD_STEP = 1e-4  # central-difference step in u for tasks with an exact (AD) MJX gradient
-GRADIENT_DIFFERENCES = ("central", "forward")  # finite-difference gradients in u: 2K + 1 or K + 1 losses
 JACOBIAN_EPS = 1e-6   # mjd_transitionFD step, tangent units
 JACOBIAN_BLOCK_ENTRIES = 2**22  # Jacobian entries held at once by MujocoLoss.rollouts (32 MB)
 

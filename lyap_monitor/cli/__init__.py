@@ -6,6 +6,8 @@ Each subcommand lives in its own module of this package and defines
 file, invalid value) raise a `lyap_monitor.errors.UserError` (`UsageError`
 for the command line's own checks) and end with a one-line message on stderr
 and exit status 2; any other exception is a bug and keeps its traceback.
+Building the parser imports no JAX or MuJoCo (the subcommand modules import
+them in the functions that run), so ``--help`` and ``--version`` are fast.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import argparse
 import importlib
 import sys
 
+import lyap_monitor
 from lyap_monitor.errors import UserError
 
 SUBCOMMANDS = ("spectrum", "optimize", "analyze", "figure", "bag")
@@ -22,10 +25,24 @@ class UsageError(UserError):
     """A command-line argument that cannot be used; reported in one line, exit status 2."""
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds "(default: X)" to an option's help only where the help does not state its default itself
+    and X is a value (not None or False)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or any(action.default is v for v in (None, False, argparse.SUPPRESS)):
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="lyap", description="Lyapunov-exponent robustness analysis of robots and dynamical systems.")
-    sub = parser.add_subparsers(dest="command", required=True)
+        prog="lyap", description="Lyapunov-exponent robustness analysis of robots and dynamical systems. "
+                                 "In a colcon workspace: ros2 run lyap_monitor lyap <command> ...")
+    parser.add_argument("--version", action="version", version=f"lyap (lyap_monitor) {lyap_monitor.__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="<command>",
+                                help="one of the following; lyap <command> --help lists its options")
     for name in SUBCOMMANDS:
         importlib.import_module(f"lyap_monitor.cli.{name}").add_parser(sub)
     return parser

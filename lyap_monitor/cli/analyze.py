@@ -21,31 +21,29 @@ over all its consecutive state pairs (`lyap_monitor.bag.model_residual`,
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import bag, jacobians, lyapunov, parallel, residual, systems
-from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args
+from lyap_monitor import choices, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
+from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, progress, system_from_args
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("analyze", help="spectrum, robustness and error bar of a system via MJX or FD Jacobians",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("system", nargs="?", default=None, help="registered system name (or give --model)")
+                       formatter_class=HelpFormatter)
+    p.add_argument("system", nargs="?", default=None,
+                   help=f"a registered system, one of {', '.join(systems.names())} (or give --model)")
     add_model_arguments(p)
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides")
     p.add_argument("--steps", type=int, default=None, help="steps averaged (default: the system's)")
     p.add_argument("--transient", type=int, default=None, help="steps discarded first (default: the system's)")
-    p.add_argument("--backend", choices=jacobians.BACKENDS, default=None,
+    p.add_argument("--backend", choices=choices.JACOBIAN_BACKENDS, default=None,
                    help="Jacobians by MJX autodiff or MuJoCo C finite differences (robots only); "
                         "default mjx, fd with --model")
-    p.add_argument("--method", choices=lyapunov.METHODS, default="qr",
+    p.add_argument("--method", choices=choices.METHODS, default="qr",
                    help="qr: Lyapunov exponents; svd: the paper's Algorithm 1 (only the sum is exact)")
     p.add_argument("--blocks", type=int, default=10, help="batch-means blocks for the error bar")
     p.add_argument("--initial-states", type=int, default=None, metavar="N",
@@ -55,8 +53,7 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="--initial-states: random seed")
     p.add_argument("--recording", default=None,
                    help="a rosbag2 recording of the robot: also report model_residual, whether the model "
-                        "explains it (median one-step prediction residual; warning above "
-                        f"{residual.THRESHOLD:g})")
+                        "explains it (median one-step prediction residual; a warning above its threshold)")
     p.add_argument("--joint-states", default="/joint_states", help="--recording: JointState topic")
     p.add_argument("--odom", default="/odom", help="--recording: Odometry topic (floating-base robots)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -65,6 +62,7 @@ def add_parser(sub) -> None:
 
 def recording_residual(system, params, args) -> dict:
     """``model_residual`` of ``--recording`` (JSON keys), the warning line printed to stderr."""
+    from lyap_monitor import bag, residual
     value, pairs = bag.model_residual(args.recording, system, theta=params, joint_topic=args.joint_states,
                                       odom_topic=args.odom)
     if value > residual.THRESHOLD:
@@ -89,22 +87,48 @@ def batch_means(rows: np.ndarray, valid: np.ndarray, n_blocks: int) -> tuple[np.
     return mean, blocks.std(axis=0, ddof=1) / np.sqrt(n_blocks)
 
 
+def jacobians_in_blocks(jac_fn, states: np.ndarray, params, bar, n_blocks: int = 20):
+    """``jac_fn(states, params)`` as ``(jacobians (n, d, d), finite (n,))``, computed in ``n_blocks`` blocks.
+
+    A state's Jacobian depends on that state alone, so the blocks give the
+    same numbers as one call; the last block is padded with its final state,
+    so every call has one shape (one compile).  ``bar`` advances per block.
+    """
+    size = -(-len(states) // n_blocks)
+    jacs, finite = [], []
+    for start in range(0, len(states), size):
+        block = states[start:start + size]
+        padded = np.concatenate([block, np.repeat(block[-1:], size - len(block), axis=0)])
+        result = jac_fn(padded, params)
+        jacs.append(result.jacobians[:len(block)])
+        finite.append(result.finite[:len(block)])
+        bar.update(len(block))
+    return np.concatenate(jacs), np.concatenate(finite)
+
+
 def analyze(system, params, *, steps: int, transient: int, backend: str, method: str,
             n_blocks: int = 10) -> dict:
-    """The numbers ``lyap analyze`` reports (per second unless named ``*_per_step``)."""
+    """The numbers ``lyap analyze`` reports (per second unless named ``*_per_step``); a progress bar on stderr."""
+    import jax.numpy as jnp
+
+    from lyap_monitor import jacobians, lyapunov
     t0 = time.perf_counter()
     total = transient + steps
-    if backend == "fd":
-        states = jacobians.c_trajectory(system, params, total)
-    else:
-        states, _ = jacobians.trajectory(system, params, system.x0, total)
-    t_rollout = time.perf_counter() - t0
-    result = jacobians.make_jacobian_fn(system, backend)(states, params)
-    t_jac = time.perf_counter() - t0 - t_rollout
-    if method == "qr":
-        _, rows, valid = lyapunov.qr_log_r(jnp.asarray(result.jacobians), jnp.eye(system.tangent_dim))
-    else:
-        rows, valid = lyapunov.svd_log_sigma(jnp.asarray(result.jacobians))
+    with progress("analyze", total, "states", f"{backend} Jacobians") as bar:
+        bar.set_postfix_str("rollout")
+        if backend == "fd":
+            states = jacobians.c_trajectory(system, params, total)
+        else:
+            states, _ = jacobians.trajectory(system, params, system.x0, total)
+        t_rollout = time.perf_counter() - t0
+        bar.set_postfix_str("Jacobians")
+        jacs, finite = jacobians_in_blocks(jacobians.make_jacobian_fn(system, backend), states, params, bar)
+        t_jac = time.perf_counter() - t0 - t_rollout
+        bar.set_postfix_str(method)
+        if method == "qr":
+            _, rows, valid = lyapunov.qr_log_r(jnp.asarray(jacs), jnp.eye(system.tangent_dim))
+        else:
+            rows, valid = lyapunov.svd_log_sigma(jnp.asarray(jacs))
     rows, valid = np.asarray(rows)[transient:], np.asarray(valid)[transient:]
     mean, stderr = batch_means(rows, valid, n_blocks)
     order = np.argsort(mean)[::-1]
@@ -114,9 +138,28 @@ def analyze(system, params, *, steps: int, transient: int, backend: str, method:
         "transient": transient, "exponents": mean[order] / dt, "exponents_stderr": stderr[:-1][order] / dt,
         "exponents_per_step": mean[order], "sum": float(mean.sum() / dt),
         "sum_stderr": float(stderr[-1] / dt), "n_dropped": int((~valid).sum()),
-        "n_nonfinite": int((~result.finite).sum()), "tangent_dim": system.tangent_dim,
+        "n_nonfinite": int((~finite).sum()), "tangent_dim": system.tangent_dim,
         "wall_s": {"rollout": t_rollout, "jacobians": t_jac, "total": time.perf_counter() - t0},
     }
+
+
+def unresolved_warning(out: dict) -> str | None:
+    """A warning when λ1 or L_λ of `analyze`'s result has a batch-means error bar larger than its value, else None.
+
+    The error of a time average shrinks as 1/sqrt(steps), so the warning names
+    the ``--steps`` that would bring the error bar to half the value's size
+    (a value that is truly 0 stays unresolved at any length).
+    """
+    quantities = [("lambda1", out["exponents"][0], out["exponents_stderr"][0]),
+                  ("L_lambda", out["sum"], out["sum_stderr"])]
+    unresolved = [(name, value, err) for name, value, err in quantities if np.isfinite(err) and err > abs(value)]
+    if not unresolved:
+        return None
+    factor = max((2.0 * err / max(abs(value), 1e-12 * err)) ** 2 for _, value, err in unresolved)
+    needed = int(min(float(f"{out['steps'] * factor:.1g}"), 1e9))
+    shown = ", ".join(f"{name} = {value:.3g} +- {err:.2g} 1/s" for name, value, err in unresolved)
+    return (f"{shown}: the error bar is larger than the value, so not even its sign is resolved after "
+            f"{out['steps']} steps; the error bar shrinks as 1/sqrt(steps): try --steps {max(needed, 2 * out['steps'])}")
 
 
 def multi_start(system, params, *, n_states: int, steps: int, transient: int, spread: float,
@@ -128,6 +171,10 @@ def multi_start(system, params, *, n_states: int, steps: int, transient: int, sp
     the mean and standard deviation over the starts (per second) and each
     start's L_λ.
     """
+    import jax
+    import jax.numpy as jnp
+
+    from lyap_monitor import lyapunov, parallel
     t0 = time.perf_counter()
     robot = system.robot is not None
     retract = system.retract if robot else None
@@ -196,6 +243,9 @@ def run(args) -> int:
                   method=args.method, n_blocks=args.blocks)
     if args.recording is not None:
         out.update(recording_residual(system, params, args))
+    warning = unresolved_warning(out)
+    if warning is not None:
+        print(f"lyap analyze: warning: {warning}", file=sys.stderr)
     if args.json:
         print_json(out)
         return 0
@@ -214,6 +264,7 @@ def run(args) -> int:
     if args.method == "svd":
         print("note: with --method svd only the sum is a Lyapunov quantity (paper's Algorithm 1)")
     if args.recording is not None:
+        from lyap_monitor import residual
         print(f"model_residual = {out['model_residual']:.3g} over {out['model_residual_pairs']} one-step pairs "
               f"of {args.recording} (median ||x+ - Phi(x)|| / ||x+ - x||; above {residual.THRESHOLD:g}: the model "
               "does not explain the data)")

@@ -18,23 +18,22 @@ model does not explain the data).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, message_fields, settings, systems
+from lyap_monitor import settings, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
+from lyap_monitor.cli.common import (add_model_arguments, load_params, print_json, progress, system_from_args,
+                                     to_jsonable)
 from lyap_monitor.monitor_settings import MonitorSettings
-from lyap_monitor.cli import UsageError
-from lyap_monitor import residual
-from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
     p.add_argument("--robot", default=None, help=f"robot of the recording, one of {systems.robot_names()}")
     add_model_arguments(p)
@@ -48,8 +47,9 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def table(result: bag.Analysis) -> str:
-    """CSV text: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+def table(result) -> str:
+    """CSV text of a `bag.Analysis`: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+    from lyap_monitor import message_fields
     d = result.exponents.shape[1]
     lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s", "model_residual",
                        *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
@@ -61,10 +61,13 @@ def table(result: bag.Analysis) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
+def plot(result, path: pathlib.Path, title: str) -> None:
+    """``spectrum.png`` of a `bag.Analysis`: window exponents and L_λ over the stamps."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from lyap_monitor import message_fields
     t = message_fields.ns_to_seconds(result.stamps_ns)
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5), layout="constrained")
     d = result.exponents.shape[1]
@@ -93,6 +96,7 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
 
 
 def run(args) -> int:
+    from lyap_monitor import bag, residual
     if (args.robot is None) == (args.model is None) or (args.model is None and args.controller is not None):
         raise UsageError("give either --robot NAME or --model FILE [--controller SPEC.yaml]")
     system = system_from_args(args) if args.model is not None else systems.get(args.robot)
@@ -100,8 +104,10 @@ def run(args) -> int:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     monitor = settings.from_arguments(MonitorSettings, args)  # a ParameterError is a UserError: one line
     theta = load_params(system, args.params)
-    result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
-                         joint_topic=args.joint_states, odom_topic=args.odom)
+    total = bag.message_count(args.recording, [args.joint_states, args.odom])
+    with progress("bag", total, "messages", "reading") as bar:
+        result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
+                             joint_topic=args.joint_states, odom_topic=args.odom, progress=bar.update)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))

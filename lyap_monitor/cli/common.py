@@ -1,10 +1,13 @@
-"""Helpers shared by the ``lyap`` subcommands: parameter files and output."""
+"""Helpers shared by the ``lyap`` subcommands: parameter files, progress and output."""
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import pathlib
 import sys
-from typing import Any
+import time
+from typing import Any, Iterator
 
 import numpy as np
 import yaml
@@ -54,6 +57,29 @@ def load_params(system: systems.System, path: str | None) -> dict[str, np.ndarra
         return systems.validate_params(system, data)
     except systems.ParameterError as exc:
         raise UsageError(f"{path}: {exc}") from None
+
+
+@contextlib.contextmanager
+def progress(command: str, total: int | None, unit: str, desc: str = "") -> Iterator:
+    """A `tqdm` bar on stderr for ``with progress(...) as bar: bar.update(n)``; ``bar.set_postfix_str`` adds text.
+
+    On a terminal the bar is redrawn in place; otherwise (a log, a pipe) it is
+    silent and one line ``lyap <command>: <desc> <done>/<total> <unit> in <s> s``
+    follows a successful end (an exception prints nothing, so an error stays
+    one line).
+    """
+    from tqdm import tqdm
+    start = time.monotonic()
+    stream = sys.stderr  # read at each call: a replaced stream is honoured
+    quiet = not stream.isatty()
+    label = f"lyap {command}" + (f": {desc}" if desc else "")
+    # quiet: the bar still counts (a disabled tqdm does not), into a buffer nobody reads
+    with tqdm(total=total, unit=unit, desc=label, file=io.StringIO() if quiet else stream,
+              mininterval=1e9 if quiet else 0.1, dynamic_ncols=True) as bar:
+        yield bar
+    if quiet:
+        of = "" if total is None else f"/{total}"
+        print(f"{label} {bar.n}{of} {unit} in {time.monotonic() - start:.1f} s", file=stream)
 
 
 def to_jsonable(value: Any) -> Any:

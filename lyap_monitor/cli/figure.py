@@ -20,41 +20,52 @@ spider-gains
 """
 from __future__ import annotations
 
-import argparse
 import functools
 import pathlib
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import jacobians, lyapunov, parallel, systems
-from lyap_monitor.cli import UsageError
+from lyap_monitor import choices, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
 
 BLOCK = 100  # steps per sample of the running estimate (vanderpol)
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("figure", help="reproduce the paper's figures as PNG",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("which", choices=("vanderpol", "spider-gains"))
+                       formatter_class=HelpFormatter)
+    p.add_argument("which", choices=("vanderpol", "spider-gains"),
+                   help="vanderpol: running spectrum estimates of random initial conditions next to the phase "
+                        "portrait; spider-gains: L_lambda over a grid of joint PD gains next to the torso heights")
     p.add_argument("--out", required=True, help="output directory (created)")
     p.add_argument("--ics", type=int, default=100, help="vanderpol: number of random initial conditions")
     p.add_argument("--seconds", type=float, default=100.0, help="vanderpol: simulated time per IC [s]")
     p.add_argument("--grid", type=int, default=5, help="spider-gains: grid points per gain axis")
     p.add_argument("--steps", type=int, default=None, help="spider-gains: steps per rollout (default 2 s)")
-    p.add_argument("--backend", choices=jacobians.BACKENDS, default="fd", help="spider-gains: Jacobian backend")
+    p.add_argument("--backend", choices=choices.JACOBIAN_BACKENDS, default="fd",
+                   help="spider-gains: Jacobian backend")
     p.set_defaults(func=run)
 
 
 # ---------------------------------------------------------------------------- numerics
 
-@functools.partial(jax.jit, static_argnames=("step", "n_blocks"))
+@functools.cache
+def _running_qr_program():
+    """`_running_qr` jitted (here, not at import: the parser of ``lyap`` loads no JAX)."""
+    import jax
+    return jax.jit(_running_qr, static_argnames=("step", "n_blocks"))
+
+
 def _running_qr(step, params, x0s, n_blocks):
     """Per IC: cumulative QR sums of log|R_jj| and the state, sampled every `BLOCK` steps.
 
     Returns ``(cum_log_r (n_blocks, B, d) per step, states (n_blocks, B, n))``.
     """
+    import jax
+    import jax.numpy as jnp
+
+    from lyap_monitor import lyapunov
+
     def one(x0):
         def block(carry, _):
             x, q, total = carry
@@ -78,11 +89,12 @@ def vanderpol_convergence(n_ics: int, seconds: float, seed: int = 0):
 
     Returns ``(steps (K,), exponents (K, B, 2) descending, states (K, B, 2))``.
     """
+    import jax.numpy as jnp
     system = systems.get("vanderpol")
     n_blocks = max(1, int(round(seconds / system.dt / BLOCK)))
     x0s = np.random.default_rng(seed).uniform(-3.0, 3.0, size=(n_ics, 2))
     params = {k: jnp.asarray(v) for k, v in system.params.items()}
-    totals, states = _running_qr(system.step, params, jnp.asarray(x0s), n_blocks)
+    totals, states = _running_qr_program()(system.step, params, jnp.asarray(x0s), n_blocks)
     steps = BLOCK * np.arange(1, n_blocks + 1)
     exps = np.sort(np.asarray(totals) / steps[:, None, None] / system.dt, axis=-1)[..., ::-1]
     return steps, exps, np.asarray(states)
@@ -94,6 +106,10 @@ def _mjx_log_det_program(system_name: str, n_steps: int, batch: str):
 
     Cached per (system, steps, batch mode), so repeated sweeps reuse the compilation.
     """
+    import jax
+    import jax.numpy as jnp
+
+    from lyap_monitor import lyapunov, parallel
     system = systems.get(system_name)
 
     def one(params):
@@ -124,6 +140,9 @@ def gain_grid_robustness(system, param_batch: dict, n_steps: int, backend: str =
     Returns:
       ``(sums (B,) per second, n_dropped (B,), heights (B, n_steps) [m])``.
     """
+    import jax.numpy as jnp
+
+    from lyap_monitor import jacobians, lyapunov, parallel
     size = len(next(iter(param_batch.values())))
     full = {k: np.broadcast_to(np.asarray(param_batch.get(k, v), np.float64),
                                (size,) + np.shape(v)) for k, v in system.params.items()}

@@ -4,7 +4,7 @@ Writes ``DIR/results.json`` (``nominal``, ``optimized``: params, cost,
 robustness [1/s], robustness_per_step [1/step], metrics; ``history``; the
 settings; for a robot optimised over a shorter horizon than its default,
 ``full_horizon`` with both re-evaluated over the default) and PNG figures in ``DIR``; ``--json`` also prints the results.  A
-plain-text progress bar goes to stderr.  The loss and its units are defined in
+tqdm progress bar of the iterations goes to stderr (`common.progress`).  The loss and its units are defined in
 `lyap_monitor.optimize`.
 """
 from __future__ import annotations
@@ -17,11 +17,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lyap_monitor import jacobians, mujoco_loss, systems
-from lyap_monitor.cli import UsageError
-from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
+from lyap_monitor import choices, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
+from lyap_monitor.cli.common import (add_model_arguments, load_params, print_json, progress, system_from_args,
+                                     to_jsonable)
 
-if TYPE_CHECKING:  # imported in the functions: `lyap <other command>` does not pay for optax and MJX
+if TYPE_CHECKING:  # imported in the functions: the parser (`lyap --help`) loads no JAX or MuJoCo
     from lyap_monitor import optimize as opt
 
 N_FIGURE_TRAJECTORIES = 100
@@ -29,6 +30,7 @@ N_FIGURE_TRAJECTORIES = 100
 
 def add_parser(sub) -> None:
     p = sub.add_parser("optimize", help="co-optimise gains and hardware for task cost + robustness",
+                       formatter_class=HelpFormatter,
                        description="Adam on loss = task cost + w * L_lambda over a rollout: differentiable "
                                    "MJX (lyap_monitor.optimize) or MuJoCo C with finite differences over "
                                    "threads (lyap_monitor.mujoco_loss; the default for MuJoCo robots on a CPU).")
@@ -43,16 +45,16 @@ def add_parser(sub) -> None:
                    help="w [s] in loss = cost + w * L_lambda[1/s] (default: the task's)")
     p.add_argument("--keys", default=None, help="comma-separated parameters to optimise (default: all)")
     p.add_argument("--params", default=None, help="YAML/JSON file of starting parameter overrides")
-    p.add_argument("--backend", choices=mujoco_loss.BACKENDS, default="auto",
+    p.add_argument("--backend", choices=choices.LOSS_BACKENDS, default="auto",
                    help="mjx (JAX autodiff), mujoco (MuJoCo C, FD gradient over threads) or auto "
                         "(mujoco for MuJoCo robots on a CPU and for models MJX cannot run, else mjx; "
                         "default)")
     p.add_argument("--threads", type=int, default=None,
                    help="rollouts at once on the mujoco backend (default: all CPU cores)")
-    p.add_argument("--fd-differences", choices=jacobians.FD_DIFFERENCES, default=None,
+    p.add_argument("--fd-differences", choices=choices.FD_DIFFERENCES, default=None,
                    help="mujoco backend: dPhi by centred or forward differences (default: forward for "
                         "contact robots, half the cost; centred otherwise)")
-    p.add_argument("--gradient-differences", choices=mujoco_loss.GRADIENT_DIFFERENCES, default=None,
+    p.add_argument("--gradient-differences", choices=choices.GRADIENT_DIFFERENCES, default=None,
                    help="finite-difference gradient in the box-mapped parameters: central (2K+1 rollouts) or "
                         "forward (K+1, about half the time); the mujoco backend and tasks with an fd "
                         "gradient (default: the task's; forward for the quadruped)")
@@ -66,25 +68,14 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-class ProgressBar:
-    """``[#####.....] 5/10 loss=... L=... 1/s`` on one rewritten stderr line."""
-
-    def __init__(self, total: int, stream=None, width: int = 30):
-        # sys.stderr read per bar, not bound at import (a replaced or closed stream would be kept)
-        self.total, self.stream, self.width = total, sys.stderr if stream is None else stream, width
-        self.start = time.monotonic()
-
-    def __call__(self, entry: dict) -> None:
-        done = entry["iteration"]
-        filled = int(self.width * done / max(self.total, 1))
-        bar = "#" * filled + "." * (self.width - filled)
+def progress_callback(bar):
+    """The optimiser's per-iteration callback: advances ``bar`` (tqdm) to the entry's iteration, shows its numbers."""
+    def update(entry: dict) -> None:
         mark = "" if entry["accepted"] else f" ({entry['reason']})"
-        self.stream.write(f"\r[{bar}] {done}/{self.total} loss={entry['loss']:.4g} "
-                          f"cost={entry['cost']:.4g} L={entry['robustness']:.4g} 1/s "
-                          f"{time.monotonic() - self.start:.0f}s{mark}   ")
-        if done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
+        bar.set_postfix_str(f"loss={entry['loss']:.4g} cost={entry['cost']:.4g} L={entry['robustness']:.4g} 1/s"
+                            f"{mark}", refresh=False)
+        bar.update(entry["iteration"] - bar.n)
+    return update
 
 
 def _evaluation_json(e: opt.Evaluation) -> dict:
@@ -129,6 +120,7 @@ def table(system, n: opt.Evaluation, o: opt.Evaluation) -> str:
 
 
 def run(args) -> int:
+    from lyap_monitor import jacobians, mujoco_loss
     from lyap_monitor import optimize as opt
     if (args.system is None) == (args.model is None):
         raise UsageError("give either a system name or --model FILE --controller SPEC")
@@ -172,12 +164,13 @@ def run(args) -> int:
              else "compiling the loss gradient (once)")
     print(f"{system.name}: {first}, then {iterations} Adam iterations", file=sys.stderr)
     started = time.monotonic()
-    result = opt.optimize(system, params0, iterations=iterations, learning_rate=lr,
-                          horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
-                          n_starts=n_starts, robustness_weight=args.robustness_weight,
-                          callback=ProgressBar(iterations), backend=backend, threads=threads,
-                          centred=centred, gradient_differences=gradient_differences,
-                          fd_step=args.fd_step)
+    with progress("optimize", iterations, "iterations", "Adam") as bar:
+        result = opt.optimize(system, params0, iterations=iterations, learning_rate=lr,
+                              horizon_steps=args.horizon_steps, keys=keys, seed=args.seed,
+                              n_starts=n_starts, robustness_weight=args.robustness_weight,
+                              callback=progress_callback(bar), backend=backend, threads=threads,
+                              centred=centred, gradient_differences=gradient_differences,
+                              fd_step=args.fd_step)
     horizon = opt.default_horizon(system, args.horizon_steps)
     full = None
     if (system.robot is not None and horizon != system.default_steps

@@ -1,30 +1,31 @@
 """``lyap spectrum <system>``: Lyapunov spectrum of a built-in system."""
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
-from lyap_monitor import lyapunov, systems
-from lyap_monitor.cli import UsageError
+from lyap_monitor import choices, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
 from lyap_monitor.cli.common import load_params, print_json
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("spectrum", help="Lyapunov spectrum of a built-in system",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("system", help="registered system name (see 'lyap spectrum --help')")
+                       formatter_class=HelpFormatter)
+    p.add_argument("system", help=f"a registered system, one of {', '.join(systems.names())}")
     p.add_argument("--steps", type=int, default=None, help="steps averaged (default: the system's)")
     p.add_argument("--dt", type=float, default=None,
                    help="seconds per step used for the per-second units (default: the system's own)")
     p.add_argument("--transient", type=int, default=None, help="steps discarded first (default: the system's)")
-    p.add_argument("--method", choices=lyapunov.METHODS, default="qr")
+    p.add_argument("--method", choices=choices.METHODS, default="qr",
+                   help="qr: Lyapunov exponents (QR fused with the rollout); svd: the paper's Algorithm 1 "
+                        "(only the sum is exact)")
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from lyap_monitor import lyapunov
     system = systems.get(args.system)
     params = load_params(system, args.params)
     steps = system.default_steps if args.steps is None else args.steps

@@ -22,15 +22,17 @@ State conventions
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-import jax
 import numpy as np
 
 from lyap_monitor.errors import UserError
 
-Params = Mapping[str, jax.Array]
-StepFn = Callable[[jax.Array, Params], jax.Array]
+if TYPE_CHECKING:  # the registry (and so `lyap --help`, the launch file) imports this module without jax
+    import jax
+
+Params = Mapping[str, "jax.Array"]
+StepFn = Callable[["jax.Array", Params], "jax.Array"]
 
 
 def euclidean_retract(x: jax.Array, delta: jax.Array) -> jax.Array:
