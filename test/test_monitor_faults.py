@@ -254,6 +254,19 @@ def test_monitor_log_names_the_restarts_it_counted(rig):
         assert f"window restarted: {reason}" in log, log[-2000:]
 
 
+def test_wrong_names_beside_good_data_warn_with_both_joint_lists(rig):
+    """Foreign joint names while matching states flow (no start-up ERROR then): the throttled WARN names
+    the expected and received joints and the spec keys that map them."""
+    time.sleep(2.5)  # past the rejection warning's 2 s throttle, so the next rejection is logged
+    x = rig.states[7]
+    rig.pub.publish(rig.joint_state(rig.k, x, names=["panda_q1", "panda_q2"]))
+    rig.send(cycle(rig.states, 50, start=300), rate_hz=1000.0)
+    expected = "rejected input: names: expected joints ['q1', 'q2'], received ['panda_q1', 'panda_q2']"
+    rig.probe.wait_for(lambda: expected in rig.proc.log(), 20.0, "the names warning")
+    line = next(line for line in rig.proc.log().splitlines() if expected in line)
+    assert "joint_prefix" in line and "joint_map" in line, line
+
+
 def test_floating_base_without_matching_odometry_never_fills_the_window():
     private_domain()
     quad = systems.get("quadruped")
@@ -294,5 +307,5 @@ def test_monitor_refuses_invalid_settings_at_start_up(params, fragment):
     finally:
         proc.stop()
     log = proc.log()
-    assert code == 2 and "monitor: error: " in log and fragment in log and "Traceback" not in log, log
+    assert code == 2 and "[ERROR]" in log and "[monitor]: " in log and fragment in log and "Traceback" not in log, log
     assert len(log.strip().splitlines()) == 1, log

@@ -418,30 +418,15 @@ def test_package_xml_declares_what_the_package_uses():
     assert {"python3-pytest", "python3-hypothesis"} <= test_deps
 
 
-def launch_arguments() -> dict:
-    """``{name: {keyword: literal}}`` of the DeclareLaunchArgument calls in launch/monitor.launch.py."""
-    import ast
-    tree = ast.parse((ROOT / "launch" / "monitor.launch.py").read_text())
-    constants = {n.targets[0].id: ast.literal_eval(n.value) for n in tree.body
-                 if isinstance(n, ast.Assign) and isinstance(n.targets[0], ast.Name)}
-    found = {}
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "DeclareLaunchArgument":
-            found[ast.literal_eval(node.args[0])] = {
-                k.arg: constants[k.value.id] if isinstance(k.value, ast.Name) else ast.literal_eval(k.value)
-                for k in node.keywords}
-    return found
-
-
-def test_launch_file_declares_robot_choices_optimizer_and_namespace():
-    compile((ROOT / "launch" / "monitor.launch.py").read_text(), "monitor.launch.py", "exec")
-    args = launch_arguments()
-    assert set(args) == {"robot", "optimizer", "namespace"}
-    assert args["robot"]["default_value"] == "manipulator" and args["robot"]["choices"] == systems.robot_names()
-    assert args["optimizer"]["default_value"] == "false" and args["optimizer"]["choices"] == ["true", "false"]
-    assert args["namespace"]["default_value"] == ""
-    for arg in args.values():
-        assert arg["description"]
+def test_launch_arguments_robot_optimizer_namespace_and_the_users_model():
+    """The launch file declares `launch_plan.ARGUMENTS` (test_launch_plan.py checks that it does)."""
+    from lyap_monitor import launch_plan
+    args = launch_plan.ARGUMENTS
+    assert set(args) == {"robot", "model", "controller", "robot_description_topic", "optimizer", "namespace"}
+    assert launch_plan.ROBOTS == systems.robot_names()
+    assert launch_plan.plan("/s")[0].parameters == ["/s/config/manipulator.yaml"]  # robot's default
+    assert args["optimizer"].default == "false" and args["optimizer"].choices == ("true", "false")
+    assert args["namespace"].default == "" and args["model"].default == ""
 
 
 def test_every_robot_has_a_params_file_for_any_namespace():

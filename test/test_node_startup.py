@@ -47,5 +47,6 @@ def test_optimizer_mjx_backend_on_a_model_mjx_cannot_run_is_one_line(tmp_path):
     assert proc.proc.returncode == 2, log
     errors = [line for line in log.splitlines() if "error" in line.lower()]
     assert len(errors) == 1 and "Traceback" not in log, log
-    assert errors[0].startswith("optimizer: error: the mjx backend cannot run model 'arm7_gripper'")
+    # through the ROS logger (rcutils' console format: [ERROR] [time] [name]: message)
+    assert errors[0].startswith("[ERROR] [") and "[optimizer]: the mjx backend cannot run model 'arm7_gripper'" in errors[0]
     assert "MJX does not implement mjtIntegrator.mjINT_IMPLICIT" in errors[0] and "--backend mujoco" in errors[0]

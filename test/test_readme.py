@@ -92,3 +92,70 @@ def test_readme_parameter_defaults_are_the_declared_ones(node, heading):
     wrong = {name: (cell, _as_readme(declared[name])) for name, cell in compared.items()
              if cell != _as_readme(declared[name])}
     assert not wrong, f"README default (cell, code): {wrong}"
+
+
+# --- the README's commands, as a user on a colcon workspace types them ---------------------------------
+
+SHARE_PREFIXES = ("$(ros2 pkg prefix lyap_monitor)/share/lyap_monitor/", "$share/")
+SHARE_PATH = re.compile(r"(?:\$\(ros2 pkg prefix lyap_monitor\)/share/lyap_monitor/|\$share/)([\w./-]+)")
+
+
+def readme_share_paths() -> set[str]:
+    """Paths under ``share/lyap_monitor/`` that README commands name (``$share/...`` or the full prefix)."""
+    assert "share=$(ros2 pkg prefix lyap_monitor)/share/lyap_monitor" in README  # what $share means
+    return set(SHARE_PATH.findall(README))
+
+
+def setup_data_files() -> dict[str, list[str]]:
+    """``{install dir: [source files]}`` of setup.py's data_files (setup() captured, not run)."""
+    import os
+    import runpy
+    import unittest.mock
+    with unittest.mock.patch("setuptools.setup") as setup:
+        cwd = os.getcwd()
+        os.chdir(REPO)  # setup.py globs relative to its directory, as pip and colcon run it
+        try:
+            runpy.run_path(str(REPO / "setup.py"))
+        finally:
+            os.chdir(cwd)
+    return {dest: sources for dest, sources in setup.call_args.kwargs["data_files"]}
+
+
+def test_every_share_path_in_the_readme_is_installed():
+    installed = {f"{dest}/{pathlib.Path(src).name}" for dest, sources in setup_data_files().items() for src in sources}
+    paths = readme_share_paths()
+    assert {"models/arm6_servo.xml", "config/manipulator.yaml", "specs/arm7_pd.yaml"} <= paths, paths
+    missing = sorted(p for p in paths if f"share/lyap_monitor/{p}" not in installed)
+    assert not missing, f"README names share/lyap_monitor/{missing}, which setup.py does not install"
+
+
+def test_no_readme_node_command_names_a_bare_model_or_spec_file():
+    """A bare ``model:=arm6_servo.xml`` is read relative to the user's shell: it fails as typed."""
+    bare = re.findall(r"(?:(?:model|controller):=|--params-file )(?!\$)([\w./-]+\.(?:xml|urdf|yaml))", README)
+    assert not bare, bare
+
+
+def test_readme_model_and_spec_pairs_load():
+    """Each README node command's model (+ controller) builds a closed loop (what the node does first)."""
+    from lyap_monitor.systems import closed_loop
+    sources = {f"{dest}/{pathlib.Path(src).name}": REPO / src for dest, srcs in setup_data_files().items()
+               for src in srcs}
+    text = README.replace("\\\n", " ")
+    pairs = set(re.findall(r"model:=\$share/(\S+)(?:\s+(?:-p\s+)?controller:=\$share/(\S+))?", text))
+    assert len(pairs) >= 3, pairs
+    for model, spec in pairs:
+        system = closed_loop.load(str(sources[f"share/lyap_monitor/{model}"]),
+                                  str(sources[f"share/lyap_monitor/{spec}"]) if spec else None)
+        assert system.tangent_dim > 0
+
+
+def test_readme_nan_example_is_what_ros2_param_parses_as_a_double_array():
+    """``ros2 param set`` parses its value as YAML: ``.nan`` is a float, ``nan`` a string."""
+    import math
+
+    import yaml
+    (value,) = re.findall(r'ros2 param set /simulator Kd "(\[[^"]*nan[^"]*\])"', README)
+    parsed = yaml.safe_load(value)
+    assert isinstance(parsed, list) and all(isinstance(v, float) and math.isnan(v) for v in parsed), parsed
+    assert yaml.safe_load("[nan, nan]") == ["nan", "nan"]  # why the README does not write it that way
+    assert ".nan" in README[README.index(value):][:1200] and "string" in README[README.index(value):][:1200]

@@ -109,6 +109,15 @@ def spectrum_message(values: np.ndarray) -> Float64MultiArray:
     return msg
 
 
+def _names_detail(layout, stream) -> str:
+    """For a rejection by joint names: the expected and received joints and how a spec maps them; else ""."""
+    if stream.last_reject_reason != "names":
+        return ""
+    return (f": expected joints {list(layout.joint_names)}, received {list(stream.last_rejected_names)}; "
+            "message names that differ from the model's are mapped by the controller spec's joint_prefix or "
+            "joint_map (docs/robot_models.md)")
+
+
 def diagnostic_level(robustness: float, lambda1: float, thresholds: dict) -> tuple[bytes, str]:
     """``(level, reason)`` from the window L_λ and λ1 [1/s] and the four thresholds."""
     if not (np.isfinite(robustness) and np.isfinite(lambda1)):
@@ -331,7 +340,8 @@ class Monitor(Node):
                 self._warn("restart", 1.0, lambda: f"window restarted: {stream.last_restart_reason} "
                                                     f"(restarts by reason on /diagnostics)")
         if stream.n_rejected != rejected:
-            self._warn("reject", 2.0, lambda: f"rejected input: {stream.last_reject_reason} "
+            self._warn("reject", 2.0, lambda: f"rejected input: {stream.last_reject_reason}"
+                                               f"{_names_detail(self.layout, stream)} "
                                                f"(rejections by reason on /diagnostics)")
             if not self._names_checked and stream.last_reject_reason == "names":
                 self._check_names()

@@ -15,6 +15,7 @@ import threading
 from typing import Callable, Iterable
 
 import rclpy
+import rclpy.logging
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
@@ -107,11 +108,13 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
     A node that refuses its parameters at construction (a
     `lyap_monitor.errors.UserError` such as `lyap_monitor.systems.ParameterError`,
     or rclpy's refusal of a parameter value: `STARTUP_USER_ERRORS`) ends with
-    one line on stderr and status 2; any other exception keeps its traceback.
+    one ERROR line of the ROS logger named ``name`` (console, as every node
+    log line, and the ROS log file) and status 2; any other exception keeps
+    its traceback.
     A stop signal during construction (`Interrupted`) ends it with status 0.
 
     Args:
-      name: executable name, for the error line.
+      name: executable name: the logger of the error line.
       make_node: ``() -> Node``.
       on_stop: ``(node) -> None``, run before the executor stops (join workers).
       executor: executor factory.
@@ -121,7 +124,7 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
     try:
         node = make_node()
     except STARTUP_USER_ERRORS as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr)
+        rclpy.logging.get_logger(name).error(str(exc))
         rclpy.try_shutdown()
         return 2
     except Interrupted:
