@@ -303,3 +303,17 @@ def test_bad_controller_spec_value_is_a_one_line_error(tmp_path, capsys, extra, 
     err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
                           "--controller", str(tmp_path / "pd.yaml")])
     assert fragment in err
+
+
+def test_bag_progress_counts_every_message_of_the_recording(tmp_path, run_states, capsys):
+    """`bag.analyze`'s progress callback sees each message once; the total comes from the recording's metadata."""
+    bag.write_bag(tmp_path / "run", records(run_states))
+    topics = ["/joint_states", "/odom"]
+    assert bag.message_count(tmp_path / "run", topics) == N
+    assert bag.message_count(tmp_path / "nothing-here", topics) is None  # `analyze` reports why
+    seen = []
+    result = bag.analyze(tmp_path / "run", SYSTEM, theta=SYSTEM.params, progress=seen.append,
+                         settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
+    assert sum(seen) == N == result.counters["received"] and len(seen) == len(result.stamps_ns) + 1
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--out", str(tmp_path / "out"), "--no-figure"]) == 0
+    assert f"lyap bag: reading {N}/{N} messages in " in capsys.readouterr().err

@@ -63,6 +63,27 @@ def test_analyze_vanderpol_mjx_text(capsys):
     assert "robustness L_lambda" in out and "1/s" in out
     line = [ln for ln in out.splitlines() if ln.strip().startswith("1 ")][0]
     assert abs(float(line.split()[1])) < 0.1
+    # stderr: the progress line (not a terminal), and the unresolved-λ1 warning exactly when the
+    # error bar exceeds |λ1| (λ1 of a limit cycle is 0: here it is expected)
+    assert "lyap analyze: mjx Jacobians 22000/22000 states in " in err, err
+    lam1, err1 = float(line.split()[1]), float(line.split()[2])
+    assert ("warning: lambda1 = " in err) == (err1 > abs(lam1)), (line, err)
+
+
+def test_analyze_says_when_an_error_bar_exceeds_its_value():
+    """The issue's 7-DoF arm numbers: −1.00 ± 3.5 1/s after 1000 steps warns and suggests more steps
+    (1/sqrt scaling to half the value: 49 000); −0.42 ± 0.11 after 20 000 does not."""
+    from lyap_monitor.cli.analyze import unresolved_warning
+
+    def out(lam1, err1, steps, total=-30.0, total_err=1.0):
+        return {"exponents": np.array([lam1, -5.0]), "exponents_stderr": np.array([err1, 0.1]), "sum": total,
+                "sum_stderr": total_err, "steps": steps}
+    text = unresolved_warning(out(-1.00, 3.5, 1000))
+    assert "lambda1 = -1 +- 3.5 1/s" in text and "error bar is larger than the value" in text
+    assert int(text.rsplit("--steps ", 1)[1]) == 50000  # 1000 * (2 * 3.5 / 1.0)^2 = 49 000, one digit
+    assert unresolved_warning(out(-0.42, 0.11, 20000)) is None
+    assert "L_lambda = -0.5 +- 2 1/s" in unresolved_warning(out(-0.42, 0.11, 20000, total=-0.5, total_err=2.0))
+    assert unresolved_warning(out(-0.42, float("nan"), 20000)) is None  # no error bar (too few blocks)
 
 
 @pytest.mark.parametrize("argv, needle", [
