@@ -62,8 +62,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from lyap_monitor.systems import closed_loop
     lyap = str(pathlib.Path(sys.executable).parent / "lyap")
-    imports = [timed([sys.executable, "-c", "import lyap_monitor"]) for _ in range(args.repeats)]
-    rows = [f"| `import lyap_monitor` | — | — | {min(imports):.2f} | {statistics.median(imports):.2f} |"]
+    # the floor of every command: the package with JAX (the package alone no longer imports jax)
+    imports = [timed([sys.executable, "-c", "import lyap_monitor, jax"]) for _ in range(args.repeats)]
+    rows = [f"| `import lyap_monitor, jax` | — | — | {min(imports):.2f} | {statistics.median(imports):.2f} |"]
     with tempfile.TemporaryDirectory() as tmp:
         for entry in args.models:
             model, _, spec = entry.partition("=")
