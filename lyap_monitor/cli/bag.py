@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
                        formatter_class=HelpFormatter)
     p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
-    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {systems.robot_names()}")
+    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {', '.join(systems.robot_names())} (or give --model)")
     add_model_arguments(p)
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
