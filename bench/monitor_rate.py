@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import random
 import signal
 import subprocess
 import sys
@@ -47,6 +46,7 @@ import numpy as np
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, message_fields, systems
+from lyap_monitor.nodes import domain
 
 RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 700, 1000),
          "spider": (100, 200, 500, 700, 1000)}
@@ -314,8 +314,7 @@ def main(argv=None) -> int:
     if args.listen:
         listen(args.listen)
         return 0
-    os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 101))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    domain.use_private()  # the test harness's lock: a suite running beside this benchmark keeps off its domain
     rows = []
     robots = args.robots if args.robots is not None else ([] if args.models else ["manipulator"])
     for entry, is_model in [(r, False) for r in robots] + [(m, True) for m in args.models]:

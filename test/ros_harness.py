@@ -20,10 +20,8 @@
 """
 from __future__ import annotations
 
-import fcntl
 import os
 import pathlib
-import random
 import signal
 import subprocess
 import sys
@@ -39,35 +37,23 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 
+from lyap_monitor.nodes import domain
+
 BIN = pathlib.Path(sys.executable).parent
 # test/conftest.py sets it for the session; a script importing this module alone gets its own
 COMPILE_CACHE = os.environ.setdefault("LYAP_MONITOR_COMPILE_CACHE", tempfile.mkdtemp(prefix="lyap-test-jax-cache-"))
 
 
-_claimed_domains: list = []  # open, locked files: each claimed domain stays this process's until it exits
-
-
 def private_domain(seed: int | None = None) -> int:
     """Claim a ROS domain in 1–101 for this process and configure its environment for it.
 
-    A domain is claimed by an exclusive ``flock`` on a file in the temp
-    directory, held until the process exits, so two test processes on one
-    machine (two suites side by side) never share a domain: a shared one let
-    each suite's monitor count the other's JointStates.
+    The claim is `lyap_monitor.nodes.domain`'s lock, held until the process
+    exits and shared with the demo and the benchmarks, so two test processes
+    on one machine (two suites side by side, or a suite beside
+    ``bench/monitor_rate.py``) never share a domain: a shared one let each
+    suite's monitor count the other's JointStates.
     """
-    rng = random.Random(seed if seed is not None else os.getpid() * 1000 + time.time_ns() % 1000)
-    for domain in rng.sample(range(1, 102), 101):
-        lock = open(os.path.join(tempfile.gettempdir(), f"lyap-monitor-ros-domain-{domain}.lock"), "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            continue
-        _claimed_domains.append(lock)
-        os.environ["ROS_DOMAIN_ID"] = str(domain)
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-        return domain
-    raise RuntimeError("every ROS domain 1-101 is claimed by another test process")
+    return domain.use_private(seed)
 
 
 class NodeProcess:

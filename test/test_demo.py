@@ -9,6 +9,7 @@ diagonal equals log|det|), evaluated with ``jax.jacfwd`` for each Kd.
 from __future__ import annotations
 
 import csv
+import os
 import pathlib
 import re
 import subprocess
@@ -33,10 +34,13 @@ WINDOW_S = CONFIG["window"] * 1e-3  # the arm's dt is 1 ms
 SETTLE_S = 1.5 * WINDOW_S
 
 
-def run_demo(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
-    domain = private_domain()
-    return subprocess.run([sys.executable, "-m", "lyap_monitor.nodes.demo", "--domain", str(domain), *args],
-                          capture_output=True, text=True, timeout=timeout)
+def run_demo(*args: str, flag: bool = True, timeout: float = 900) -> tuple[subprocess.CompletedProcess, int]:
+    """The demo on a claimed private domain, given as ``--domain`` (``flag``) or only as the exported
+    ``ROS_DOMAIN_ID``; returns the finished process and the domain."""
+    domain = private_domain()  # also exports ROS_DOMAIN_ID to the demo
+    given = ["--domain", str(domain)] if flag else []
+    return subprocess.run([sys.executable, "-m", "lyap_monitor.nodes.demo", *given, *args],
+                          capture_output=True, text=True, timeout=timeout), domain
 
 
 def check_window_lines(stdout: str) -> list[re.Match]:
@@ -52,7 +56,8 @@ def check_window_lines(stdout: str) -> list[re.Match]:
 @pytest.fixture(scope="module")
 def story(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo_out")
-    proc = run_demo("--out", str(out))
+    proc, domain = run_demo("--out", str(out))
+    assert f"ROS_DOMAIN_ID={domain} (--domain)" in proc.stdout, proc.stdout[:2000]
     print(proc.stdout)  # the story as a user sees it (shown with -s or on a failure)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     with open(out / "demo.csv", newline="") as f:
@@ -173,11 +178,13 @@ def test_picture_and_csv_hold_the_story(story):
         assert span and {r["stage"] for r in span} == {event["stage"]}
 
 
-@pytest.mark.slow
-def test_no_story_prints_every_window_and_changes_nothing(tmp_path):
-    """``--no-story``: today's plain output for ``--duration`` s, all OK, no CSV or picture."""
-    proc = run_demo("--no-story", "--duration", "5", "--out", str(tmp_path / "out"))
+def test_no_story_prints_every_window_and_changes_nothing_on_the_exported_domain(tmp_path):
+    """``--no-story``: today's plain output for ``--duration`` s, all OK, no CSV or picture; without
+    ``--domain`` the demo runs on the exported ``ROS_DOMAIN_ID`` (after the story in this module its
+    nodes load their compiles from the session's cache)."""
+    proc, domain = run_demo("--no-story", "--duration", "5", "--out", str(tmp_path / "out"), flag=False)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert f"ROS_DOMAIN_ID={domain} (ROS_DOMAIN_ID)" in proc.stdout, proc.stdout[:2000]
     lines = check_window_lines(proc.stdout)
     assert len(lines) >= 3 and not any(line[0].startswith("[") for line in lines)
     assert {m["level"] for m in lines} == {"OK"}
@@ -191,4 +198,12 @@ def test_unknown_robot_is_refused_before_anything_starts():
     assert proc.returncode == 2
     assert proc.stderr.splitlines()[-1].endswith("error: --robot 'foo' is not one of "
                                                  "['manipulator', 'quadruped', 'spider']"), proc.stderr
+    assert "starting simulator" not in proc.stdout
+
+
+def test_a_malformed_exported_domain_is_refused_before_anything_starts():
+    proc = subprocess.run([sys.executable, "-m", "lyap_monitor.nodes.demo"], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "ROS_DOMAIN_ID": "seven"})
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "demo: exported ROS_DOMAIN_ID='seven' is not an integer", proc.stderr
     assert "starting simulator" not in proc.stdout

@@ -38,14 +38,19 @@ def test_stream_output_is_finite_or_flagged(batches):
     np.testing.assert_allclose(q.T @ q, np.eye(D), atol=1e-8)  # basis stays orthonormal
 
 
+# one non-finite entry per Jacobian of the batch, at a drawn place: the rest of the drawn batch stays as drawn
+poison_spots = st.lists(st.tuples(st.integers(0, D - 1), st.integers(0, D - 1), st.sampled_from([np.nan, np.inf, -np.inf])),
+                        min_size=HOP, max_size=HOP)
+
+
 @SETTINGS
-@given(jacobian_batches, st.integers(0, HOP - 1), st.sampled_from([np.nan, np.inf, -np.inf]))
-def test_rejected_jacobian_leaves_basis_and_totals(batch, index, bad):
+@given(jacobian_batches, poison_spots)
+def test_rejected_jacobians_leave_basis_and_totals(batch, spots):
     state = lyapunov.stream_init(D, WINDOW)
     state, _ = lyapunov.stream_update(state, np.broadcast_to(np.diag([1.1, 0.9, 0.5]), (HOP, D, D)), 0.01)
     poisoned = np.array(batch)
-    poisoned[:] = np.nan
-    poisoned[index, 0, 0] = bad
+    for k, (i, j, bad) in enumerate(spots):
+        poisoned[k, i, j] = bad
     new, est = lyapunov.stream_update(state, poisoned, 0.01)
     np.testing.assert_array_equal(np.asarray(new.basis), np.asarray(state.basis))
     np.testing.assert_array_equal(np.asarray(new.total), np.asarray(state.total))
@@ -76,3 +81,10 @@ def test_only_value_error_for_bad_shapes(jacobians):
         assert "shape" in str(exc)
     else:
         assert jacobians.ndim == 3 and jacobians.shape[1] == jacobians.shape[2] and jacobians.size
+
+
+def test_the_suite_runs_the_fixed_hypothesis_profile():
+    """test/conftest.py loads the derandomized ``ci`` profile (unless HYPOTHESIS_PROFILE names another)."""
+    import os
+    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci":
+        assert settings.default.derandomize and settings.default.database is None

@@ -449,3 +449,37 @@ def test_every_robot_has_a_params_file_for_any_namespace():
         text = (ROOT / "config" / f"{robot}.yaml").read_text()
         for node in ("simulator", "monitor", "optimizer"):
             assert f"\n/**/{node}:\n" in text, (robot, node)
+
+
+def test_domain_claims_are_exclusive_across_processes():
+    """`domain.claim` skips a domain another process holds (the same seed's first choice here)."""
+    import subprocess
+    import sys
+
+    from lyap_monitor.nodes import domain
+    held = domain.claim(seed=1)
+    code = f"from lyap_monitor.nodes import domain; print(domain.hold({held}), domain.claim(seed=1))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    other_holds, other_claim = proc.stdout.split()
+    assert other_holds == "False" and int(other_claim) != held and int(other_claim) in domain.DOMAINS
+
+
+def test_demo_domain_is_the_flag_else_the_exported_id_else_a_claimed_private_one(monkeypatch):
+    import os
+
+    from lyap_monitor.nodes import domain
+    monkeypatch.setenv("ROS_DOMAIN_ID", "42")
+    monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE", raising=False)
+    assert domain.choose(None) == (42, "ROS_DOMAIN_ID")
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")  # the user's own choice is kept
+    assert domain.choose(7) == (7, "--domain")
+    assert (os.environ["ROS_DOMAIN_ID"], os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"]) == ("7", "SUBNET")
+    monkeypatch.delenv("ROS_DOMAIN_ID")
+    drawn, origin = domain.choose(None)
+    assert origin == "private" and drawn in domain._held and os.environ["ROS_DOMAIN_ID"] == str(drawn)
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    monkeypatch.setenv("ROS_DOMAIN_ID", "seven")
+    with pytest.raises(ValueError, match="exported ROS_DOMAIN_ID='seven' is not an integer"):
+        domain.choose(None)

@@ -4,8 +4,9 @@
                                       [--out demo_out] [--domain N]
 
 Starts the ``simulator`` and ``monitor`` executables of this environment as
-separate process groups on a private ``ROS_DOMAIN_ID`` (localhost discovery
-only).  Once the monitor's window is full it does to the robot what a user
+separate process groups on ``--domain``, else on an exported ``ROS_DOMAIN_ID``,
+else on a private domain claimed with `lyap_monitor.nodes.domain`'s lock
+(localhost discovery unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is exported).  Once the monitor's window is full it does to the robot what a user
 would, through the simulator's services only (``~/perturb``,
 ``~/set_parameters``, ``~/get_parameters``, ``~/list_parameters``), and shows
 what the monitor makes of it (`Story.plan`): baseline, push, damping doubled,
@@ -33,7 +34,6 @@ import dataclasses
 import math
 import os
 import pathlib
-import random
 import signal
 import subprocess
 import sys
@@ -55,6 +55,7 @@ from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 
 from lyap_monitor import demo_figure, systems
+from lyap_monitor.nodes import domain as ros_domain
 
 LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 DAMPING_GAINS = ("Kd", "kd")  # the damping gain of the built-in robots, if a robot has one
@@ -74,7 +75,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-story", action="store_true",
                         help="do nothing to the robot: print every window, no CSV or picture")
     parser.add_argument("--out", default="demo_out", help="directory for demo.csv and demo.png")
-    parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 1-101)")
+    parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: an exported ROS_DOMAIN_ID, else a free one in 1-101)")
     parser.add_argument("--startup-timeout", type=float, default=600.0,
                         help="seconds to wait for the first full window (JIT compile included)")
     args = parser.parse_args(argv)
@@ -433,14 +434,16 @@ def line(row: demo_figure.Window) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    domain = args.domain if args.domain is not None else random.randint(1, 101)
-    os.environ["ROS_DOMAIN_ID"] = str(domain)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    try:
+        domain, origin = ros_domain.choose(args.domain)
+    except ValueError as exc:
+        print(f"demo: {exc}", file=sys.stderr)
+        return 2
 
     stopping = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopping.set())
-    print(f"demo: robot={args.robot} ROS_DOMAIN_ID={domain}; starting simulator and monitor "
+    print(f"demo: robot={args.robot} ROS_DOMAIN_ID={domain} ({origin}); starting simulator and monitor "
           "(JIT compile takes a while)...", flush=True)
     logs = [tempfile.NamedTemporaryFile("w+", prefix=f"lyap-demo-{name}-", suffix=".log", delete=False)
             for name in ("simulator", "monitor")]
