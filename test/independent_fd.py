@@ -10,6 +10,9 @@ method.  Tests compare the package's numbers against these.
 """
 from __future__ import annotations
 
+import functools
+import pathlib
+
 import mujoco
 import numpy as np
 
@@ -84,3 +87,49 @@ def qr_spectrum(jacs, dt, skip=0):
     lam = np.sort(logs.mean(axis=0))[::-1] / dt
     robustness = float(np.mean([np.linalg.slogdet(j)[1] for j in jacs[skip:]]) / dt)
     return lam, robustness
+
+
+def manipulator_ctrl_fn(model, kp=(20.0, 20.0), kd=(5.0, 5.0), kc=(1.0, 1.0), target=(0.7, 0.7)):
+    """``ctrl_fn`` of the planar 2-link arm's documented law u = −Kp(q − q_ref) − Kd q̇ − Jᵀ Kc (x_ee − x_ref).
+
+    Written from the law, not from the package: x_ee and J come from MuJoCo's site ``ee``
+    (``mj_kinematics`` + ``mj_jacSite``), q_ref by the law of cosines (elbow branch q2 ≥ 0)
+    from the model's link lengths (link2's origin and the site's offset).
+    """
+    kp, kd, kc, target = (np.asarray(a, float) for a in (kp, kd, kc, target))
+    l1, l2 = float(model.body("link2").pos[0]), float(model.site("ee").pos[0])
+    q2 = np.arccos(np.clip((target @ target - l1 ** 2 - l2 ** 2) / (2 * l1 * l2), -1.0, 1.0))
+    q_ref = np.array([np.arctan2(target[1], target[0]) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2)), q2])
+    scratch, site = mujoco.MjData(model), model.site("ee").id
+    jacp = np.zeros((3, model.nv))
+
+    def ctrl_fn(qpos, qvel, i):
+        scratch.qpos[:] = qpos
+        mujoco.mj_kinematics(model, scratch)
+        mujoco.mj_comPos(model, scratch)
+        mujoco.mj_jacSite(model, scratch, jacp, None, site)
+        error = scratch.site_xpos[site][:2] - target
+        return -kp * (qpos - q_ref) - kd * qvel - jacp[:2].T @ (kc * error)
+    return ctrl_fn
+
+
+# the built-in arm's MJCF (data; its nominal L = (1, 1) m, m = (0.5, 0.5) kg are the package's defaults)
+MANIPULATOR_XML = pathlib.Path(__file__).resolve().parents[1] / "lyap_monitor" / "systems" / "assets" / "manipulator.xml"
+
+
+@functools.lru_cache(maxsize=4)
+def manipulator_logdets(xml_path=MANIPULATOR_XML, n_steps: int = 2000) -> np.ndarray:
+    """log|det| (n_steps,) [per step] of the nominal arm's centred-FD Jacobians at the first ``n_steps``
+    states of its rollout from rest at q = 0 (the arm's x0)."""
+    model = mujoco.MjModel.from_xml_path(str(xml_path))
+    ctrl_fn = manipulator_ctrl_fn(model)
+    states = rollout(model, np.zeros(2), np.zeros(2), np.zeros(0), ctrl_fn, 1, n_steps)
+    logdets = np.array([np.linalg.slogdet(j)[1] for j in jacobians(model, states, ctrl_fn, 1)])
+    logdets.flags.writeable = False
+    return logdets
+
+
+def manipulator_robustness(xml_path=MANIPULATOR_XML, n_steps: int = 2000) -> float:
+    """L_λ [1/s] of the nominal arm over ``n_steps`` periods of 1 ms: the mean of `manipulator_logdets` per second."""
+    model = mujoco.MjModel.from_xml_path(str(xml_path))
+    return float(np.mean(manipulator_logdets(xml_path, n_steps)) / model.opt.timestep)

@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+import independent_fd as ref
+
 from lyap_monitor.cli import main
 
 LYAP = [sys.executable, "-m", "lyap_monitor.cli"]
@@ -42,17 +44,21 @@ def test_the_command_keeps_its_compiled_programs_in_the_cache_directory(tmp_path
 
 
 def test_analyze_manipulator_fd_json_subprocess():
-    """The real entry point; the nominal arm's L_λ over 2 s is -21.24 1/s (same as the MJX QR test)."""
+    """The real entry point; the nominal arm's L_λ over 2 s is the independent reference's -21.24 1/s
+    (test/independent_fd.py), with a standard error that is a small fraction of it."""
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
     proc = subprocess.run(LYAP + ["analyze", "manipulator", "--backend", "fd", "--json"],
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["steps"] == 2000 and out["dt"] == pytest.approx(1e-3) and out["tangent_dim"] == 4
-    assert out["sum"] == pytest.approx(-21.241, abs=2e-3)
+    assert out["sum"] == pytest.approx(ref.manipulator_robustness(), rel=1e-6)
     assert sum(out["exponents"]) == pytest.approx(out["sum"], rel=1e-12)
     assert out["exponents"] == sorted(out["exponents"], reverse=True)
-    assert 0 < out["sum_stderr"] < 10 and out["n_dropped"] == 0
+    # the batch-means error bar of the sum: 10 blocks of 200 steps of the reference's log|det| per step
+    blocks = [b.mean() for b in np.array_split(ref.manipulator_logdets(), 10)]
+    assert out["sum_stderr"] == pytest.approx(np.std(blocks, ddof=1) / np.sqrt(10) / 1e-3, rel=1e-4)
+    assert out["n_dropped"] == 0
     assert set(out["wall_s"]) == {"rollout", "jacobians", "total"}
 
 

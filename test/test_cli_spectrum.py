@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+import independent_flows
+
 LYAP = [sys.executable, "-m", "lyap_monitor.cli"]
 
 
@@ -23,7 +25,8 @@ def test_vanderpol_json_has_paper_values_and_keys():
     assert out["system"] == "vanderpol" and out["method"] == "qr" and out["dt"] == 1e-3
     assert out["steps"] == 100_000 and out["n_dropped"] == 0
     lam = out["exponents"]
-    assert abs(lam[0]) < 0.02 and abs(lam[1] - (-2.37)) < 0.02
+    flow = independent_flows.vanderpol_cycle_exponents(2.0)  # the continuous limit cycle (scipy): (0, -2.383)
+    assert abs(lam[0] - flow[0]) < 0.02 and abs(lam[1] - flow[1]) < 0.03  # Euler's O(dt), the transient
     assert lam[0] >= lam[1]
     assert abs(out["exponents_per_step"][1] - lam[1] * 1e-3) < 1e-12
 

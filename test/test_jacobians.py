@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import independent_fd as ref
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, lyapunov, systems
 from lyap_monitor.systems import closed_loop
@@ -92,12 +93,14 @@ def test_non_finite_jacobians_are_flagged(arm, arm_states, arm_mjx):
 
 
 def test_arm_nominal_robustness_sum_is_negative(arm):
-    """FD Jacobians along the 2 s nominal rollout: L_λ = -21.24 1/s, the fused MJX QR value."""
+    """FD Jacobians along the 2 s nominal rollout: L_λ = -21.24 1/s, as the independent reference
+    (test/independent_fd.py: mj_step, the control law rewritten with MuJoCo's site Jacobian, centred FD)."""
     states = jacobians.c_trajectory(arm, arm.params, arm.default_steps)
     res = jacobians.make_jacobian_fn(arm, "fd")(states, arm.params)
     total, dropped = lyapunov.log_det_sum(res.jacobians, arm.dt)
     assert dropped == 0
-    assert total == pytest.approx(-21.2413, abs=2e-3)
+    assert total == pytest.approx(ref.manipulator_robustness(), rel=1e-6)  # both -21.2413
+    assert total < -20.0
 
 
 def test_guarded_quaternion_integration_derivative_at_rest():

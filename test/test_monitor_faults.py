@@ -91,6 +91,26 @@ class Rig:
         time.sleep(1.2)  # one more 1 Hz diagnostics period
         return self.counters()
 
+    def quiet(self, timeout: float, what: str) -> dict:
+        """Counters once the monitor has taken in all that will arrive: ``samples_received`` unchanged over
+        two 1 Hz diagnostics and the worker's queue empty (best effort may lose a message: a test counts
+        what the monitor says it received, never what it sent)."""
+        last, since = None, time.monotonic()
+
+        def ok():
+            nonlocal last, since
+            if self.status() is None:
+                return False
+            c = self.counters()
+            if c["samples_received"] != last:
+                last, since = c["samples_received"], time.monotonic()
+            return c["backlog_blocks"] == 0 and time.monotonic() - since > 2.2
+        try:
+            self.probe.wait_for(ok, timeout, what)
+        except TimeoutError:
+            pytest.fail(f"{what}: counters {self.counters() if self.status() else None}\n{self.proc.log()[-3000:]}")
+        return self.counters()
+
     def close(self) -> int:
         self.probe.close()
         return self.proc.stop(signal.SIGINT)
@@ -138,32 +158,56 @@ def cycle(states, n, start=0):
     return [states[(start + i) % len(states)] for i in range(n)]
 
 
-def test_foreign_joint_names_are_an_error_at_start_up(rig):
-    """Before any valid state, messages of another robot's joints: ERROR naming both sets, still running."""
-    x = rig.states[0]
-    foreign = ["shoulder", "elbow"]
-    deadline = time.monotonic() + 20.0
-    while not (rig.status() and rig.status().level == DiagnosticStatus.ERROR):
-        assert time.monotonic() < deadline, f"no ERROR; status {rig.status()}\n{rig.proc.log()}"
-        rig.pub.publish(rig.joint_state(rig.k, x, names=foreign))
-        time.sleep(0.05)
-    message = rig.status().message
-    assert "expected ['q1', 'q2']" in message and "received ['shoulder', 'elbow']" in message, message
-    assert "joint names do not match robot 'manipulator'" in rig.proc.log()
-    assert rig.counters()["accepted"] == 0 and rig.proc.proc.poll() is None
+def test_foreign_joint_names_are_an_error_at_start_up():
+    """Before any valid state, messages of another robot's joints: ERROR naming both sets, still running;
+    matching states then end the error (a monitor of its own: the check is a start-up one)."""
+    private_domain()
+    r = Rig("manipulator", MONITOR)
+    try:
+        r.proc.wait_for_log("ready", STARTUP_TIMEOUT)
+        r.probe.wait_for(lambda: r.pub.get_subscription_count() >= 1, 20.0, "monitor subscription")
+        states = jacobians.c_trajectory(MANIPULATOR, MANIPULATOR.params, 400)
+        foreign = ["shoulder", "elbow"]
+        deadline = time.monotonic() + 20.0
+        while not (r.status() and r.status().level == DiagnosticStatus.ERROR):
+            assert time.monotonic() < deadline, f"no ERROR; status {r.status()}\n{r.proc.log()}"
+            r.pub.publish(r.joint_state(r.k, states[0], names=foreign))
+            time.sleep(0.05)
+        message = r.status().message
+        assert "expected ['q1', 'q2']" in message and "received ['shoulder', 'elbow']" in message, message
+        assert "joint names do not match robot 'manipulator'" in r.proc.log()
+        assert r.counters()["accepted"] == 0 and r.proc.proc.poll() is None
+        r.send(states, rate_hz=1000.0)
+        c = r.settled(lambda c: c["windows_computed"] >= 1, 30.0, "windows after the matching states")
+        assert "joint names" not in r.status().message and c["accepted"] > 0
+    finally:
+        assert r.close() == 0, r.proc.log()
 
 
 def test_matching_stream_recovers_and_publishes(rig):
     n = len(rig.spectra)
+    before = rig.settled(lambda c: True, 10.0, "baseline")
+    rig.k += 1000  # a new run of the window whatever ran before (a stamp gap), so its transient is skipped
     rig.send(cycle(rig.states, 400), rate_hz=1000.0)
-    c = rig.settled(lambda c: c["windows_computed"] >= 7, 30.0, "windows after recovery")
+    c = rig.quiet(30.0, "the 400 states")
+    received = c["samples_received"] - before["samples_received"]  # 400 unless best effort lost some
+    assert 300 <= received <= 400, c
+    assert c["skipped_transient"] - before["skipped_transient"] == MONITOR["transient"]
+    assert c["accepted"] - before["accepted"] == received - MONITOR["transient"] and accounted(c)
+    assert blocks_accounted(c, MONITOR["hop"]) and c["windows_computed"] - before["windows_computed"] >= 5
     assert "joint names" not in rig.status().message  # the start-up error is over (levels now judge λ)
     assert len(rig.spectra) > n and np.isfinite(rig.spectra[-1].data).all()
-    assert c["accepted"] == 350 and c["skipped_transient"] == 50 and accounted(c)
+
+
+def warmed(rig) -> dict:
+    """A fresh run of 100 states past its transient, so that a test starts on a running window in any order."""
+    rig.k += 1000
+    rig.send(cycle(rig.states, 100, start=900), rate_hz=1000.0)
+    return rig.quiet(20.0, "the warm-up states")
 
 
 def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig):
-    before = rig.settled(lambda c: True, 10.0, "baseline")
+    before = warmed(rig)
     x = rig.states[5]
     p, v = (list(a) for a in message_fields.joint_fields(x, rig.layout))
     faults = {
@@ -179,31 +223,36 @@ def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig)
             for variant in variants:
                 rig.pub.publish(rig.joint_state(rig.k, x, **variant))
         rig.send(cycle(rig.states, 100, start=400 + 100 * i), rate_hz=1000.0)
-    n_valid = 300
-    expected = {f"rejected_{r}": before[f"rejected_{r}"] + 3 * len(vs) for r, vs in faults.items()}
-    c = rig.settled(lambda c: all(c[k] >= n for k, n in expected.items())
-                    and c["accepted"] >= before["accepted"] + n_valid, 20.0, "rejections counted")
-    for key, n in expected.items():
-        assert c[key] == n, (key, c)
-    assert c["accepted"] == before["accepted"] + n_valid and c["generation"] == before["generation"]
+    c = rig.quiet(30.0, "rejections counted")
+    sent = 3 * sum(len(vs) for vs in faults.values()) + 300
+    received = c["samples_received"] - before["samples_received"]  # all `sent`, unless best effort lost some
+    got = {r: c[f"rejected_{r}"] - before[f"rejected_{r}"] for r in faults}
+    for r, variants in faults.items():
+        assert 0 < got[r] <= 3 * len(variants) and (received < sent or got[r] == 3 * len(variants)), (r, got, c)
+    assert sum(c[k] - before[k] for k in REJECT_KEYS) == sum(got.values())  # no other reason
+    assert c["accepted"] - before["accepted"] == received - sum(got.values()) and received > 0.9 * sent
+    assert c["generation"] == before["generation"]  # rejections never restart the window
     assert accounted(c) and blocks_accounted(c, MONITOR["hop"])
     assert np.isfinite(rig.spectra[-1].data).all() and c["non_finite_jacobians"] == 0
 
 
 def test_reordered_names_are_accepted(rig):
-    before = rig.settled(lambda c: True, 10.0, "baseline")
+    before = warmed(rig)
     for x in cycle(rig.states, 100, start=900):
         p, v = message_fields.joint_fields(x, rig.layout)
         rig.pub.publish(rig.joint_state(rig.k, x, names=JOINTS[::-1], pos=list(p[::-1]), vel=list(v[::-1])))
         rig.k += 1
         time.sleep(0.001)
-    c = rig.settled(lambda c: c["accepted"] >= before["accepted"] + 100, 20.0, "reordered states accepted")
-    assert c["accepted"] == before["accepted"] + 100 and c["rejected_names"] == before["rejected_names"]
+    c = rig.quiet(20.0, "reordered states")
+    received = c["samples_received"] - before["samples_received"]
+    assert 90 <= received <= 100 and c["accepted"] - before["accepted"] == received, c
+    assert c["rejected_names"] == before["rejected_names"] and c["generation"] == before["generation"]
 
 
 @pytest.mark.parametrize("fault, reason", [("backwards", "stamp_backwards"), ("repeat", "stamp_repeat"),
                                            ("gap", "stamp_gap")])
 def test_stamp_faults_restart_the_window_with_reason(rig, fault, reason):
+    warmed(rig)  # the fault follows a running stream in any test order
     before = rig.settled(lambda c: True, 10.0, "baseline")
     rig.k += {"backwards": -20, "repeat": -1, "gap": 5}[fault]
     rig.send(cycle(rig.states, 150, start=1000), rate_hz=1000.0)
@@ -215,6 +264,9 @@ def test_stamp_faults_restart_the_window_with_reason(rig, fault, reason):
     # the window restarted: transient skipped again, and the new run yields windows
     assert c["skipped_transient"] == before["skipped_transient"] + MONITOR["transient"]
     assert accounted(c)
+    # and the log names it (at most one such line a second: settled() waited longer since the last restart)
+    rig.probe.wait_for(lambda: rig.proc.log().count(f"window restarted: {reason}") >= 1, 10.0,
+                       f"log line 'window restarted: {reason}'")
 
 
 def test_burst_of_ten_times_the_rate_is_survived_and_accounted(rig):
@@ -226,14 +278,13 @@ def test_burst_of_ten_times_the_rate_is_survived_and_accounted(rig):
     for msg in burst:  # prebuilt and unpaced, so that a loaded machine still drives a burst
         rig.pub.publish(msg)
     rate = sent / (time.monotonic() - t0)
-    c = rig.settled(lambda c: True, 60.0, "after the burst")
+    c = rig.quiet(60.0, "after the burst")
     print(f"\nburst: {rate:.0f} JointState/s sent; received {c['samples_received'] - before['samples_received']}, "
           f"restarts gap {c['restart_stamp_gap'] - before['restart_stamp_gap']}, "
           f"backlog {c['restart_backlog'] - before['restart_backlog']}")
     assert rig.proc.proc.poll() is None
-    # the test really drove the monitor above its nominal 1 kHz: measured 15 000/s quiet, 2 900/s in
-    # a suite beside a second one (load 7), where the monitor itself is slower by as much
-    assert rate > 2_000
+    # (measured 15 000/s sent quiet, 2 900/s in a suite beside a second one; no threshold: a slow machine
+    # slows the monitor as much; test_backlog_beyond_max_backlog forces the drop path on purpose)
     assert accounted(c) and blocks_accounted(c, MONITOR["hop"]), c
     received = c["samples_received"] - before["samples_received"]
     lost = sent - received
@@ -246,12 +297,32 @@ def test_burst_of_ten_times_the_rate_is_survived_and_accounted(rig):
     assert np.isfinite(rig.spectra[-1].data).all()
 
 
-def test_monitor_log_names_the_restarts_it_counted(rig):
-    c = rig.counters()
-    assert c["restart_stamp_backwards"] >= 1 and c["restart_stamp_repeat"] >= 1 and c["restart_stamp_gap"] >= 1
-    log = rig.proc.log()
-    for reason in ("stamp_backwards", "stamp_repeat", "stamp_gap"):
-        assert f"window restarted: {reason}" in log, log[-2000:]
+def test_backlog_beyond_max_backlog_drops_the_newest_block_and_restarts():
+    """``max_backlog`` = 1 with a block per state: an unpaced burst outruns the worker (per block a Jacobian,
+    an estimator update, a residual and three publications, against a state every 0.07-0.35 ms), so blocks are
+    dropped, each counted as a ``backlog`` restart and logged, and the monitor goes on estimating.
+    (Written against ``max_backlog`` as the monitor has it today.)"""
+    private_domain()
+    r = Rig("manipulator", dict(MONITOR, window=20, hop=1, transient=0, max_backlog=1))
+    try:
+        r.proc.wait_for_log("ready", STARTUP_TIMEOUT)
+        r.probe.wait_for(lambda: r.pub.get_subscription_count() >= 1, 20.0, "monitor subscription")
+        states = jacobians.c_trajectory(MANIPULATOR, MANIPULATOR.params, 3000)
+        burst = [r.joint_state(k, x) for k, x in enumerate(states)]
+        r.k = len(burst)
+        for msg in burst:
+            r.pub.publish(msg)
+        c = r.quiet(60.0, "after the burst")
+        print(f"\nbacklog: received {c['samples_received']}, dropped {c['dropped_blocks_backlog']} blocks")
+        assert c["restart_backlog"] >= 1 and c["restart_backlog"] == c["dropped_blocks_backlog"], c
+        assert accounted(c) and blocks_accounted(c, 1), c
+        r.probe.wait_for(lambda: "window restarted: backlog" in r.proc.log(), 10.0, "the backlog log line")
+        n = c["windows_computed"]
+        r.send(cycle(states, 100), rate_hz=500.0)  # paced: the worker keeps up, the window fills again
+        c = r.settled(lambda c: c["windows_computed"] >= n + 30, 30.0, "windows after the backlog")
+        assert r.proc.proc.poll() is None and np.isfinite(r.spectra[-1].data).all()
+    finally:
+        assert r.close() == 0, r.proc.log()
 
 
 def test_floating_base_without_matching_odometry_never_fills_the_window():

@@ -23,7 +23,9 @@ import independent_fd as ref
 
 MODELS = pathlib.Path(__file__).with_name("models")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-POSTURE = np.array([0, 0.2, 0, -2.0, 0, 2.2, 0.8])
+# the keyframe 'home' (the start) with joint 4 at -2.0 rad: the PD pulls it 0.1 rad to the posture, so the
+# posture cost is a real number (about 1e-2 rad²) and lowering it needs a faster, not only a stiffer, arm
+POSTURE = np.array([0, 0.2, 0, -1.9, 0, 2.2, 0.8])
 KP, KD = np.array([400, 400, 300, 300, 100, 100, 50.0]), np.array([40, 40, 30, 30, 10, 10, 5.0])
 SUBSTEPS, HORIZON = 2, 20
 
@@ -72,10 +74,12 @@ def test_optimize_a_model_mjx_cannot_run(tmp_path):
     assert not doc["status"].startswith("failed")
     nominal, optimized = doc["nominal"], doc["optimized"]
     assert np.isfinite([nominal["loss"], optimized["loss"], nominal["robustness"]]).all()
-    assert optimized["loss"] <= nominal["loss"]
+    # the one iteration on Kd lowers the loss (an improvement exists: more damping contracts more)
+    assert doc["status"] == "improved", doc["status"]
+    assert optimized["loss"] < nominal["loss"] and optimized["robustness"] < nominal["robustness"]
     robustness, cost = _reference(HORIZON)
     print(f"arm7 nominal L_lambda: lyap optimize {nominal['robustness']:.10g}, independent {robustness:.10g} "
           f"(rel {abs(nominal['robustness'] / robustness - 1):.1e})")
     assert nominal["robustness"] == pytest.approx(robustness, rel=1e-6)
-    assert nominal["cost"] == pytest.approx(cost, abs=1e-30)  # at rest at the posture: both ~1e-35 rad²
+    assert cost > 1e-3 and nominal["cost"] == pytest.approx(cost, rel=1e-9)
 
