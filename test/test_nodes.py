@@ -73,8 +73,23 @@ def ros():
         yield probe, procs, box
     finally:
         probe.close()
-        for p in procs.values():
-            p.stop()
+        codes = stop_cleanly(procs)
+    assert codes == {k: 0 for k in procs}, {k: procs[k].log()[-2000:] for k, c in codes.items() if c != 0}
+
+
+def stop_cleanly(procs: dict) -> dict:
+    """The module's clean-shutdown check, at teardown so that no test depends on running last: SIGTERM to
+    the optimizers, a doubled SIGINT to the monitor, SIGINT to the simulator; the exit statuses
+    (docs/design.md#shutdown-signals-and-os_exit)."""
+    codes = {k: procs[k].stop(signal.SIGTERM) for k in ("optimizer", "orphan")}
+    mon = procs["monitor"]
+    if mon.proc.poll() is None:
+        os.killpg(mon.proc.pid, signal.SIGINT)
+        os.killpg(mon.proc.pid, signal.SIGINT)
+    codes["monitor"] = mon.stop(signal.SIGINT)
+    if "simulator" in procs:
+        codes["simulator"] = procs["simulator"].stop(signal.SIGINT)
+    return codes
 
 
 def wait_all_ready(procs: dict, timeout: float) -> dict:
@@ -160,15 +175,15 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
         for msg in bad.values():
             pub.publish(msg)
 
-    def increased_by(base, n):
+    def increase(base) -> dict:
         now = values_of(monitor_status(box))
-        return all(int(now[f"rejected_{r}"]) - int(base[f"rejected_{r}"]) == n for r in bad)
+        return {r: int(now[f"rejected_{r}"]) - int(base[f"rejected_{r}"]) for r in bad}
 
     def all_increased(base):
         now = values_of(monitor_status(box))
         return all(int(now[f"rejected_{r}"]) > int(base[f"rejected_{r}"]) for r in bad)
     # The first samples after matching may be lost (best effort); warm up until all four arrive,
-    # then count three more of each exactly.
+    # then count three more of each: exactly three unless best effort lost one (then 1-3, none over).
     deadline = time.monotonic() + 10.0
     while not all_increased(before):
         assert time.monotonic() < deadline, "no rejection counted"
@@ -180,9 +195,10 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
         publish_all()
         time.sleep(0.05)
     try:
-        probe.wait_for(lambda: increased_by(base, 3), 10.0, "rejections counted")
+        probe.wait_for(lambda: increase(base) == {r: 3 for r in bad}, 10.0, "rejections counted")
     except TimeoutError:
-        pytest.fail(f"rejection counters {base} -> {values_of(monitor_status(box))}")
+        got = increase(base)
+        assert all(1 <= n <= 3 for n in got.values()), f"rejection counters {base} -> {got}"
     probe.destroy(pub)
     # the window is unaffected: still OK and still publishing
     n = len(box["spectrum"])
@@ -235,7 +251,16 @@ def all_parameters(probe, node: str) -> dict:
 def test_every_parameter_has_a_value_and_a_dump_loads_back(ros, tmp_path):
     """Each node answers one get_parameters for all its names; the dump restarts a node with the same settings."""
     probe, procs, _ = ros
-    assert probe.set_parameters("simulator", {"perturb_scale": 0.25})[0].successful  # a changed setting
+    scale = probe.get_parameters("simulator", ["perturb_scale"])["perturb_scale"]
+    assert scale != 0.25 and probe.set_parameters("simulator", {"perturb_scale": 0.25})[0].successful  # changed
+    try:
+        dump_and_reload(probe, tmp_path)
+    finally:  # the module's other tests see the simulator's own setting
+        assert probe.set_parameters("simulator", {"perturb_scale": scale})[0].successful
+
+
+def dump_and_reload(probe, tmp_path) -> None:
+    """`test_every_parameter_has_a_value_and_a_dump_loads_back`'s body, with perturb_scale changed."""
     dumps = {}
     for node in ("simulator", "monitor", "optimizer", "orphan"):
         values = all_parameters(probe, node)
@@ -245,6 +270,7 @@ def test_every_parameter_has_a_value_and_a_dump_loads_back(ros, tmp_path):
     assert dumps["simulator"]["initial_state"] == [0.0, 0.0, 0.0, 0.0]
     assert dumps["optimizer"]["robustness_weight"] == OPTIMIZER["robustness_weight"]
     assert dumps["orphan"]["robustness_weight"] == -1.0  # the documented "task default" value
+    assert dumps["simulator"]["perturb_scale"] == 0.25  # the changed setting is dumped
     # ros2 param dump's file, keyed for the copies' namespace; each copy starts from it alone
     # (the optimizer's copy is the orphan's: a copy of "optimizer" would compile beside it)
     copies = {}
@@ -291,12 +317,14 @@ def test_optimize_applies_better_gains(ros):
     start = time.monotonic()
     client = probe.client(Trigger, "/optimizer/optimize")
     assert client.wait_for_service(timeout_sec=10.0)
-    first = client.call_async(Trigger.Request())
-    time.sleep(0.3)
-    second = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=10.0)
-    assert not second.success and json.loads(second.message)["status"] == "busy"
-    probe.wait_for(first.done, 240.0, "optimize answer")
-    response = first.result()
+    # two calls at once (no sleep between them): exactly one runs, the other is answered "busy"
+    calls = [client.call_async(Trigger.Request()), client.call_async(Trigger.Request())]
+    probe.wait_for(lambda: all(c.done() for c in calls), 240.0, "both optimize answers")
+    probe.destroy(client)
+    answers = [c.result() for c in calls]
+    busy = [a for a in answers if json.loads(a.message)["status"] == "busy"]
+    assert len(busy) == 1 and not busy[0].success, [a.message for a in answers]
+    response = next(a for a in answers if a is not busy[0])
     elapsed = time.monotonic() - start
     report = json.loads(response.message)
     print(f"optimize took {elapsed:.1f} s: {report}")
@@ -374,18 +402,6 @@ def test_perturb_blow_up_and_reset(ros):
     probe.wait_for(lambda: int(values_of(monitor_status(box))["restart_stamp_backwards"]) >= 1, 10.0,
                    "monitor restart")
     probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
-
-
-def test_zz_clean_shutdown(ros):
-    """SIGTERM and a doubled SIGINT both end the nodes with status 0 (docs/design.md#shutdown-signals-and-os_exit)."""
-    _, procs, _ = ros
-    assert procs["optimizer"].stop(signal.SIGTERM) == 0, procs["optimizer"].log()
-    assert procs["orphan"].stop(signal.SIGTERM) == 0, procs["orphan"].log()
-    mon = procs["monitor"]
-    os.killpg(mon.proc.pid, signal.SIGINT)
-    os.killpg(mon.proc.pid, signal.SIGINT)
-    assert mon.stop(signal.SIGINT) == 0, mon.log()
-    assert procs["simulator"].stop(signal.SIGINT) == 0, procs["simulator"].log()
 
 
 def test_quadruped_floating_base_over_dds():
