@@ -1,7 +1,8 @@
 """Tangent-space Jacobians: MJX autodiff vs MuJoCo C finite differences (issue 3).
 
-Compile-heavy checks (MJX Jacobians of the contact models, the resting
-spider included) are marked slow.
+The MJX Jacobians of the contact models (the resting spider, the walking
+quadruped: the path ``auto`` takes on an accelerator) compile about a minute each
+on 2 cores; they run in the default suite on one or three states.
 """
 import pathlib
 
@@ -75,7 +76,6 @@ def test_arm_new_params_do_not_retrace(arm, arm_states, arm_mjx):
     assert fd.n_traces == 1
 
 
-@pytest.mark.slow
 def test_vmap_and_map_batches_agree(arm, arm_states, arm_mjx):
     assert arm_mjx.batch == "vmap"  # contact-free: vmap even on the CPU
     b = jacobians.make_jacobian_fn(arm, "mjx", batch="map")(arm_states, arm.params)
@@ -159,7 +159,6 @@ def test_contact_model_fd_jacobian_is_square(name, nv):
     assert np.isfinite(logdet)  # no spurious zero singular value from the quaternion
 
 
-@pytest.mark.slow  # 57 s of MJX compile on 2 cores (quiet); the monitor's CPU default is fd
 def test_resting_spider_mjx_equals_fd():
     """At |ω| = 0 exactly MJX's own quaternion autodiff is wrong; our step guards it
     (docs/design.md#free-joint-at-rest)."""
@@ -204,7 +203,6 @@ def test_fd_threads_give_the_same_jacobians():
         jacobians.make_jacobian_fn(quad, "fd", threads=0)
 
 
-@pytest.mark.slow
 def test_quadruped_mjx_equals_fd_while_walking():
     """Measured 2.4e-7 (worst of 3 states, 1.0–1.5 s into the trot)."""
     quad = systems.get("quadruped")

@@ -3,10 +3,10 @@
 Default (fast) tests share one simulator + monitor (manipulator) on a private
 ROS domain: invalid parameter updates, mixed batches, the optimizer refusing
 while it compiles, while the simulator is down and for invalid settings, and
-both restart orders (monitor, then simulator).  Nothing here waits for the
-optimizer's JIT compile (minutes under load); the tests that need a compiled
-optimisation (concurrent calls, non-finite rollouts, all-or-nothing apply)
-are marked slow and use a fake simulator node in the test process.
+both restart orders (monitor, then simulator).  The tests of an optimisation that
+runs (concurrent calls, non-finite rollouts, all-or-nothing apply) use a fake
+simulator node in the test process and the optimizer's CPU default, MuJoCo C
+(no JIT compile of the loss).
 """
 from __future__ import annotations
 
@@ -281,7 +281,7 @@ def test_simulator_crash_and_restart_while_monitor_runs(ros):
         assert opt.stop(signal.SIGTERM) == 0, opt.log()
 
 
-# --- slow: a compiled optimisation against a fake simulator ---------------------------------
+# --- an optimisation that runs, against a fake simulator -------------------------------------
 
 class FakeSimulator:
     """A node named ``fakesim`` in the test process with the manipulator's parameters.
@@ -326,23 +326,21 @@ def compiled():
         fake.probe.close()
 
 
-@pytest.mark.slow
 def test_optimize_twice_concurrently(compiled):
     fake, _ = compiled
     client = fake.probe.client(Trigger, "/optimizer/optimize")
     assert client.wait_for_service(timeout_sec=10.0)
-    first = client.call_async(Trigger.Request())
-    time.sleep(0.5)
-    ok, report = optimize_report(fake.probe, "optimizer")
-    assert not ok and report == {"status": "busy", "reason": "an optimisation is already running"}
-    fake.probe.wait_for(first.done, 300.0, "first optimize answer")
-    report = json.loads(first.result().message)
-    assert first.result().success and report["status"] == "applied", report
+    calls = [client.call_async(Trigger.Request()), client.call_async(Trigger.Request())]  # at once, no sleep
+    fake.probe.wait_for(lambda: all(c.done() for c in calls), 300.0, "both optimize answers")
+    answers = [(c.result().success, json.loads(c.result().message)) for c in calls]
+    busy = [a for a in answers if a[1]["status"] == "busy"]
+    assert busy == [(False, {"status": "busy", "reason": "an optimisation is already running"})], answers
+    ok, report = next(a for a in answers if a[1]["status"] != "busy")
+    assert ok and report["status"] == "applied", report
     assert {k: fake.values()[k] for k in GAINS} == report["params"]
     fake.probe.destroy(client)
 
 
-@pytest.mark.slow
 def test_optimize_applies_all_gains_or_none(compiled):
     """The gains go in one atomic request: a simulator refusing Kc keeps its old Kp and Kd too."""
     fake, _ = compiled
@@ -358,7 +356,6 @@ def test_optimize_applies_all_gains_or_none(compiled):
     assert fake.values() == before
 
 
-@pytest.mark.slow
 def test_optimize_non_finite_rollout_fails_and_applies_nothing(compiled):
     """m = 10 g with Kd = 199 N·m·s/rad: explicit Euler grows ~19× per 1 ms step, overflowing in 0.3 s."""
     fake, opt = compiled

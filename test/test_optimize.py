@@ -280,7 +280,7 @@ def arm():
 
 @pytest.mark.parametrize("mode", [
     "reverse",  # the arm's own gradient, the hand-written adjoint: 25-50 s of compile on 2 cores
-    pytest.param("forward", marks=pytest.mark.slow),  # 73-108 s of compile on 2 cores
+    "forward",  # 73-108 s of compile on 2 cores, shared with the other forward-mode tests of the session
 ])
 def test_arm_gradient_matches_central_differences(arm, mode):
     """d loss / d u (all 10 box-mapped parameters, 100 steps, two starts) vs central differences.
@@ -305,7 +305,6 @@ def test_arm_gradient_matches_central_differences(arm, mode):
             assert abs(g - fd) <= 1e-5 * max(abs(g), 1e-3), (key, j, g, fd)
 
 
-@pytest.mark.slow  # 110 s of MJX compile on 2 cores (quiet); the CPU default is MuJoCo C (test_optimize_mujoco.py)
 def test_arm_short_codesign_improves_and_stays_feasible(arm):
     result = opt.optimize(arm, iterations=3, learning_rate=0.1, horizon_steps=ARM_HORIZON,
                           n_starts=2, gradient="forward")
@@ -317,7 +316,6 @@ def test_arm_short_codesign_improves_and_stays_feasible(arm):
     assert set(result.optimized.params) == set(arm.params)
 
 
-@pytest.mark.slow
 def test_arm_reverse_mode_matches_forward_mode(arm):
     keys = tuple(sorted(arm.params))
     x0s = jnp.asarray(opt.initial_states(arm, 2, seed=0))
@@ -328,7 +326,6 @@ def test_arm_reverse_mode_matches_forward_mode(arm):
         np.testing.assert_allclose(grads[1][key], grads[0][key], rtol=1e-8)
 
 
-@pytest.mark.slow
 def test_quadruped_tiny_fd_descent():
     """One FD-gradient iteration on a 5-step quadruped rollout: finite, within bounds."""
     quad = systems.get("quadruped")

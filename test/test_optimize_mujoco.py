@@ -31,7 +31,6 @@ def _c_loss(system, horizon, x0s, **kw):
                                   min_log_modulus=opt.MIN_LOG_MODULUS, **kw)
 
 
-@pytest.mark.slow  # the MJX forward-mode gradient compiles for minutes on 2 cores
 def test_arm_loss_and_gradient_agree_with_mjx(arm):
     """At the nominal and a moved point: C loss = MJX loss to 1e-6 rel., FD gradient = MJX (forward-mode AD) to 1e-3 rel."""
     keys = tuple(sorted(arm.params))
@@ -221,14 +220,30 @@ def test_arm_short_codesign_on_c_improves(arm):
             assert np.all((np.asarray(value) > spec.lower) & (np.asarray(value) < spec.upper))
 
 
-def test_cli_on_c(tmp_path, capsys):
-    """``--backend mujoco`` end to end on the arm (quick: its C rollouts, also the full-horizon re-evaluation)."""
+def test_cli_on_c(arm, tmp_path, capsys):
+    """``--backend mujoco`` end to end on the arm (quick: its C rollouts, also the full-horizon re-evaluation),
+    with the user's ``--learning-rate``, ``--robustness-weight`` and ``--seed``, and the arm's figures."""
     rc = lyap_main(["optimize", "manipulator", "--iterations", "1", "--horizon-steps", "20", "--backend", "mujoco",
-                    "--threads", "2", "--out", str(tmp_path), "--json", "--no-figures"])
+                    "--threads", "2", "--out", str(tmp_path), "--json", "--learning-rate", "0.05",
+                    "--robustness-weight", "0.002", "--seed", "3", "--n-starts", "2"])
     assert rc == 0
     saved = json.loads((tmp_path / "results.json").read_text())
     assert json.loads(capsys.readouterr().out) == saved
     assert saved["settings"]["backend"] == "mujoco" and saved["settings"]["threads"] == 2
+    assert (saved["settings"]["learning_rate"], saved["settings"]["robustness_weight"], saved["settings"]["seed"]) \
+        == (0.05, 0.002, 3)
+    for ev in (saved["nominal"], saved["optimized"]):  # the weight given is the weight used
+        assert ev["loss"] == pytest.approx(ev["cost"] + 0.002 * ev["robustness"], rel=1e-9)
+    # the seed draws the second start: the same seed gives the same nominal loss, another seed another
+    again = opt.optimize(arm, iterations=0, learning_rate=0.05, horizon_steps=20, n_starts=2, seed=3,
+                         backend="mujoco", threads=2, robustness_weight=0.002)
+    other = opt.optimize(arm, iterations=0, learning_rate=0.05, horizon_steps=20, n_starts=2, seed=4,
+                         backend="mujoco", threads=2, robustness_weight=0.002)
+    assert again.nominal.loss == pytest.approx(saved["nominal"]["loss"], rel=1e-12)
+    assert other.nominal.loss != pytest.approx(saved["nominal"]["loss"], rel=1e-6)
+    for name in ("cost.png", "state_space.png", "cartesian.png"):  # optimize_figures.arm_figures ran
+        png = (tmp_path / name).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, name
     assert saved["settings"]["gradient_differences"] == "central"
     assert saved["settings"]["fd_step"] == mujoco_loss.EXACT_FD_STEP  # the arm's gradient is autodiff on MJX
     assert len(saved["history"]) == 2 and np.isfinite(saved["optimized"]["loss"])
@@ -240,9 +255,12 @@ def test_cli_takes_the_quadrupeds_gradient_defaults(tmp_path, capsys):
     """Without flags the quadruped's gradient is its task's (forward differences, h = 0.1): the same first
     gradient as asking for them explicitly, and the settings record them."""
     rc = lyap_main(["optimize", "quadruped", "--iterations", "0", "--horizon-steps", "5", "--backend", "mujoco",
-                    "--threads", "2", "--out", str(tmp_path), "--json", "--no-figures"])
+                    "--threads", "2", "--out", str(tmp_path), "--json"])
     assert rc == 0
     saved = json.loads(capsys.readouterr().out)
+    for name in ("cost.png", "gait.png"):  # optimize_figures.gait_figure ran (MuJoCo C, the default horizon)
+        png = (tmp_path / name).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, name
     assert (saved["settings"]["gradient_differences"], saved["settings"]["fd_step"]) == ("forward", 0.1)
     quad = systems.get("quadruped")
     explicit = opt.optimize(quad, iterations=0, learning_rate=0.03, horizon_steps=5, backend="mujoco", threads=2,

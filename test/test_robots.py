@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+import independent_fd as ref
 import lyap_monitor  # noqa: F401  (float64)
 from lyap_monitor import lyapunov, systems
 from lyap_monitor.systems import manipulator, mjx_robot
@@ -117,15 +118,14 @@ def test_arm_step_with_mapped_model_equals_compiled_c_model(arm, arm_rollout):
     np.testing.assert_allclose(np.asarray(x_mjx), x_c, rtol=0, atol=1e-11)
 
 
-@pytest.mark.slow
 def test_arm_nominal_robustness_sum_is_negative(arm):
-    """Fused MJX QR over the nominal 2 s: L_λ = -21.24 1/s (the FD backend's value, test_jacobians.py)."""
+    """Fused MJX QR over the nominal 2 s: L_λ = -21.24 1/s, the independent reference (test/independent_fd.py)."""
     res = lyapunov.lyapunov_spectrum(arm.step, arm.x0, arm.default_steps, dt=arm.dt,
                                      params=_jparams(arm.params), retract=arm.retract,
                                      difference=arm.difference)
     assert res.n_dropped == 0
     assert res.sum < -5.0
-    assert res.sum == pytest.approx(-21.24, abs=0.05)
+    assert res.sum == pytest.approx(ref.manipulator_robustness(), rel=1e-4)  # autodiff vs centred FD
 
 
 def _log_volume_loss(arm, n_steps):
@@ -295,7 +295,6 @@ def test_spider_damping_corner_is_more_robust():
     assert sums[5.0, 6.0] < sums[150.0, 0.2] < 0
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["spider", "quadruped"])
 def test_contact_robot_mjx_step_equals_c_twin(name):
     """One MJX step equals one C step from the same state, along 3 s of the C trajectory.
