@@ -1,6 +1,7 @@
 """Independent references for the plain systems, written with scipy and numpy only (no ``lyap_monitor`` code).
 
-Van der Pol: on the limit cycle of a planar autonomous flow one exponent is 0 and the other is the cycle's
+Van der Pol: `euler_vanderpol_qr` is the package's explicit-Euler map rewritten in numpy with its analytic
+Jacobian and a plain QR loop; on the limit cycle of a planar autonomous flow one exponent is 0 and the other is the cycle's
 mean divergence, λ₂ = (1/T)∮ μ(1 − q²) dt (Liouville: the two sum to the mean divergence).  The cycle is
 found by integrating the ODE with a tight-tolerance Runge–Kutta (DOP853) past its transient; the period
 is the time between two upward zero crossings of q.
@@ -29,3 +30,16 @@ def vanderpol_cycle_exponents(mu: float, transient_s: float = 30.0) -> tuple[flo
     n_periods = len(times) - 1
     mean_divergence = (states[-1][2] - states[0][2]) / (t1 - t0)
     return 0.0, float(mean_divergence), float((t1 - t0) / n_periods)
+
+
+def euler_vanderpol_qr(mu: float, dt: float, n: int, transient: int = 0) -> np.ndarray:
+    """Exponents [1/s], descending, of the explicit-Euler Van der Pol map (q, v) -> (q + dt v,
+    v + dt(μ(1 − q²)v − q)) from (1, 0): QR over ``n`` steps after ``transient`` (the basis carried through)."""
+    q, v, basis, logs = 1.0, 0.0, np.eye(2), np.zeros(2)
+    for i in range(transient + n):
+        jac = np.array([[1.0, dt], [dt * (-2.0 * mu * q * v - 1.0), 1.0 + dt * mu * (1.0 - q * q)]])
+        basis, r = np.linalg.qr(jac @ basis)
+        if i >= transient:
+            logs += np.log(np.abs(np.diag(r)))
+        q, v = q + dt * v, v + dt * (mu * (1.0 - q * q) * v - q)
+    return np.sort(logs)[::-1] / (n * dt)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import independent_fd as ref
+import independent_flows
 
 from lyap_monitor.cli import main
 
@@ -43,15 +44,16 @@ def test_the_command_keeps_its_compiled_programs_in_the_cache_directory(tmp_path
     assert third["exponents"] == first["exponents"] and "warning: no compilation cache" in err
 
 
-def test_analyze_manipulator_fd_json_subprocess():
+def test_analyze_manipulator_default_backend_json_subprocess():
     """The real entry point; the nominal arm's L_λ over 2 s is the independent reference's -21.24 1/s
     (test/independent_fd.py), with a standard error that is a small fraction of it."""
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
-    proc = subprocess.run(LYAP + ["analyze", "manipulator", "--backend", "fd", "--json"],
+    proc = subprocess.run(LYAP + ["analyze", "manipulator", "--json"],  # a robot's default backend: fd
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["steps"] == 2000 and out["dt"] == pytest.approx(1e-3) and out["tangent_dim"] == 4
+    assert out["backend"] == "fd" and out["steps"] == 2000 and out["dt"] == pytest.approx(1e-3)
+    assert out["tangent_dim"] == 4
     assert out["sum"] == pytest.approx(ref.manipulator_robustness(), rel=1e-6)
     assert sum(out["exponents"]) == pytest.approx(out["sum"], rel=1e-12)
     assert out["exponents"] == sorted(out["exponents"], reverse=True)
@@ -67,8 +69,11 @@ def test_analyze_vanderpol_mjx_text(capsys):
     code, out, err = _run_main(capsys, ["analyze", "vanderpol", "--steps", "20000", "--transient", "2000"])
     assert code == 0, err
     assert "robustness L_lambda" in out and "1/s" in out
-    line = [ln for ln in out.splitlines() if ln.strip().startswith("1 ")][0]
-    assert abs(float(line.split()[1])) < 0.1
+    rows = {ln.split()[0]: float(ln.split()[1]) for ln in out.splitlines() if ln.strip()[:2] in ("1 ", "2 ")}
+    # the same 18 s by the numpy rewrite of the Euler map (printed to 1e-6 1/s); λ1 near 0 on the cycle
+    expected = independent_flows.euler_vanderpol_qr(2.0, 1e-3, 18000, transient=2000)
+    assert [rows["1"], rows["2"]] == pytest.approx(expected.tolist(), abs=2e-6)
+    assert abs(rows["1"]) < 0.1 and rows["2"] < -2.0
 
 
 @pytest.mark.parametrize("argv, needle", [

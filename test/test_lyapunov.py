@@ -75,17 +75,6 @@ def test_linear_map_gives_log_eigenvalue_moduli(seed, d):
     assert abs(res.sum_per_step - np.log(np.abs(eig)).sum()) < 1e-10
 
 
-def _euler_vanderpol_qr(mu: float, dt: float, n: int) -> np.ndarray:
-    """Exponents [1/s] of the explicit-Euler Van der Pol map from (1, 0): numpy, analytic Jacobian, QR."""
-    q, v, basis, logs = 1.0, 0.0, np.eye(2), np.zeros(2)
-    for _ in range(n):
-        jac = np.array([[1.0, dt], [dt * (-2.0 * mu * q * v - 1.0), 1.0 + dt * mu * (1.0 - q * q)]])
-        basis, r = np.linalg.qr(jac @ basis)
-        logs += np.log(np.abs(np.diag(r)))
-        q, v = q + dt * v, v + dt * (mu * (1.0 - q * q) * v - q)
-    return np.sort(logs)[::-1] / (n * dt)
-
-
 def test_vanderpol_zero_exponent_and_sums_agree():
     """Against two references written here: the same Euler map by numpy QR (to 1e-6 1/s), and the
     continuous limit cycle (scipy DOP853: λ = (0, mean divergence) = (0, −2.383) 1/s) to 0.03 1/s, the
@@ -97,7 +86,7 @@ def test_vanderpol_zero_exponent_and_sums_agree():
     _, jacs = lyapunov._jacobians_parallel(s.step, dict(s.params), jnp.asarray(s.x0), s.default_steps,
                                            None, None)
     logdet_sum, dropped = lyapunov.log_det_sum(jacs, s.dt)
-    np.testing.assert_allclose(qr.exponents, _euler_vanderpol_qr(2.0, s.dt, s.default_steps), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(qr.exponents, independent_flows.euler_vanderpol_qr(2.0, s.dt, s.default_steps), rtol=0, atol=1e-6)
     flow = independent_flows.vanderpol_cycle_exponents(2.0)
     assert abs(qr.exponents[0] - flow[0]) < 0.02
     assert abs(qr.exponents[1] - flow[1]) < 0.03

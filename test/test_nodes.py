@@ -404,31 +404,32 @@ def test_perturb_blow_up_and_reset(ros):
     probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
 
 
-def test_quadruped_floating_base_over_dds():
-    """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor."""
+@pytest.mark.parametrize("robot, dim, base", [("quadruped", 28, "base"), ("spider", 44, "torso")])
+def test_floating_base_over_dds(robot, dim, base):
+    """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor (both contact robots)."""
     private_domain()
-    procs = [NodeProcess("simulator", params=dict(robot="quadruped", backend="mujoco")),
-             NodeProcess("monitor", params=dict(robot="quadruped", backend="fd", fd_differences="forward", fd_threads=2,
+    procs = [NodeProcess("simulator", params=dict(robot=robot, backend="mujoco")),
+             NodeProcess("monitor", params=dict(robot=robot, backend="fd", fd_differences="forward", fd_threads=2,
                                                 window=200, hop=50, transient=50))]
     probe = Probe()
     spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
     try:
-        print(f"\nquadruped start-up [s]: {wait_all_ready(dict(zip(('sim', 'mon'), procs)), STARTUP_TIMEOUT)}")
-        probe.wait_for(lambda: len(spectra) >= 3, 60.0, "quadruped spectrum")
-        assert spectra[-1].layout.dim[0].size == 28 and len(spectra[-1].data) == 28
+        print(f"\n{robot} start-up [s]: {wait_all_ready(dict(zip(('sim', 'mon'), procs)), STARTUP_TIMEOUT)}")
+        probe.wait_for(lambda: len(spectra) >= 3, 120.0, f"{robot} spectrum")
+        assert spectra[-1].layout.dim[0].size == dim and len(spectra[-1].data) == dim
         assert np.all(np.isfinite(spectra[-1].data))
         odom = probe.sample(Odometry, "/odom", 5, 10.0, qos_profile_sensor_data)
-        assert odom[-1].child_frame_id == "base" and odom[-1].header.frame_id == "odom"
+        assert odom[-1].child_frame_id == base and odom[-1].header.frame_id == "odom"
         def status():
-            found = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: quadruped"]
+            found = [s for m in list(diagnostics) for s in m.status if s.name == f"lyap_monitor: {robot}"]
             return found[-1] if found else None
         probe.wait_for(lambda: status() is not None and int(values_of(status())["windows_computed"]) >= 3,
-                       10.0, "quadruped diagnostics")
+                       10.0, f"{robot} diagnostics")
         vals = values_of(status())
         for reason in ("names", "length", "non_finite", "quaternion"):
             assert int(vals[f"rejected_{reason}"]) == 0, vals
-        print(f"quadruped window spectrum [1/s]: {np.round(spectra[-1].data, 3).tolist()}; {status().message}")
+        print(f"{robot} window spectrum [1/s]: {np.round(spectra[-1].data, 3).tolist()}; {status().message}")
     finally:
         probe.close()
         assert [p.stop() for p in procs] == [0, 0]
