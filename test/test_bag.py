@@ -8,11 +8,14 @@ import subprocess
 import sys
 import time
 
+import mujoco
 import numpy as np
 import pytest
 
+import independent_fd as ref
+
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import bag, jacobians, lyapunov, message_fields, systems
+from lyap_monitor import bag, jacobians, message_fields, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.cli import main
 
@@ -54,12 +57,15 @@ def test_bag_spectrum_matches_batch_estimator(tmp_path, run_states, storage):
     csv = (out / "spectrum.csv").read_text().splitlines()
     assert len(csv) == n_windows + 1 and csv[0].startswith("stamp_s,generation,n_window,robustness_per_s")
     assert float(csv[-1].split(",")[0]) == pytest.approx((N - 1) * SYSTEM.dt, abs=1e-9)
-    # independent references: batch QR over all used states; log|det| identity for the last window
-    jac = jacobians.make_jacobian_fn(SYSTEM, "fd")(run_states[TRANSIENT:], SYSTEM.params).jacobians
-    batch = lyapunov.spectrum_from_jacobians(jac, SYSTEM.dt, method="qr")
-    np.testing.assert_allclose(result["final_cumulative"], np.sort(batch.exponents)[::-1], rtol=1e-9, atol=1e-9)
-    last_sum = lyapunov.log_det_sum(jac[-WINDOW:], SYSTEM.dt)[0]
-    assert result["final_robustness"] == pytest.approx(last_sum, rel=1e-9, abs=1e-9)
+    # independent references (test/independent_fd.py: mj_step, the arm's law rewritten, centred FD, numpy QR):
+    # the cumulative spectrum over all used states, and the last window's L_λ (log|det| identity)
+    model = mujoco.MjModel.from_xml_path(str(ref.MANIPULATOR_XML))
+    ctrl_fn = ref.manipulator_ctrl_fn(model)
+    jac = ref.jacobians(model, [(x[:2], x[2:], np.zeros(0)) for x in run_states[TRANSIENT:]], ctrl_fn, 1)
+    cumulative, _ = ref.qr_spectrum(jac, SYSTEM.dt)
+    np.testing.assert_allclose(result["final_cumulative"], cumulative, rtol=1e-6, atol=1e-6)
+    _, last_window = ref.qr_spectrum(jac[-WINDOW:], SYSTEM.dt)
+    assert result["final_robustness"] == pytest.approx(last_window, rel=1e-6)
     assert result["robustness"][-1] < 0  # the default PD-controlled arm is contracting
 
 
@@ -217,22 +223,36 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("storage", ["sqlite3"])
-def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage):
-    """simulator -> recorder process (raw CDR into rosbags' Writer) -> ``lyap bag``: no sample rejected."""
-    from ros_harness import NodeProcess, private_domain
+@pytest.mark.parametrize("storage, reliable", [("sqlite3", True), ("mcap", False)])
+def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage, reliable):
+    """simulator -> recorder process (raw CDR into rosbags' Writer) -> ``lyap bag``: no sample rejected;
+    the recorder subscribes with the reliability its ``reliable`` parameter asks for."""
+    from rclpy.qos import ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+
+    from ros_harness import NodeProcess, Probe, private_domain
     private_domain()
     out = tmp_path / "rec"
     recorder = NodeProcess("recorder", params=dict(path=str(out), storage=storage, topics=["/joint_states"],
-                                                   monitor_outputs=False))
+                                                   monitor_outputs=False, reliable=reliable))
+    probe = Probe()
     simulator = None
     try:
         recorder.wait_for_log("ready", 60.0)
+        def subscribers():
+            return [i for i in probe.node.get_subscriptions_info_by_topic("/joint_states") if i.node_name == "recorder"]
+        probe.wait_for(subscribers, 20.0, "the recorder's subscription discovered")
+        assert [i.qos_profile.reliability for i in subscribers()] == [
+            ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT], subscribers()
+        latest = []
+        probe.subscribe(JointState, "/joint_states", lambda m: latest.append(m.header.stamp.sec), qos_profile_sensor_data)
         simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
         simulator.wait_for_log("ready", 120.0)
-        time.sleep(5.0)  # ≥ 1000 steps even when a loaded machine runs the 1 kHz simulator at a third of real time
+        # ≥ 1000 steps, however slowly a loaded machine runs the 1 kHz simulator: wait for a stamp of 2 s
+        probe.wait_for(lambda: latest and latest[-1] >= 2, 120.0, "2 s of simulation time")
         assert simulator.stop() == 0
     finally:
+        probe.close()
         if simulator is not None:
             simulator.stop()
         assert recorder.stop() == 0, recorder.log()

@@ -44,22 +44,24 @@ def test_the_command_keeps_its_compiled_programs_in_the_cache_directory(tmp_path
     assert third["exponents"] == first["exponents"] and "warning: no compilation cache" in err
 
 
-def test_analyze_manipulator_default_backend_json_subprocess():
-    """The real entry point; the nominal arm's L_λ over 2 s is the independent reference's -21.24 1/s
-    (test/independent_fd.py), with a standard error that is a small fraction of it."""
+@pytest.mark.parametrize("flags, backend, rel", [([], "mjx", 1e-5), (["--backend", "fd"], "fd", 1e-6)])
+def test_analyze_manipulator_json_subprocess(flags, backend, rel):
+    """The real entry point, with a built-in robot's default backend (MJX autodiff) and with ``fd``: the
+    nominal arm's L_λ over 2 s and its batch-means error bar are the independent reference's
+    (test/independent_fd.py, centred FD: -21.24 1/s)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
-    proc = subprocess.run(LYAP + ["analyze", "manipulator", "--json"],  # a robot's default backend: fd
+    proc = subprocess.run(LYAP + ["analyze", "manipulator", *flags, "--json"],
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["backend"] == "fd" and out["steps"] == 2000 and out["dt"] == pytest.approx(1e-3)
+    assert out["backend"] == backend and out["steps"] == 2000 and out["dt"] == pytest.approx(1e-3)
     assert out["tangent_dim"] == 4
-    assert out["sum"] == pytest.approx(ref.manipulator_robustness(), rel=1e-6)
+    assert out["sum"] == pytest.approx(ref.manipulator_robustness(), rel=rel)
     assert sum(out["exponents"]) == pytest.approx(out["sum"], rel=1e-12)
     assert out["exponents"] == sorted(out["exponents"], reverse=True)
     # the batch-means error bar of the sum: 10 blocks of 200 steps of the reference's log|det| per step
     blocks = [b.mean() for b in np.array_split(ref.manipulator_logdets(), 10)]
-    assert out["sum_stderr"] == pytest.approx(np.std(blocks, ddof=1) / np.sqrt(10) / 1e-3, rel=1e-4)
+    assert out["sum_stderr"] == pytest.approx(np.std(blocks, ddof=1) / np.sqrt(10) / 1e-3, rel=1e-3)
     assert out["n_dropped"] == 0
     assert set(out["wall_s"]) == {"rollout", "jacobians", "total"}
 
