@@ -463,6 +463,7 @@ def test_domain_claims_are_exclusive_across_processes():
     assert proc.returncode == 0, proc.stderr
     other_holds, other_claim = proc.stdout.split()
     assert other_holds == "False" and int(other_claim) != held and int(other_claim) in domain.DOMAINS
+    assert domain.claim(seed=1) != held  # a second claim of this process is a new domain too
 
 
 def test_demo_domain_is_the_flag_else_the_exported_id_else_a_claimed_private_one(monkeypatch):

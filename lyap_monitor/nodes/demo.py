@@ -6,9 +6,10 @@
 Starts the ``simulator`` and ``monitor`` executables of this environment as
 separate process groups on ``--domain``, else on an exported ``ROS_DOMAIN_ID``,
 else on a private domain claimed with `lyap_monitor.nodes.domain`'s lock
-(localhost discovery unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is exported).  Once the monitor's window is full it does to the robot what a user
-would, through the simulator's services only (``~/perturb``,
-``~/set_parameters``, ``~/get_parameters``, ``~/list_parameters``), and shows
+(localhost discovery unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is exported).
+Once the monitor's window is full it does to the robot what a user would,
+through the simulator's services only (``~/perturb``, ``~/set_parameters``,
+``~/get_parameters``, ``~/list_parameters``), and shows
 what the monitor makes of it (`Story.plan`): baseline, push, damping doubled,
 damping removed, an invalid (NaN) gain refused, nominal gains back.
 
@@ -75,7 +76,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-story", action="store_true",
                         help="do nothing to the robot: print every window, no CSV or picture")
     parser.add_argument("--out", default="demo_out", help="directory for demo.csv and demo.png")
-    parser.add_argument("--domain", type=int, default=None, help="ROS_DOMAIN_ID (default: an exported ROS_DOMAIN_ID, else a free one in 1-101)")
+    parser.add_argument("--domain", type=int, default=None,
+                        help="ROS_DOMAIN_ID (default: an exported ROS_DOMAIN_ID, else a free one in 1-101)")
     parser.add_argument("--startup-timeout", type=float, default=600.0,
                         help="seconds to wait for the first full window (JIT compile included)")
     args = parser.parse_args(argv)

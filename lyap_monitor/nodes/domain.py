@@ -34,13 +34,14 @@ def hold(domain: int) -> bool:
 
 
 def claim(seed: int | None = None) -> int:
-    """Claim a domain in 1–101 that no other process holds, in a random order (``seed`` fixes it).
+    """Claim a new domain in 1–101, held by no process (this one included: each claim is a fresh domain, so
+    processes left over from an earlier claim cannot cross-talk), in a random order (``seed`` fixes it).
 
     Raises RuntimeError if every domain is held.
     """
     rng = random.Random(seed if seed is not None else os.getpid() * 1000 + time.time_ns() % 1000)
     for domain in rng.sample(DOMAINS, len(DOMAINS)):
-        if hold(domain):
+        if domain not in _held and hold(domain):
             return domain
     raise RuntimeError(f"every ROS domain {DOMAINS.start}-{DOMAINS.stop - 1} is claimed by another process")
 
