@@ -69,6 +69,21 @@ def test_bag_spectrum_matches_batch_estimator(tmp_path, run_states, storage):
     assert result["robustness"][-1] < 0  # the default PD-controlled arm is contracting
 
 
+def test_bag_reads_the_joint_states_topic_it_is_given_and_can_skip_the_figure(tmp_path, run_states, capsys):
+    """``--joint-states`` names the recording's topic (the default /joint_states is then a one-line error
+    naming the topics there); ``--no-figure`` writes the CSV and JSON only, with the same numbers."""
+    bag.write_bag(tmp_path / "run", records(run_states, topic="/arm/joint_states"))
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--out", str(tmp_path / "default")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no topic /joint_states (topics: ['/arm/joint_states'])" in err
+    out = tmp_path / "out"
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--joint-states", "/arm/joint_states", "--no-figure",
+                 "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["spectrum.csv", "spectrum.json"]
+    result = json.loads((out / "spectrum.json").read_text())
+    assert result["windows"] == (N - TRANSIENT) // HOP and result["counters"]["accepted"] == N - TRANSIENT
+
+
 def test_bag_counts_and_skips_bad_samples_like_the_monitor(tmp_path, run_states):
     names = list(LAYOUT.joint_names)
     faults = {150: [(names, [math.nan, 0.0], [0.0, 0.0])],   # non-finite

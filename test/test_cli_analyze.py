@@ -130,3 +130,54 @@ def test_figure_spider_gains_small_grid_orders_damping(capsys, tmp_path):
 def test_figure_usage_errors(capsys, tmp_path):
     code, _, err = _run_main(capsys, ["figure", "spider-gains", "--out", str(tmp_path), "--grid", "1"])
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--grid" in err
+
+
+DOUBLE_PENDULUM_XML = """
+<mujoco><option timestep="0.001" gravity="0 0 -9.81" integrator="Euler"/>
+  <worldbody><body><joint name="shoulder" type="hinge" axis="0 1 0" damping="0.05"/>
+      <geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02" mass="1"/>
+      <body pos="0 0 -0.5"><joint name="elbow" type="hinge" axis="0 1 0" damping="0.05"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02" mass="1"/></body></body></worldbody>
+  <actuator><motor joint="shoulder"/><motor joint="elbow"/></actuator>
+  <keyframe><key name="home" qpos="0 0"/><key name="up" qpos="2.5 1.0"/></keyframe>
+</mujoco>
+"""
+
+
+def test_analyze_model_starts_at_the_keyframe_asked_for(capsys, tmp_path):
+    """``--keyframe``: the rollout of a user's model starts there (default ``home``); L_λ against the
+    independent reference (test/independent_fd.py) from each keyframe; an unknown one is one error line."""
+    import mujoco
+    path = tmp_path / "pendulum.xml"
+    path.write_text(DOUBLE_PENDULUM_XML)
+    model = mujoco.MjModel.from_xml_path(str(path))
+    sums = {}
+    for keyframe, q0 in (("home", [0.0, 0.0]), ("up", [2.5, 1.0])):
+        flags = ["--keyframe", keyframe] if keyframe == "up" else []  # home: the default
+        code, out, err = _run_main(capsys, ["analyze", "--model", str(path), *flags, "--steps", "300",
+                                            "--transient", "0", "--json"])
+        assert code == 0, err
+        sums[keyframe] = json.loads(out.strip().splitlines()[-1])["sum"]
+        passive = lambda q, v, i: np.zeros(2)  # noqa: E731  (the model's own motors, ctrl 0)
+        states = ref.rollout(model, q0, [0.0, 0.0], np.zeros(0), passive, 1, 300)
+        expected = np.mean([np.linalg.slogdet(j)[1] for j in ref.jacobians(model, states, passive, 1)])
+        assert sums[keyframe] == pytest.approx(expected / model.opt.timestep, rel=1e-6), keyframe
+    assert sums["up"] != pytest.approx(sums["home"], rel=1e-2)
+    code, _, err = _run_main(capsys, ["analyze", "--model", str(path), "--keyframe", "sideways"])
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "no keyframe 'sideways'" in err, err
+
+
+def test_analyze_initial_states_spread_and_seed(capsys):
+    """``--spread`` 0 starts every state at x0 (identical sums); a seed fixes the draw, another seed draws others."""
+    def sums(*flags):
+        code, out, err = _run_main(capsys, ["analyze", "vanderpol", "--initial-states", "3", "--steps", "2000",
+                                            "--transient", "0", *flags, "--json"])
+        assert code == 0, err
+        doc = json.loads(out.strip().splitlines()[-1])
+        return doc["sums"], doc
+    at_x0, doc = sums("--spread", "0")
+    assert doc["spread"] == 0 and at_x0 == pytest.approx([at_x0[0]] * 3, rel=0, abs=1e-12)
+    first, doc = sums("--spread", "0.5", "--seed", "1")
+    assert doc["seed"] == 1 and len(set(first)) == 3
+    assert sums("--spread", "0.5", "--seed", "1")[0] == first
+    assert sums("--spread", "0.5", "--seed", "2")[0] != pytest.approx(first, rel=1e-6)
