@@ -117,19 +117,21 @@ def manipulator_ctrl_fn(model, kp=(20.0, 20.0), kd=(5.0, 5.0), kc=(1.0, 1.0), ta
 MANIPULATOR_XML = pathlib.Path(__file__).resolve().parents[1] / "lyap_monitor" / "systems" / "assets" / "manipulator.xml"
 
 
-@functools.lru_cache(maxsize=4)
-def manipulator_logdets(xml_path=MANIPULATOR_XML, n_steps: int = 2000) -> np.ndarray:
+@functools.lru_cache(maxsize=8)
+def manipulator_logdets(xml_path=MANIPULATOR_XML, n_steps: int = 2000, start=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
     """log|det| (n_steps,) [per step] of the nominal arm's centred-FD Jacobians at the first ``n_steps``
-    states of its rollout from rest at q = 0 (the arm's x0)."""
+    states of its rollout from ``start`` = (q1, q2, q̇1, q̇2) [rad, rad/s] (default the arm's x0: rest at 0)."""
     model = mujoco.MjModel.from_xml_path(str(xml_path))
     ctrl_fn = manipulator_ctrl_fn(model)
-    states = rollout(model, np.zeros(2), np.zeros(2), np.zeros(0), ctrl_fn, 1, n_steps)
+    start = np.asarray(start, float)
+    states = rollout(model, start[:2], start[2:], np.zeros(0), ctrl_fn, 1, n_steps)
     logdets = np.array([np.linalg.slogdet(j)[1] for j in jacobians(model, states, ctrl_fn, 1)])
     logdets.flags.writeable = False
     return logdets
 
 
-def manipulator_robustness(xml_path=MANIPULATOR_XML, n_steps: int = 2000) -> float:
-    """L_λ [1/s] of the nominal arm over ``n_steps`` periods of 1 ms: the mean of `manipulator_logdets` per second."""
+def manipulator_robustness(xml_path=MANIPULATOR_XML, n_steps: int = 2000, start=(0.0, 0.0, 0.0, 0.0)) -> float:
+    """L_λ [1/s] of the nominal arm over ``n_steps`` periods of 1 ms from ``start``: the mean of
+    `manipulator_logdets` per second."""
     model = mujoco.MjModel.from_xml_path(str(xml_path))
-    return float(np.mean(manipulator_logdets(xml_path, n_steps)) / model.opt.timestep)
+    return float(np.mean(manipulator_logdets(xml_path, n_steps, tuple(start))) / model.opt.timestep)

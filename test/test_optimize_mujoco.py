@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import independent_fd as ref
 import lyap_monitor  # noqa: F401  (float64, XLA flags)
 from lyap_monitor import mujoco_loss
 from lyap_monitor import optimize as opt
@@ -248,7 +249,11 @@ def test_cli_on_c(arm, tmp_path, capsys):
     assert saved["settings"]["fd_step"] == mujoco_loss.EXACT_FD_STEP  # the arm's gradient is autodiff on MJX
     assert len(saved["history"]) == 2 and np.isfinite(saved["optimized"]["loss"])
     assert saved["full_horizon"]["horizon_steps"] == 2000
-    assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(-21.24, abs=0.01)  # docs/optimize/README.md
+    # the full horizon's nominal L_λ: the mean over the two starts (x0 and the one seed 3 draws) of the
+    # independent reference (test/independent_fd.py) from each
+    starts = opt.initial_states(arm, 2, seed=3)
+    expected = np.mean([ref.manipulator_robustness(start=tuple(float(v) for v in x)) for x in starts])
+    assert saved["full_horizon"]["nominal"]["robustness"] == pytest.approx(expected, rel=1e-6)
 
 
 def test_cli_takes_the_quadrupeds_gradient_defaults(tmp_path, capsys):
