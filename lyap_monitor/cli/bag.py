@@ -18,18 +18,17 @@ model does not explain the data).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, message_fields, settings, systems
+from lyap_monitor import settings, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
+from lyap_monitor.cli.common import (add_model_arguments, load_params, print_json, progress, system_from_args,
+                                     to_jsonable)
 from lyap_monitor.monitor_settings import MonitorSettings
-from lyap_monitor.cli import UsageError
-from lyap_monitor import residual
-from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
 
 # A window estimate varying by less than this fraction of its magnitude (or this many 1/s near 0) is drawn
 # flat: far above float64 rounding of a window's mean of log|det| terms, far below any change of the
@@ -40,9 +39,9 @@ FLAT_ABSOLUTE = 1e-9
 
 def add_parser(sub) -> None:
     p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
-    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {systems.robot_names()}")
+    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {', '.join(systems.robot_names())} (or give --model)")
     add_model_arguments(p)
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
@@ -54,8 +53,9 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def table(result: bag.Analysis) -> str:
-    """CSV text: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+def table(result) -> str:
+    """CSV text of a `bag.Analysis`: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+    from lyap_monitor import message_fields
     d = result.exponents.shape[1]
     lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s", "model_residual",
                        *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
@@ -87,11 +87,13 @@ def flat_limits(values, relative: float = FLAT_RELATIVE, absolute: float = FLAT_
     return middle - floor, middle + floor
 
 
-def draw(result: bag.Analysis, title: str):
+def draw(result, title: str):
     """The figure of ``spectrum.png``: window λ_j and L_λ over the stamps (a matplotlib Figure)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from lyap_monitor import message_fields
     t = message_fields.ns_to_seconds(result.stamps_ns)
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5), layout="constrained")
     d = result.exponents.shape[1]
@@ -121,7 +123,7 @@ def draw(result: bag.Analysis, title: str):
     return fig
 
 
-def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
+def plot(result, path: pathlib.Path, title: str) -> None:
     """Write `draw`'s figure to ``path`` (PNG)."""
     import matplotlib.pyplot as plt
     fig = draw(result, title)
@@ -130,6 +132,7 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
 
 
 def run(args) -> int:
+    from lyap_monitor import bag, residual
     if (args.robot is None) == (args.model is None) or (args.model is None and args.controller is not None):
         raise UsageError("give either --robot NAME or --model FILE [--controller SPEC.yaml]")
     system = system_from_args(args) if args.model is not None else systems.get(args.robot)
@@ -137,8 +140,10 @@ def run(args) -> int:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     monitor = settings.from_arguments(MonitorSettings, args)  # a ParameterError is a UserError: one line
     theta = load_params(system, args.params)
-    result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
-                         joint_topic=args.joint_states, odom_topic=args.odom)
+    total = bag.message_count(args.recording, [args.joint_states, args.odom])
+    with progress("bag", total, "messages", "reading") as bar:
+        result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
+                             joint_topic=args.joint_states, odom_topic=args.odom, progress=bar.update)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))
