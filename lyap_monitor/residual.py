@@ -120,10 +120,11 @@ class Residuals:
     def update(self, generation: int, states: np.ndarray, stamps_ns: np.ndarray) -> float:
         """Add a block ``(hop, state_dim)`` with its stamps [ns]; the window's median ratio (NaN if none).
 
-        A new generation (the stream restarted) starts an empty window.
+        A new generation (the stream restarted; stamps may start again) starts
+        an empty window, judged by the current θ alone.
         """
         if generation != self._generation:
-            self._generation, self._last, self._appended = generation, None, 0
+            self._generation, self._last, self._appended, self._previous = generation, None, 0, None
             self._ratios.clear()
             self._recent.clear()
         xs, stamps = np.asarray(states, dtype=np.float64), np.asarray(stamps_ns, dtype=np.int64)
