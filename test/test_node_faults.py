@@ -311,6 +311,12 @@ class FakeSimulator:
     def values(self) -> dict:
         return {k: list(self.probe.node.get_parameter(k).value) for k in THETA}
 
+    def nominal(self) -> None:
+        """θ back to the manipulator's nominal values: where a call's iterates all improve cost and L_lambda
+        (docs/bench_optimize_node.md); from an earlier call's result the next may find nothing to apply."""
+        self.probe.node.set_parameters([Parameter(k, value=[float(v) for v in SYSTEM.params[k]]) for k in THETA])
+        self.batches = []
+
 
 @pytest.fixture(scope="module")
 def compiled():
@@ -329,6 +335,7 @@ def compiled():
 
 def test_optimize_twice_concurrently(compiled):
     fake, _ = compiled
+    fake.nominal()
     client = fake.probe.client(Trigger, "/optimizer/optimize")
     assert client.wait_for_service(timeout_sec=10.0)
     calls = [client.call_async(Trigger.Request()), client.call_async(Trigger.Request())]  # at once, no sleep
@@ -345,6 +352,7 @@ def test_optimize_twice_concurrently(compiled):
 def test_optimize_applies_all_gains_or_none(compiled):
     """The gains go in one atomic request: a simulator refusing Kc keeps its old Kp and Kd too."""
     fake, _ = compiled
+    fake.nominal()
     before = fake.values()
     fake.refuse, fake.batches = "Kc", []
     try:
