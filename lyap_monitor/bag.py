@@ -2,11 +2,12 @@
 
 `analyze` reads ``sensor_msgs/JointState`` (and, for a floating base,
 ``nav_msgs/Odometry``) from a recording with the ``rosbags`` library, in the
-order they were logged, feeds their fields into the same
-`lyap_monitor.samples.SampleStream` the live monitor uses (same rejections,
-restarts and counters), and advances every completed block through the same
-estimator step (`lyap_monitor.samples.feed`: the robot's Jacobian
-backend and `lyap_monitor.lyapunov.stream_update`).  The result is one row
+order they were logged, feeds their serialized payloads into the same
+`lyap_monitor.samples.SampleStream` CDR input the live monitor's raw
+subscriptions use (same decoding, rejections, restarts and counters), and
+advances every completed block through the same estimator step
+(`lyap_monitor.samples.feed`: the robot's Jacobian backend and
+`lyap_monitor.lyapunov.stream_update`).  The result is one row
 per window, as the monitor publishes it.  All exponents are per second.
 
 `write_bag` is the inverse for tests and the ``recorder`` node: it serialises
@@ -75,9 +76,9 @@ def resolve(path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
-def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | None = None
-             ) -> Iterable[tuple[str, object]]:
-    """``(topic, message)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`.
+def payloads(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | None = None
+             ) -> Iterable[tuple[str, bytes]]:
+    """``(topic, serialized CDR payload)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`.
 
     ``why`` adds, per topic, the reason it is needed to the missing-topic error.
     """
@@ -92,7 +93,7 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
                     raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {msgtype}")
             connections = [c for c in reader.connections if c.topic in topics]
             for con, _, raw in reader.messages(connections=connections):
-                yield con.topic, reader.deserialize(raw, con.msgtype)
+                yield con.topic, raw
     except BagError:
         raise
     except Exception as exc:  # rosbags raises many types for damaged files
@@ -124,9 +125,9 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
     est = samples.EMPTY_WINDOW
     tracker = residual.Residuals(system, theta, s.window)
     rows, non_finite = [], 0
-    for topic, msg in messages(resolve(path), topics, why):
-        block = (stream.add_joint_state_message(msg) if topic == joint_topic
-                 else stream.add_odometry_message(msg))
+    for topic, payload in payloads(resolve(path), topics, why):
+        block = (stream.add_joint_state_cdr(payload) if topic == joint_topic
+                 else stream.add_odometry_cdr(payload))
         if block is None:
             continue
         est, result, bad = samples.feed(est, block.generation, block.states, jac_fn, theta,
@@ -159,9 +160,9 @@ def model_residual(path, system, *, theta, joint_topic: str = "/joint_states", o
     layout, topics, why = _topics(system, joint_topic, odom_topic)
     stream = samples.SampleStream(layout, dt=system.dt, hop=1, transient=0, max_gap_periods=max_gap_periods)
     tracker = residual.Residuals(system, theta, window=None)
-    for topic, msg in messages(resolve(path), topics, why):
-        block = (stream.add_joint_state_message(msg) if topic == joint_topic
-                 else stream.add_odometry_message(msg))
+    for topic, payload in payloads(resolve(path), topics, why):
+        block = (stream.add_joint_state_cdr(payload) if topic == joint_topic
+                 else stream.add_odometry_cdr(payload))
         if block is not None:
             tracker.update(block.generation, block.states, block.stamps)
     if not tracker.count:

@@ -32,6 +32,7 @@ entry that time *is* ``t`` (see `MessageLayout.has_clock`).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Sequence
 
 import mujoco
@@ -159,13 +160,16 @@ def layout_for(system) -> MessageLayout:
 # --- quaternions (MuJoCo order w, x, y, z) ---------------------------------
 
 def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``(3, 3)`` (body to world) of a unit quaternion ``(w, x, y, z)``."""
-    w, x, y, z = np.asarray(quat_wxyz, dtype=np.float64) / np.linalg.norm(quat_wxyz)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    """Rotation matrix ``(3, 3)`` (body to world) of a quaternion ``(w, x, y, z)`` (normalised first)."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    return np.array(_rotation_rows(*(q / np.linalg.norm(q)).tolist()))
+
+
+def _rotation_rows(w: float, x: float, y: float, z: float) -> tuple:
+    """Rows of the rotation matrix of the unit quaternion ``(w, x, y, z)``, as Python floats."""
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
 
 
 # --- state -> message fields -----------------------------------------------
@@ -224,29 +228,45 @@ def clock_of(x: np.ndarray, layout: MessageLayout) -> float | None:
 
 # --- message fields -> state ------------------------------------------------
 
+MAX_NAME_ORDERS = 1024  # distinct name tuples whose permutation is cached
+
+
 class JointStateDecoder:
     """Maps JointState arrays into a state vector, by joint name.
 
     The permutation from a message's name order to the layout's is computed
-    once per distinct name tuple and cached, so reordered names cost nothing
-    after the first message.  Decoding writes into a caller-provided buffer.
+    once per distinct name tuple and cached (at most `MAX_NAME_ORDERS`), so
+    reordered names cost nothing after the first message.  Decoding writes
+    into a caller-provided buffer.
     """
 
     def __init__(self, layout: MessageLayout):
         self._layout = layout
         self._wire = layout.wire_names or layout.joint_names
         self._wanted = set(self._wire)
-        self._perm: dict[tuple[str, ...], np.ndarray | None] = {}
+        self._slots = np.concatenate([layout.qpos_index, layout.nq + layout.qvel_index])
+        self._perm: dict[tuple[str, ...], tuple | None] = {}
 
     def permutation(self, names: Sequence[str]) -> np.ndarray | None:
         """Index array ``p`` with ``positions[p]`` in layout order, or ``None`` if the names
         (less the layout's ignored ones) are not exactly the layout's joints (missing, extra or repeated)."""
+        found = self._lookup(names)
+        return None if found is None else found[0]
+
+    def _lookup(self, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(p, concat(p, n + p))`` of `permutation` (the second picks from ``concat(positions, velocities)``)."""
         key = tuple(names)
-        if key not in self._perm:
+        found = self._perm.get(key, False)
+        if found is False:
+            if len(self._perm) >= MAX_NAME_ORDERS:  # a publisher inventing names must not grow memory
+                self._perm.clear()
             used = [n for n in key if n not in self._layout.ignore]
-            ok = len(used) == len(self._wanted) and set(used) == self._wanted
-            self._perm[key] = (np.array([key.index(n) for n in self._wire], dtype=np.intp) if ok else None)
-        return self._perm[key]
+            found = None
+            if len(used) == len(self._wanted) and set(used) == self._wanted:
+                perm = np.array([key.index(n) for n in self._wire], dtype=np.intp)
+                found = perm, np.concatenate([perm, len(key) + perm])
+            self._perm[key] = found
+        return found
 
     def decode(self, names: Sequence[str], positions, velocities, out: np.ndarray, efforts=()) -> str | None:
         """Write the joint entries of the state into ``out`` (state_dim,).
@@ -263,9 +283,10 @@ class JointStateDecoder:
           ``"length"``, ``"no_velocity"``, ``"no_effort"`` or ``"non_finite"``.
           ``out`` is written only on success.
         """
-        perm = self.permutation(names)
-        if perm is None:
+        found = self._lookup(names)
+        if found is None:
             return "names"
+        perm, both = found
         n = len(names)
         if len(velocities) == 0:
             return "no_velocity"
@@ -275,45 +296,55 @@ class JointStateDecoder:
         recovery = layout.recovery
         if recovery is not None and len(efforts) != n:
             return "no_effort"
-        pos = np.asarray(positions, dtype=np.float64)
-        vel = np.asarray(velocities, dtype=np.float64)
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+        values = np.concatenate((positions, velocities), dtype=np.float64)
+        if not all_finite(values):
             return "non_finite"
+        joint_values = values[both]  # layout order: positions, then velocities
         if recovery is not None:
             x = out.copy()
-            x[layout.qpos_index] = pos[perm]
-            x[layout.nq + layout.qvel_index] = vel[perm]
+            x[self._slots] = joint_values
             held = recovery.ctrl(x, np.asarray(efforts, dtype=np.float64)[perm])
             if not np.isfinite(held).all():
                 return "non_finite"
             out[recovery.held_slot] = held
-        out[layout.qpos_index] = pos[perm]
-        out[layout.nq + layout.qvel_index] = vel[perm]
+        out[self._slots] = joint_values
         return None
 
 
-def write_base(position, orientation_xyzw, linear_base, angular_base,
-               layout: MessageLayout, out: np.ndarray) -> str | None:
+def all_finite(values: np.ndarray) -> bool:
+    """Whether every entry of the 1-D float array ``values`` is finite.
+
+    On the per-message path: for a few dozen entries this is several times
+    cheaper than ``np.isfinite(values).all()`` (a numpy reduction's fixed cost).
+    """
+    return all(map(math.isfinite, values.tolist()))
+
+
+def write_base(base, layout: MessageLayout, out: np.ndarray) -> str | None:
     """Inverse of `odometry_fields`: write the free-joint entries into ``out``.
 
+    Args:
+      base: 13 floats: position (m), orientation (x, y, z, w), linear and
+        angular velocity in the base frame (m/s, rad/s).
+      layout, out: the robot's layout and its ``(state_dim,)`` state.
+
     Returns ``None`` on success, else ``"non_finite"`` or ``"quaternion"``
-    (a quaternion far from unit norm).  The quaternion is normalised.
+    (a quaternion far from unit norm).  The quaternion is normalised.  Plain
+    float arithmetic: for 13 numbers it costs a fraction of numpy's per-call overhead.
     """
-    quat = np.array([orientation_xyzw[3], orientation_xyzw[0], orientation_xyzw[1], orientation_xyzw[2]],
-                    dtype=np.float64)
-    vals = np.concatenate([np.asarray(position, float), quat, np.asarray(linear_base, float),
-                           np.asarray(angular_base, float)])
-    if not np.isfinite(vals).all():
+    vals = list(map(float, base))
+    if not all(map(math.isfinite, vals)):
         return "non_finite"
-    norm = np.linalg.norm(quat)
+    px, py, pz, qx, qy, qz, qw, lx, ly, lz, ax, ay, az = vals
+    norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if abs(norm - 1.0) > 1e-3:
         return "quaternion"
-    quat = quat / norm
+    w, x, y, z = qw / norm, qx / norm, qy / norm, qz / norm
+    r0, r1, r2 = _rotation_rows(w, x, y, z)
     p, v = layout.base_qpos, layout.nq + layout.base_qvel
-    out[p:p + 3] = vals[0:3]
-    out[p + 3:p + 7] = quat
-    out[v:v + 3] = quat_to_matrix(quat) @ vals[7:10]
-    out[v + 3:v + 6] = vals[10:13]
+    out[p:p + 7] = (px, py, pz, w, x, y, z)
+    out[v:v + 6] = (r0[0] * lx + r0[1] * ly + r0[2] * lz, r1[0] * lx + r1[1] * ly + r1[2] * lz,
+                    r2[0] * lx + r2[1] * ly + r2[2] * lz, ax, ay, az)
     return None
 
 

@@ -7,16 +7,23 @@ robot states ``x (state_dim,)`` and hands them out ``hop`` at a time as a
 same class, so they accept, reject and restart on exactly the same samples
 and report the same counters.
 
+Messages arrive as fields (`add_joint_state`, `add_odometry`), as message
+objects (rclpy's or rosbags') or as serialized CDR payloads (a raw
+subscription, a bag record: `add_joint_state_cdr`, `add_odometry_cdr`, decoded
+by `lyap_monitor.cdr`); all go through the same checks below.
+
 Rules (each rejection / restart is counted by reason, see `counters`):
 
 * A JointState is **rejected** (its state never enters a block) for
-  ``empty`` (no names, positions or velocities), ``names`` (not exactly the
+  ``malformed`` (a payload that does not decode: truncated, another
+  encoding), ``empty`` (no names, positions or velocities), ``names`` (not exactly the
   robot's joints: missing, extra or repeated; reordered names are accepted;
   names the layout ignores are dropped), ``no_velocity``, ``no_effort`` (the
   robot recovers held actuator setpoints from efforts and the message has
   none), ``length`` (position/velocity arrays not one per name) or
-  ``non_finite`` (NaN/inf).  An Odometry is rejected for ``non_finite`` or
-  ``quaternion`` (norm off by > 1e-3).  A JointState (or Odometry) that is
+  ``non_finite`` (NaN/inf).  An Odometry payload that does not decode is
+  counted as ``odom_malformed``; a decoded one is rejected with its JointState
+  for ``non_finite`` or ``quaternion`` (norm off by > 1e-3).  A JointState (or Odometry) that is
   still unmatched when ``pending`` newer ones are waiting is dropped and
   counted as ``unmatched`` (``odom_unmatched``); a floating-base state never
   enters a block without its base.
@@ -44,9 +51,9 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from lyap_monitor import lyapunov, message_fields
+from lyap_monitor import cdr, lyapunov, message_fields
 
-JOINT_REJECT_REASONS = ("empty", "names", "no_velocity", "no_effort", "length", "non_finite", "unmatched")
+JOINT_REJECT_REASONS = ("malformed", "empty", "names", "no_velocity", "no_effort", "length", "non_finite", "unmatched")
 REJECT_REASONS = JOINT_REJECT_REASONS + ("quaternion",)  # an Odometry: non_finite or quaternion
 RESTART_REASONS = ("stamp_backwards", "stamp_repeat", "stamp_gap", "stamp_early", "backlog")
 DEFAULT_PENDING = 64
@@ -90,11 +97,13 @@ class SampleStream:
                              f"got dt={dt}, hop={hop}, transient={transient}, "
                              f"max_gap_periods={max_gap_periods}, pending={pending}")
         self.layout = layout
+        self._floating = layout.floating_base
         self.hop, self.transient = int(hop), int(transient)
         self._dt_ns = dt * message_fields.NS_PER_S
         self._max_step_ns = max_gap_periods * dt * message_fields.NS_PER_S
         self._pending_max = int(pending)
         self._decoder = message_fields.JointStateDecoder(layout)
+        self._cdr = cdr.JointStateReader()
         self._scratch = (np.zeros(layout.state_dim) if layout.template is None
                          else np.array(layout.template, dtype=np.float64))
         self._block = np.empty((self.hop, layout.state_dim))
@@ -118,6 +127,7 @@ class SampleStream:
         self._rejected = dict.fromkeys(REJECT_REASONS, 0)
         self._restarts = dict.fromkeys(RESTART_REASONS, 0)
         self._odom_unmatched = 0
+        self._odom_malformed = 0
 
     # --- inputs -------------------------------------------------------------
     def add_joint_state(self, sec: int, nanosec: int, names: Sequence[str], positions,
@@ -133,7 +143,7 @@ class SampleStream:
                 self.last_rejected_names = tuple(names)
             return None
         stamp = message_fields.stamp_to_ns(sec, nanosec)
-        if not self.layout.floating_base:
+        if not self._floating:
             return self._accept(x, stamp)
         base = self._odom_pending.pop(stamp, None)
         if base is None:
@@ -144,11 +154,14 @@ class SampleStream:
     def add_odometry(self, sec: int, nanosec: int, position, orientation_xyzw, linear_base,
                      angular_base) -> Block | None:
         """One Odometry (m, quaternion x y z w, m/s and rad/s in the base frame); see `add_joint_state`."""
+        return self.add_base(sec, nanosec, (*position, *orientation_xyzw, *linear_base, *angular_base))
+
+    def add_base(self, sec: int, nanosec: int, base: Sequence[float]) -> Block | None:
+        """`add_odometry` with its fields as 13 floats: position, orientation x y z w, linear, angular."""
         self._odom_received += 1
-        if not self.layout.floating_base:
+        if not self._floating:
             return None
         stamp = message_fields.stamp_to_ns(sec, nanosec)
-        base = (position, orientation_xyzw, linear_base, angular_base)
         x = self._js_pending.pop(stamp, None)
         if x is None:
             self._stash(self._odom_pending, stamp, base, "odom_unmatched")
@@ -168,6 +181,26 @@ class SampleStream:
             (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w),
             (twist.linear.x, twist.linear.y, twist.linear.z),
             (twist.angular.x, twist.angular.y, twist.angular.z))
+
+    def add_joint_state_cdr(self, payload) -> Block | None:
+        """`add_joint_state` from a serialized JointState (bytes); one that does not decode is ``malformed``."""
+        fields = self._cdr.read(payload)
+        if fields is None:
+            self._received += 1
+            self._reject("malformed")
+            return None
+        return self.add_joint_state(*fields)
+
+    def add_odometry_cdr(self, payload) -> Block | None:
+        """`add_odometry` from a serialized Odometry (bytes); one that does not decode counts as ``odom_malformed``."""
+        decoded = cdr.odometry(payload)
+        if decoded is None:
+            self._odom_received += 1
+            self._odom_malformed += 1
+            self.last_reject_reason = "odom_malformed"
+            self.n_rejected += 1
+            return None
+        return self.add_base(*decoded)
 
     def restart(self, reason: str) -> None:
         """Discard the partial block, start a new generation and skip ``transient`` states again."""
@@ -191,6 +224,8 @@ class SampleStream:
         ``pending_joint_states`` + states merged; merged states =
         ``skipped_transient`` + ``accepted``; accepted = states in handed-out
         blocks + ``discarded_partial`` (partial blocks of restarts) + ``filling``.
+        ``odom_received`` = ``odom_malformed`` + ``odom_unmatched`` +
+        ``pending_odometry`` + odometry merged (floating base).
         """
         return {
             "received": self._received,
@@ -202,6 +237,7 @@ class SampleStream:
             "pending_joint_states": len(self._js_pending),
             "pending_odometry": len(self._odom_pending),
             "odom_unmatched": self._odom_unmatched,
+            "odom_malformed": self._odom_malformed,
             "generation": self._generation,
             **{f"rejected_{r}": n for r, n in self._rejected.items()},
             **{f"restart_{r}": n for r, n in self._restarts.items()},
@@ -223,7 +259,7 @@ class SampleStream:
                 self._odom_unmatched += 1
 
     def _merge(self, x: np.ndarray, base, stamp: int) -> Block | None:
-        reason = message_fields.write_base(*base, self.layout, x)
+        reason = message_fields.write_base(base, self.layout, x)
         if reason is not None:
             self._reject(reason)
             return None
@@ -247,10 +283,9 @@ class SampleStream:
             self._skip -= 1
             self._skipped += 1
             return None
-        row = self._block[self._fill]
-        row[:] = x
+        self._block[self._fill] = x
         if self.layout.has_clock:
-            row[-1] = message_fields.ns_to_seconds(stamp)
+            self._block[self._fill, -1] = message_fields.ns_to_seconds(stamp)
         self._stamps[self._fill] = stamp
         self._fill += 1
         self._accepted += 1

@@ -196,7 +196,8 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
     bag.write_bag(tmp_path / "run", recs, storage="mcap")
     # the live windows, read back from the recording
     topics = {"/monitor/window_stamp": "std_msgs/msg/Header", "/monitor/spectrum": "std_msgs/msg/Float64MultiArray"}
-    recorded = list(bag.messages(bag.resolve(tmp_path / "run"), topics))
+    recorded = [(t, bag.TYPESTORE.deserialize_cdr(p, topics[t]))
+                for t, p in bag.payloads(bag.resolve(tmp_path / "run"), topics)]
     heads = [m for t, m in recorded if t == "/monitor/window_stamp"]
     values = [m.data for t, m in recorded if t == "/monitor/spectrum"]
     live = [(int(h.stamp.sec) * 10**9 + h.stamp.nanosec, h.frame_id, np.asarray(v)) for h, v in zip(heads, values)]

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -174,12 +175,17 @@ def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig)
         "empty": [dict(names=[], pos=[], vel=[])],
         "no_velocity": [dict(vel=[])],
     }
+    payload = serialize_message(rig.joint_state(rig.k, x))
+    truncated = [payload[:3], payload[:30], payload[:-20]]  # raw bytes on the wire: a "malformed" message each
     for i in range(3):  # three rounds, interleaved with valid states
         for reason, variants in faults.items():
             for variant in variants:
                 rig.pub.publish(rig.joint_state(rig.k, x, **variant))
+        for cut in truncated:
+            rig.pub.publish(cut)
         rig.send(cycle(rig.states, 100, start=400 + 100 * i), rate_hz=1000.0)
     n_valid = 300
+    faults["malformed"] = truncated
     expected = {f"rejected_{r}": before[f"rejected_{r}"] + 3 * len(vs) for r, vs in faults.items()}
     c = rig.settled(lambda c: all(c[k] >= n for k, n in expected.items())
                     and c["accepted"] >= before["accepted"] + n_valid, 20.0, "rejections counted")
@@ -276,6 +282,11 @@ def test_floating_base_without_matching_odometry_never_fills_the_window():
         r.send([x0] * 100, rate_hz=100.0, odom=True)  # matched: the window fills
         c = r.settled(lambda c: c["windows_computed"] >= 4, 30.0, "windows with matched odometry")
         assert c["accepted"] >= 80 and accounted(c) and np.isfinite(r.spectra[-1].data).all()
+        payload = serialize_message(odometry(r.k * r.dt_ns, x0, r.layout))
+        for cut in (payload[:2], payload[:40], payload[:-8]):  # truncated: counted, never raised
+            r.odom.publish(cut)
+        c = r.settled(lambda c: c["odom_malformed"] >= 3, 20.0, "malformed odometry counted")
+        assert c["odom_malformed"] == 3 and r.proc.proc.poll() is None
     finally:
         assert r.close() == 0, r.proc.log()
 

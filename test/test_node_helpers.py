@@ -100,7 +100,7 @@ def test_odometry_round_trip_and_twist_frame(floating):
         x = random_state(rng, layout)
         p, q_xyzw, lin, ang = message_fields.odometry_fields(x, layout)
         out = np.zeros_like(x)
-        assert message_fields.write_base(p, q_xyzw, lin, ang, layout, out) is None
+        assert message_fields.write_base(np.concatenate([p, q_xyzw, lin, ang]), layout, out) is None
         np.testing.assert_allclose(out[0:7], x[0:7], rtol=0, atol=1e-14)
         np.testing.assert_allclose(out[9:15], x[9:15], rtol=0, atol=1e-13)
     # The convention against MuJoCo itself: integrating qvel for h moves the base by
@@ -128,8 +128,8 @@ def _rel(q_from, q_to):
 def test_write_base_rejects_bad_quaternion_and_nan(floating):
     _, layout = floating
     out = np.zeros(layout.state_dim)
-    assert message_fields.write_base([0, 0, 0], [0, 0, 0, 2.0], [0, 0, 0], [0, 0, 0], layout, out) == "quaternion"
-    assert message_fields.write_base([0, 0, math.nan], [0, 0, 0, 1], [0, 0, 0], [0, 0, 0], layout, out) == "non_finite"
+    assert message_fields.write_base([0, 0, 0, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0], layout, out) == "quaternion"
+    assert message_fields.write_base([0, 0, math.nan, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0], layout, out) == "non_finite"
 
 
 def test_stamp_conversion_round_trip():

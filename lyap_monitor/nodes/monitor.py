@@ -79,7 +79,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import InvalidHandle
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -94,7 +94,6 @@ from lyap_monitor.settings import check, setting
 
 DEFAULT_ROBOT = "manipulator"
 PARAM_SOURCES = ("simulator", "own")
-DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
@@ -212,12 +211,10 @@ class Monitor(Node):
         sensor = QoSProfile(depth=self.node_settings.queue_depth, reliability=qos_profile_sensor_data.reliability,
                             durability=qos_profile_sensor_data.durability,
                             history=qos_profile_sensor_data.history)
-        # (subscription, the SampleStream method that takes its messages)
-        self._sources = [(self.create_subscription(JointState, "joint_states", self._on_joint_state, sensor),
-                          self.stream.add_joint_state_message)]
+        # Raw subscriptions: the serialized payload goes to the stream's CDR decoder, no message object is built.
+        self.create_subscription(JointState, "joint_states", self._on_joint_state, sensor, raw=True)
         if self.layout.floating_base:
-            self._sources.append((self.create_subscription(Odometry, "odom", self._on_odom, sensor),
-                                  self.stream.add_odometry_message))
+            self.create_subscription(Odometry, "odom", self._on_odom, sensor, raw=True)
         self._warned_at: dict[str, float] = {}
         if self.node_settings.param_source == "simulator":
             self.follower = SimulatorTheta(self, self.system, self.node_settings.simulator_node, self.theta,
@@ -265,43 +262,17 @@ class Monitor(Node):
             self.board.set("robot", status.ERROR, mismatch)
 
     # --- receiving ----------------------------------------------------------
-    def _on_joint_state(self, msg: JointState) -> None:
-        self._take(self.stream.add_joint_state_message, msg)
-        self._drain()
+    def _on_joint_state(self, payload: bytes) -> None:
+        self._take(self.stream.add_joint_state_cdr, payload)
 
-    def _on_odom(self, msg: Odometry) -> None:
-        self._take(self.stream.add_odometry_message, msg)
-        self._drain()
+    def _on_odom(self, payload: bytes) -> None:
+        self._take(self.stream.add_odometry_cdr, payload)
 
-    def _drain(self) -> None:
-        """Handle the messages already queued behind the one just received.
-
-        The executor's cost per wake-up (rebuilding and waiting on its wait
-        set) is what bounds the receive rate, not the handling of a message
-        (profile in docs/bench_targets.md).  Taking what is already queued here handles a
-        burst for one wake-up.  Both topics are taken in turn, so a
-        JointState and its Odometry stay close in the pairing by stamp.  At
-        most `DRAIN_MAX` messages per topic, so timers and services still run.
-        """
-        for _ in range(DRAIN_MAX):
-            took = False
-            for subscription, add in self._sources:
-                try:
-                    with subscription.handle:
-                        got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
-                except InvalidHandle:  # destroyed during shutdown
-                    return
-                if got is not None:
-                    self._take(add, got[0])
-                    took = True
-            if not took:
-                return
-
-    def _take(self, add, msg) -> None:
-        """Feed ``msg`` to the stream with ``add`` (a `SampleStream.add_*_message`); report, queue its block."""
+    def _take(self, add, payload: bytes) -> None:
+        """Feed ``payload`` to the stream with ``add`` (a `SampleStream.add_*_cdr`); report, queue its block."""
         stream = self.stream
         rejected, generation = stream.n_rejected, stream.generation
-        block = add(msg)
+        block = add(payload)
         if stream.n_rejected != rejected or stream.generation != generation:
             self._report(rejected, generation)
         self._enqueue(block)
@@ -467,7 +438,8 @@ def main(args=None) -> int:
     # The executor and estimator threads share the GIL: a short switch interval
     # keeps the estimator from waiting behind the executor (docs/design.md#gil-switch-interval).
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    return shutdown.run("monitor", Monitor, lambda node: node.stop(), args=args)
+    # rclpy's EventsExecutor: about a third of the SingleThreadedExecutor's cost per message (docs/intake.md).
+    return shutdown.run("monitor", Monitor, lambda node: node.stop(), args=args, executor=EventsExecutor)
 
 
 if __name__ == "__main__":

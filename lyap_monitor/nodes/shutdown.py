@@ -18,12 +18,14 @@ import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from lyap_monitor.errors import UserError
 
 # What a node's construction raises for bad user input: our own checks, and rclpy's
 # refusal of a --ros-args/params-file value of the wrong type or outside its range.
 STARTUP_USER_ERRORS = (UserError, InvalidParameterTypeException, InvalidParameterValueException)
+SPIN_SLICE_S = 0.1  # `spin` checks the stop event between slices this long
 
 
 class Interrupted(Exception):
@@ -71,7 +73,7 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
     nodes = list(nodes)
     for node in nodes:
         executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, name="executor", daemon=True)
+    spinner = threading.Thread(target=spin, args=(executor, stop), name="executor", daemon=True)
     spinner.start()
     while not stop.wait(0.2):
         if not spinner.is_alive():  # the executor died (context shut down elsewhere)
@@ -83,6 +85,23 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
     for node in nodes:
         node.destroy_node()
     rclpy.try_shutdown()
+
+
+def spin(executor: Executor, stop: threading.Event) -> None:
+    """Run ``executor``'s callbacks until ``stop`` is set or its context shuts down.
+
+    rclpy's Python executors: their own ``spin()``.  rclpy's ``EventsExecutor``
+    (whose ``spin()`` in rclpy 7.1 delivers no message and burns a core):
+    slices of `SPIN_SLICE_S` of ``spin_until_future_complete`` on a future that
+    never completes, the cheapest way to drive it measured
+    (docs/intake.md#driving-the-eventsexecutor).
+    """
+    if isinstance(executor, Executor):
+        executor.spin()
+        return
+    never = Future()
+    while not stop.is_set() and executor.context.ok():
+        executor.spin_until_future_complete(never, timeout_sec=SPIN_SLICE_S)
 
 
 def leave(code: int) -> int:
