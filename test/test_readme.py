@@ -106,8 +106,8 @@ def readme_share_paths() -> set[str]:
     return set(SHARE_PATH.findall(README))
 
 
-def setup_data_files() -> dict[str, list[str]]:
-    """``{install dir: [source files]}`` of setup.py's data_files (setup() captured, not run)."""
+def setup_kwargs() -> dict:
+    """The keyword arguments setup.py passes to ``setuptools.setup`` (captured, not run)."""
     import os
     import runpy
     import unittest.mock
@@ -118,7 +118,12 @@ def setup_data_files() -> dict[str, list[str]]:
             runpy.run_path(str(REPO / "setup.py"))
         finally:
             os.chdir(cwd)
-    return {dest: sources for dest, sources in setup.call_args.kwargs["data_files"]}
+    return setup.call_args.kwargs
+
+
+def setup_data_files() -> dict[str, list[str]]:
+    """``{install dir: [source files]}`` of setup.py's data_files."""
+    return {dest: sources for dest, sources in setup_kwargs()["data_files"]}
 
 
 def test_every_share_path_in_the_readme_is_installed():
