@@ -376,7 +376,8 @@ def test_analyze_with_a_recording_reports_whether_the_model_explains_it(tmp_path
     print(f"model_residual: right model {right['model_residual']:.2e}, doubled masses {heavy['model_residual']:.3g} "
           f"({right['model_residual_pairs']} pairs)")
     assert right["model_residual_pairs"] == heavy["model_residual_pairs"] == 299
-    assert right["model_residual"] < 1e-6 and "warning" not in right_err
+    # (20 steps also leave lambda1's error bar above its value: that is a warning of its own, not this one)
+    assert right["model_residual"] < 1e-6 and "model does not explain" not in right_err
     assert heavy["model_residual"] > heavy["model_residual_threshold"]  # 0.78 measured
-    warning = [line for line in heavy_err.splitlines() if "warning" in line]
+    warning = [line for line in heavy_err.splitlines() if "warning: model" in line]
     assert len(warning) == 1 and "model does not explain the data" in warning[0], heavy_err
