@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import pathlib
-import random
 import signal
 import subprocess
 import sys
@@ -32,6 +31,7 @@ import time
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians
+from lyap_monitor.nodes import domain
 from monitor_rate import MODEL_WINDOW_HOP, WINDOW_HOP, Publisher, build_messages, robot_under_test
 
 # Runs the monitor and writes {thread name: native id} to argv[1] every 0.5 s.
@@ -162,8 +162,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None)
     parser.add_argument("--append", action="store_true")
     args = parser.parse_args(argv)
-    os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 101))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    domain.use_private()  # the test harness's lock: a suite running beside this benchmark keeps off its domain
     robots = args.robots if args.robots is not None else ([] if args.models else ["quadruped"])
     rows = []
     for entry, is_model in [(r, False) for r in robots] + [(m, True) for m in args.models]:

@@ -108,6 +108,15 @@ def spectrum_message(values: np.ndarray) -> Float64MultiArray:
     return msg
 
 
+def _names_detail(layout, stream) -> str:
+    """For a rejection by joint names: the expected and received joints and how a spec maps them; else ""."""
+    if stream.last_reject_reason != "names":
+        return ""
+    return (f": expected joints {list(layout.joint_names)}, received {list(stream.last_rejected_names)}; "
+            "message names that differ from the model's are mapped by the controller spec's joint_prefix or "
+            "joint_map (docs/robot_models.md)")
+
+
 def diagnostic_level(robustness: float, lambda1: float, thresholds: dict) -> tuple[bytes, str]:
     """``(level, reason)`` from the window L_λ and λ1 [1/s] and the four thresholds."""
     if not (np.isfinite(robustness) and np.isfinite(lambda1)):
@@ -199,7 +208,6 @@ class Monitor(Node):
         self._lambda1 = float("nan")
         self._full_windows = 0
         self._residuals: residual.Residuals | None = None
-        self._residuals_theta = None
         self._residual = float("nan")
         self._started_restart_logged = False
 
@@ -302,7 +310,8 @@ class Monitor(Node):
                 self._warn("restart", 1.0, lambda: f"window restarted: {stream.last_restart_reason} "
                                                     f"(restarts by reason on /diagnostics)")
         if stream.n_rejected != rejected:
-            self._warn("reject", 2.0, lambda: f"rejected input: {stream.last_reject_reason} "
+            self._warn("reject", 2.0, lambda: f"rejected input: {stream.last_reject_reason}"
+                                               f"{_names_detail(self.layout, stream)} "
                                                f"(rejections by reason on /diagnostics)")
             if not self._names_checked and stream.last_reject_reason == "names":
                 self._check_names()
@@ -361,13 +370,14 @@ class Monitor(Node):
         """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
 
         Only the first `RESIDUAL_PAIRS` pairs of each block are evaluated (the
-        median covers those of the window's blocks); a new θ starts a new
-        residual window (the old predictions were of another model).
+        median covers those of the window's blocks); a new θ (the block's) is
+        given to the tracker, which judges the pairs around the change by the
+        old and the new θ and keeps the window (`residual.Residuals.set_params`).
         """
-        if self._residuals is None or self._residuals_theta is not theta:
+        if self._residuals is None:
             blocks = max(1, self.settings.window // self.settings.hop)
             self._residuals = residual.Residuals(self.system, theta, blocks * RESIDUAL_PAIRS)
-            self._residuals_theta = theta
+        self._residuals.set_params(theta)
         n = RESIDUAL_PAIRS + 1  # the first pairs of the block: a sample of the window
         value = self._residuals.update(generation, states[:n], stamps[:n])
         if np.isfinite(value) and value > residual.THRESHOLD:
