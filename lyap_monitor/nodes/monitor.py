@@ -4,8 +4,9 @@ Pipeline
 --------
 ``joint_states`` (best effort, so it hears reliable publishers too) and, for
 a floating base, ``odom`` with the identical stamp (both relative names: a
-``__ns`` remap moves a whole robot) go field by field into a
-`lyap_monitor.samples.SampleStream` (decoding by joint name, rejection of
+``__ns`` remap moves a whole robot) arrive serialized (raw subscriptions,
+rclpy's EventsExecutor; docs/intake.md) and go into a
+`lyap_monitor.samples.SampleStream` (CDR decoding, by joint name, rejection of
 invalid messages, stamp checks, transient skip, blocks of ``hop`` states, all
 counters — the same code ``lyap bag`` runs offline).  Every completed block is
 queued to a worker thread, which computes the tangent-space Jacobians
