@@ -200,13 +200,13 @@ class Listener:
 
 def start_monitor(robot_args: list[str], backend: str, window: int, hop: int, log) -> subprocess.Popen:
     """``robot_args``: the ``-p`` arguments that choose the robot; ``backend`` is ``mjx``, ``fd``
-    (centred differences) or ``fd-forward``, each optionally with ``xN`` for ``fd_threads`` N
+    (centred differences) or ``fd-forward``, each optionally with ``xN`` for ``max_threads`` N
     (``fd-forward-x2``)."""
     exe = pathlib.Path(sys.executable).parent / "monitor"
     name, _, threads = backend.partition("-x")
     backend, _, differences = name.partition("-")
     args = [str(exe), "--ros-args", *robot_args, "-p", f"backend:={backend}",
-            "-p", f"fd_differences:={differences or 'centred'}", "-p", f"fd_threads:={threads or 1}",
+            "-p", f"fd_differences:={differences or 'centred'}", "-p", f"max_threads:={threads or 1}",
             "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
             "-p", "param_source:=own", "-p", "queue_depth:=5000"]
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,

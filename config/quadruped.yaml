@@ -15,7 +15,7 @@
     hop: 50               # steps (2 Hz)
     transient: 100
     backend: fd
-    fd_threads: 2         # MuJoCo releases the GIL: one thread per core
+    max_threads: 2        # MuJoCo C rollout threads (no GIL): one per core
     fd_differences: forward  # half the cost of centred; window sums within 0.2 % (docs/bench_jacobians.md)
     method: qr
     param_source: simulator

@@ -14,7 +14,7 @@
     hop: 100
     transient: 200
     backend: fd           # MuJoCo C finite differences: the CPU's fastest for contact models
-    fd_threads: 2         # MuJoCo releases the GIL: one thread per core
+    max_threads: 2        # MuJoCo C rollout threads (no GIL): one per core
     fd_differences: forward  # half the cost of centred, same window sums to 1e-6 (docs/bench_jacobians.md)
     method: qr
     param_source: simulator

@@ -108,7 +108,7 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
       system: the robot `System` whose joints the recording carries.
       theta: parameter values for the Jacobians.
       settings: window, hop, transient [steps], max_gap_periods [periods],
-        backend, fd_differences, fd_threads, method: the monitor's settings.
+        backend, fd_differences, max_threads, method: the monitor's settings.
       joint_topic, odom_topic: topic names (odometry only for a floating base).
 
     Raises:
@@ -120,7 +120,7 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
     stream = samples.SampleStream(layout, dt=system.dt, hop=s.hop, transient=s.transient,
                                   max_gap_periods=s.max_gap_periods)
     jac_fn = jacobians.make_jacobian_fn(system, s.backend, centred=s.fd_differences == "centred",
-                                        threads=s.fd_threads)
+                                        threads=s.max_threads)
     est = samples.EMPTY_WINDOW
     tracker = residual.Residuals(system, theta, s.window)
     rows, non_finite = [], 0

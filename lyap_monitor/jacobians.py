@@ -31,27 +31,27 @@ Backends
       form stalls (docs/design.md#vmap-or-laxmap), else ``"vmap"``.
 
 ``"fd"`` (robots only)
-    MuJoCo C ``mjd_transitionFD`` per substep (forward or centred differences,
-    ``eps`` in tangent units), composed by the chain rule with the controller
-    held over the period:
+    MuJoCo C finite differences of whole control periods
+    (`lyap_monitor.fd_rollout`): ``M = ∂Φ/∂x`` and ``N = ∂Φ/∂u`` of the
+    period with the control held, from batched ``mujoco.rollout`` calls of
+    every perturbed start (forward or centred differences, ``eps`` in
+    tangent units) on ``threads`` MuJoCo C threads that run without the GIL,
+    then the controller folded in,
 
-        M ← A_k M,  N ← A_k N + B_k   (k = 1 … substeps, from M = I, N = 0)
-        dΦ = M + N · ∂ctrl/∂x
+        dΦ = M + N · ∂ctrl/∂x,
 
     where ``∂ctrl/∂x`` (nu, d) is the exact forward-mode derivative of the JAX
-    controller in tangent coordinates (``jacfwd`` of ``δ ↦ ctrl(x ⊕ δ)``, jitted
-    once per batch size and vmapped over the states of a call).  The gait
-    clock t is not a tangent direction: it only enters through the
+    controller in tangent coordinates (``jacfwd`` of ``δ ↦ ctrl(x ⊕ δ)``,
+    vmapped over the states of a call, `JacobianFn.controller_terms`).  The
+    gait clock t is not a tangent direction: it only enters through the
     controller's value at the period's start.  Each period starts from a
-    zero solver warm start, like ``System.step``.  A Python loop over states,
-    split into ``threads`` contiguous chunks run on that many threads (MuJoCo
-    releases the GIL; the threads and one ``mujoco.MjData`` per thread are
-    kept across calls; speed-up measured in docs/bench_monitor_rate.md).
+    zero solver warm start, like ``System.step``.  Any number of states per
+    call; the cost is a fixed number of rollouts per state
+    (docs/fd_rollout.md, with the thread scaling measured).
 """
 from __future__ import annotations
 
 import functools
-from concurrent.futures import ThreadPoolExecutor
 from typing import Mapping, NamedTuple
 
 import jax
@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor import lyapunov, parallel
+from lyap_monitor import fd_rollout, lyapunov, parallel
 from lyap_monitor.systems.base import System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, clear_divergence, diverged
 
@@ -69,6 +69,7 @@ BACKEND_CHOICES = ("auto", *BACKENDS)  # what users may ask for; "auto" resolves
 # and is less accurate per Jacobian, while windowed sums barely differ:
 # docs/bench_monitor_rate.md, "finite differences".
 FD_DIFFERENCES = ("centred", "forward")
+CONTROLLER_CHUNK = 32  # states per jitted call of the fd backend's controller derivative
 
 
 @functools.cache
@@ -146,9 +147,10 @@ class JacobianFn:
         self._mjx_batched = jax.jit(self._mjx_batch)
         self._ctrl_terms = jax.jit(self._controller_terms, compiler_options=lyapunov.SMALL_PROGRAM_OPTIONS)
         self._fd_models: dict[bytes, mujoco.MjModel] = {}
-        self._fd_datas: tuple[mujoco.MjModel | None, list[mujoco.MjData]] = (None, [])  # one per thread
-        # kept across calls: a thread start costs ms here
-        self._pool = ThreadPoolExecutor(self.threads) if backend == "fd" and self.threads > 1 else None
+        # the MuJoCo C thread pool and scratch data, kept across calls (a thread start costs ms)
+        robot = system.robot
+        self._plant = (fd_rollout.PeriodFD(robot.layout, robot.nu, robot.substeps, threads=self.threads,
+                                           eps=self.eps, centred=self.centred) if backend == "fd" else None)
 
     # -- MJX ------------------------------------------------------------------
     def _single(self, x, params):
@@ -180,38 +182,38 @@ class JacobianFn:
             self._fd_models = {key: robot.mj_model_for(params)}  # keep the latest only
         return self._fd_models[key]
 
-    def _fd_data(self, model: mujoco.MjModel) -> list[mujoco.MjData]:
-        """One scratch ``MjData`` per thread for ``model``, kept across calls (an allocation costs ~1.5 ms)."""
-        if self._fd_datas[0] is not model:
-            self._fd_datas = (model, [mujoco.MjData(model) for _ in range(self.threads)])
-        return self._fd_datas[1]
+    def controller_terms(self, states: np.ndarray, params) -> tuple[np.ndarray, np.ndarray]:
+        """ctrl (n, nu) and ∂ctrl/∂x in tangent coordinates (n, nu, d) at ``states`` (n, state_dim).
+
+        Jitted calls over chunks of `CONTROLLER_CHUNK` states (the last one
+        padded by repeating its last state): one program whatever n, and each
+        state's values do not depend on the other states of the call (XLA's
+        rounding does depend on the batch shape, and forward differences
+        through contacts amplify it).
+        """
+        n, c = len(states), CONTROLLER_CHUNK
+        padded = np.concatenate([states, np.repeat(states[-1:], -n % c, axis=0)])
+        jparams = _as_jax_params(params)
+        parts = [self._ctrl_terms(jax.device_put(padded[i:i + c]), jparams) for i in range(0, n, c)]
+        return (np.concatenate([np.asarray(p[0]) for p in parts])[:n],
+                np.concatenate([np.asarray(p[1]) for p in parts])[:n])
+
+    def plant_derivatives(self, states: np.ndarray, params, ctrls: np.ndarray) -> fd_rollout.PlantDerivatives:
+        """``M`` (n, d, d) and ``N`` (n, d, nu) of one period from ``states`` with ``ctrls`` (n, nu) held
+        (`lyap_monitor.fd_rollout`), on the model of ``params``'s hardware."""
+        return self._plant(self._fd_model(params), states, ctrls)
 
     def _fd(self, states: np.ndarray, params) -> np.ndarray:
-        model = self._fd_model(params)
-        datas = self._fd_data(model)
-        d = self.system.tangent_dim
-        out = np.empty((states.shape[0], d, d))
-        ctrls, dctrl = (np.asarray(arr) for arr in
-                        self._ctrl_terms(jax.device_put(states), _as_jax_params(params)))
-        chunks = [c for c in np.array_split(np.arange(states.shape[0]), self.threads) if c.size]
-        if len(chunks) == 1:
-            self._fd_rows(model, datas[0], states, ctrls, dctrl, chunks[0], out)
-        else:
-            for done in [self._pool.submit(self._fd_rows, model, data, states, ctrls, dctrl, c, out)
-                         for c, data in zip(chunks, datas)]:
-                done.result()
-        return out
+        ctrls, dctrl = self.controller_terms(states, params)
+        return fd_rollout.closed_loop(self.plant_derivatives(states, params, ctrls), dctrl)
 
-    def _fd_rows(self, model, data, states, ctrls, dctrl, rows, out) -> None:
-        """Write the FD Jacobians of ``states[rows]`` into ``out[rows]``, with ``data`` as scratch."""
-        robot = self.system.robot
-        d, nu = self.system.tangent_dim, robot.nu
-        a = np.zeros((d, d))
-        b = np.zeros((d, nu))
-        for i in rows:
-            robot.load_c(data, states[i])
-            data.ctrl[:] = ctrls[i]
-            out[i] = closed_loop_fd(model, data, robot.substeps, self.eps, self.centred, dctrl[i], a, b)
+    def close(self) -> None:
+        """Stop the fd backend's MuJoCo threads now (else when garbage collected); idempotent.
+
+        Only when no call is in flight; a later call raises ``RuntimeError``.
+        """
+        if self._plant is not None:
+            self._plant.close()
 
     # -- public ---------------------------------------------------------------
     def device_jacobians(self, states: jax.Array, params) -> jax.Array:
@@ -242,6 +244,8 @@ def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, ep
     ``a``, ``b``), then ``mj_step`` advances; the chain rule composes them, and the held control's
     tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``.  All NaN where MuJoCo
     flagged a diverging state meanwhile (`mjx_robot.diverged`: it auto-reset the data to qpos0).
+    One state per call: the ``mujoco`` optimiser's loss (`lyap_monitor.mujoco_loss`) uses it; the
+    ``fd`` backend differentiates whole periods in batches instead (`lyap_monitor.fd_rollout`).
     """
     clear_divergence(data)
     for sub in range(substeps):
@@ -263,7 +267,8 @@ def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto
       batch: ``"auto"``, ``"vmap"`` or ``"map"`` (``"mjx"`` only).
       centred: centred (True) or forward (False) differences (``"fd"`` only).
       eps: finite-difference step in tangent units (``"fd"`` only).
-      threads: threads sharing the states of a call (``"fd"`` only).
+      threads: MuJoCo C threads running the rollouts of a call (``"fd"`` only; 1:
+        the calling thread, with the GIL released).
 
     Returns:
       A `JacobianFn`; the MJX program is compiled on its first call for each

@@ -30,12 +30,19 @@ class MonitorSettings:
     fd_differences: str = setting("centred", "finite differences of the fd backend "
                                   "(forward: about half the cost, less accurate)",
                                   choices=jacobians.FD_DIFFERENCES)
-    fd_threads: int = setting(1, "threads sharing the fd backend's Jacobians of a block "
-                              "(MuJoCo releases the GIL)", lower=1, upper=64)
+    max_threads: int = setting(1, "most CPU threads the Jacobians of a block run on (the fd backend's "
+                               "MuJoCo C threads; message intake comes on top)", lower=1, upper=64)
+    fd_threads: int = setting(0, "deprecated name of max_threads (0: not given); if given, it sets "
+                              "max_threads", lower=0, upper=64)
     method: str = setting("qr", "qr: Lyapunov exponents; svd: the paper's per-step estimator "
                           "(only the sum is meaningful)", choices=lyapunov.METHODS)
 
     def __post_init__(self):
         check(self)
+        if self.fd_threads:
+            if self.max_threads not in (MonitorSettings.max_threads, self.fd_threads):
+                raise ParameterError(f"fd_threads {self.fd_threads} (the deprecated name of max_threads) "
+                                     f"disagrees with max_threads {self.max_threads}; give max_threads only")
+            object.__setattr__(self, "max_threads", self.fd_threads)
         if self.hop > self.window:
             raise ParameterError(f"hop {self.hop} must not exceed window {self.window}")

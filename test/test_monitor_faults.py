@@ -283,7 +283,7 @@ def test_floating_base_without_matching_odometry_never_fills_the_window():
 @pytest.mark.parametrize("params, fragment", [
     (dict(backend="fd", fd_differences="sideways"), "fd_differences 'sideways' is not one of"),
     (dict(backend="jax"), "backend 'jax' is not one of"),
-    (dict(backend="fd", fd_threads=0), "Parameter fd_threads out of range. Min: 1, Max: 64"),
+    (dict(backend="fd", max_threads=0), "Parameter max_threads out of range. Min: 1, Max: 64"),
 ])
 def test_monitor_refuses_invalid_settings_at_start_up(params, fragment):
     """An invalid read-only setting ends the monitor with one error line and status 2."""

@@ -334,6 +334,16 @@ def test_settings_tables_validate_type_range_choices_and_cross_checks():
             MonitorSettings(**values)
 
 
+def test_fd_threads_is_the_deprecated_name_of_max_threads():
+    """Old configs' ``fd_threads`` still set the thread bound; two different values are refused."""
+    from lyap_monitor.monitor_settings import MonitorSettings
+    assert MonitorSettings().max_threads == 1 and MonitorSettings(fd_threads=3).max_threads == 3
+    assert MonitorSettings(max_threads=3, fd_threads=3).max_threads == 3
+    assert MonitorSettings(max_threads=4).max_threads == 4
+    with pytest.raises(systems.ParameterError, match="fd_threads 3 .* disagrees with max_threads 2"):
+        MonitorSettings(max_threads=2, fd_threads=3)
+
+
 def test_node_tables_declare_every_setting_with_a_typed_value():
     """Each field has a default of a ROS-declarable type and a descriptor with its limits."""
     from lyap_monitor import settings

@@ -392,7 +392,7 @@ def test_quadruped_floating_base_over_dds():
     """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor."""
     private_domain()
     procs = [NodeProcess("simulator", params=dict(robot="quadruped", backend="mujoco")),
-             NodeProcess("monitor", params=dict(robot="quadruped", backend="fd", fd_differences="forward", fd_threads=2,
+             NodeProcess("monitor", params=dict(robot="quadruped", backend="fd", fd_differences="forward", max_threads=2,
                                                 window=200, hop=50, transient=50))]
     probe = Probe()
     spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")

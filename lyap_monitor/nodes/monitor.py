@@ -37,7 +37,7 @@ Parameters
 robot_description, robot_description_topic, robot_description_wait_s: the
 user's own robot; its name is then the default of
 ``robot``) and two tables: `lyap_monitor.monitor_settings.MonitorSettings` (window, hop,
-transient, max_gap_periods, backend, fd_differences, fd_threads, method; the
+transient, max_gap_periods, backend, fd_differences, max_threads, method; the
 same table ``lyap bag`` uses) and `NodeSettings` (robot, param_source,
 simulator_node, queue_depth, max_backlog, names_error_after, and the four
 settable thresholds [1/s]); plus ``compile_cache_dir``
@@ -187,7 +187,7 @@ class Monitor(Node):
         # Worker side.
         self._jacobians = jacobians.make_jacobian_fn(self.system, s.backend,
                                                      centred=s.fd_differences == "centred",
-                                                     threads=s.fd_threads)
+                                                     threads=s.max_threads)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._windows = 0
