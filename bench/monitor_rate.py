@@ -152,10 +152,14 @@ def listen(robot: str) -> None:
                              lambda m: print("spectrum", time.perf_counter(), flush=True), 100)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
     print("listening", flush=True)
     sys.stdin.read()
     executor.shutdown(timeout_sec=5.0)
+    # A spinner still inside rclpy's wait when the interpreter exits aborts the process
+    # ("terminate called without an active exception"): join it first.
+    spinner.join(timeout=5.0)
     node.destroy_node()
     rclpy.try_shutdown()
 

@@ -458,9 +458,15 @@ class Monitor(Node):
         self._pub_diag.publish(msg)
 
     def stop(self) -> None:
-        """Stop the worker thread (called before the node is destroyed)."""
+        """Stop the worker thread, then the Jacobians' MuJoCo threads (called before the node is destroyed).
+
+        A worker still inside a call after the timeout keeps them; the process then ends by
+        ``os._exit`` (`shutdown.leave`).
+        """
         self._stop.set()
         self._worker.join(timeout=5.0)
+        if not self._worker.is_alive():
+            self._jacobians.close()
 
 
 def main(args=None) -> int:
