@@ -55,8 +55,11 @@ BENCHMARKS = {
                 "bench_compile.md", "Cold compile of the arm co-design's loss and gradient (issue 15)"),
     "samples": (f"{PY} bench/samples_rate.py --out docs/bench_samples_rate.md",
                 "bench_samples_rate.md", "Monitor pipeline cost without DDS (SampleStream + block step)"),
-    "scaling": (f"{PY} bench/scaling.py --out docs/bench_scaling.md",
-                "bench_scaling.md", "Estimator cost against window length and state dimension"),
+    "scaling": (f"{PY} bench/scaling.py --out docs/bench_scaling.md && {PY} bench/scaling.py --fd-threads 1 2 "
+                "--models test/models/arm7_gripper.xml=bench/specs/arm7_pd.yaml "
+                "test/models/quad12.xml=bench/specs/quad12_pd.yaml --out docs/bench_scaling.md --append",
+                "bench_scaling.md", "Estimator cost against window length and state dimension; fd Jacobians "
+                "against threads"),
     "gpu_cpu": (f"{PY} bench/gpu.py --batches 64 256 --sweep-grid 5 --sweep-backend fd --codesign-iterations 3 "
                 "--out docs/bench_gpu_cpu.md",
                 "bench_gpu_cpu.md", "Batch work on this CPU (same script as on the GPU)"),
