@@ -15,6 +15,7 @@ import threading
 from typing import Callable, Iterable
 
 import rclpy
+import rclpy.logging
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
@@ -24,6 +25,7 @@ from lyap_monitor.errors import UserError
 # What a node's construction raises for bad user input: our own checks, and rclpy's
 # refusal of a --ros-args/params-file value of the wrong type or outside its range.
 STARTUP_USER_ERRORS = (UserError, InvalidParameterTypeException, InvalidParameterValueException)
+SPIN_TURN_S = 0.1  # longest wait of one executor turn [s]: how late the executor thread notices it is to leave
 
 
 class Interrupted(Exception):
@@ -64,22 +66,36 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
                       on_stop: Callable[[], None] | None = None) -> None:
     """Spin ``executor`` in a thread until ``stop`` is set, then tear down.
 
-    Order: ``on_stop`` (e.g. join the node's worker threads), executor
-    shutdown, destroy every node, ``rclpy.try_shutdown``.  The main thread
-    only waits on the event (with a timeout, so Python signal handlers run).
+    Order: ``on_stop`` (e.g. join the node's worker threads) while the
+    executor still serves, then the executor thread is asked to leave and
+    joined, then executor shutdown, destroy every node, ``rclpy.try_shutdown``.
+    The executor thread turns ``spin_once`` until asked to leave: rclpy 7.1's
+    ``Executor.shutdown`` does not wait for a thread inside ``spin`` and
+    destroys the guard condition that thread waits on, which raised
+    ``InvalidHandle`` there (docs/design.md#shutdown-signals-and-os_exit).
+    The main thread only waits on the event (with a timeout, so Python signal
+    handlers run).
     """
     nodes = list(nodes)
     for node in nodes:
         executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, name="executor", daemon=True)
+    leaving = threading.Event()
+
+    def spin() -> None:
+        while not leaving.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=SPIN_TURN_S)
+
+    spinner = threading.Thread(target=spin, name="executor", daemon=True)
     spinner.start()
     while not stop.wait(0.2):
         if not spinner.is_alive():  # the executor died (context shut down elsewhere)
             break
     if on_stop is not None:
         on_stop()
-    executor.shutdown(timeout_sec=5.0)
+    leaving.set()
+    executor.wake()
     spinner.join(timeout=5.0)
+    executor.shutdown(timeout_sec=5.0)
     for node in nodes:
         node.destroy_node()
     rclpy.try_shutdown()
@@ -107,11 +123,13 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
     A node that refuses its parameters at construction (a
     `lyap_monitor.errors.UserError` such as `lyap_monitor.systems.ParameterError`,
     or rclpy's refusal of a parameter value: `STARTUP_USER_ERRORS`) ends with
-    one line on stderr and status 2; any other exception keeps its traceback.
+    one ERROR line of the ROS logger named ``name`` (console, as every node
+    log line, and the ROS log file) and status 2; any other exception keeps
+    its traceback.
     A stop signal during construction (`Interrupted`) ends it with status 0.
 
     Args:
-      name: executable name, for the error line.
+      name: executable name: the logger of the error line.
       make_node: ``() -> Node``.
       on_stop: ``(node) -> None``, run before the executor stops (join workers).
       executor: executor factory.
@@ -121,7 +139,7 @@ def run(name: str, make_node: Callable, on_stop: Callable, *, args=None,
     try:
         node = make_node()
     except STARTUP_USER_ERRORS as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr)
+        rclpy.logging.get_logger(name).error(str(exc))
         rclpy.try_shutdown()
         return 2
     except Interrupted:

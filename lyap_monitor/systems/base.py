@@ -22,15 +22,17 @@ State conventions
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-import jax
 import numpy as np
 
 from lyap_monitor.errors import UserError
 
-Params = Mapping[str, jax.Array]
-StepFn = Callable[[jax.Array, Params], jax.Array]
+if TYPE_CHECKING:  # the registry (and so `lyap --help`, the launch file) imports this module without jax
+    import jax
+
+Params = Mapping[str, "jax.Array"]
+StepFn = Callable[["jax.Array", Params], "jax.Array"]
 
 
 def euclidean_retract(x: jax.Array, delta: jax.Array) -> jax.Array:
@@ -90,6 +92,9 @@ class Task:
       gradient_differences: default ``"central"`` (2K + 1 losses) or
         ``"forward"`` (K + 1) differences of a finite-difference gradient
         (`lyap_monitor.mujoco_loss.fd_shifts`).
+      gains_robustness_weight: ``w`` [s] of an optimisation of the controller
+        gains alone (the optimizer node's default; ``None``: ``robustness_weight``),
+        for tasks whose default ``w`` counts on hardware parameters to move L_λ.
     """
 
     cost: Callable
@@ -104,6 +109,7 @@ class Task:
     check_resolution: bool = True
     fd_step: float = 0.05
     gradient_differences: str = "central"
+    gains_robustness_weight: float | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
