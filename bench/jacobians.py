@@ -12,10 +12,11 @@ For each robot, states are taken along a MuJoCo C rollout from x0 (after
 * MJX single: `make_jacobian_fn(system, "mjx")` on one state per call;
 * MJX batched ×B: the same function on B states per call (``batch="auto"``:
   vmap for contact-free models, lax.map for contact models on the CPU);
-* FD forward / centred: MuJoCo C ``mjd_transitionFD`` with the controller
-  chain rule over ``--fd-states`` states, split over each of ``--fd-threads``
-  thread counts (MuJoCo releases the GIL), so a GPU row can be compared with
-  all cores of the same host.
+* FD forward / centred: the fd backend (MuJoCo C rollouts of every perturbed
+  period, `lyap_monitor.fd_rollout`, with the controller's derivative) over
+  ``--fd-states`` states, on each of ``--fd-threads`` thread counts, so a GPU
+  row can be compared with all cores of the same host (thread scaling in
+  detail: ``bench/scaling.py --fd-threads``).
 
 Times are wall-clock per Jacobian, min and median over ``--repeats`` calls,
 after one warm-up call (whose duration, minus one warm call, is reported as the
