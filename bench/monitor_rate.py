@@ -152,10 +152,14 @@ def listen(robot: str) -> None:
                              lambda m: print("spectrum", time.perf_counter(), flush=True), 100)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
     print("listening", flush=True)
     sys.stdin.read()
     executor.shutdown(timeout_sec=5.0)
+    # A spinner still inside rclpy's wait when the interpreter exits aborts the process
+    # ("terminate called without an active exception"): join it first.
+    spinner.join(timeout=5.0)
     node.destroy_node()
     rclpy.try_shutdown()
 
@@ -200,13 +204,13 @@ class Listener:
 
 def start_monitor(robot_args: list[str], backend: str, window: int, hop: int, log) -> subprocess.Popen:
     """``robot_args``: the ``-p`` arguments that choose the robot; ``backend`` is ``mjx``, ``fd``
-    (centred differences) or ``fd-forward``, each optionally with ``xN`` for ``fd_threads`` N
+    (centred differences) or ``fd-forward``, each optionally with ``xN`` for ``max_threads`` N
     (``fd-forward-x2``)."""
     exe = pathlib.Path(sys.executable).parent / "monitor"
     name, _, threads = backend.partition("-x")
     backend, _, differences = name.partition("-")
     args = [str(exe), "--ros-args", *robot_args, "-p", f"backend:={backend}",
-            "-p", f"fd_differences:={differences or 'centred'}", "-p", f"fd_threads:={threads or 1}",
+            "-p", f"fd_differences:={differences or 'centred'}", "-p", f"max_threads:={threads or 1}",
             "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
             "-p", "param_source:=own", "-p", "queue_depth:=5000"]
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
