@@ -19,6 +19,7 @@ import rclpy.logging
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from lyap_monitor.errors import UserError
 
@@ -82,8 +83,9 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
     leaving = threading.Event()
 
     def spin() -> None:
+        turn = _turn(executor)
         while not leaving.is_set() and executor.context.ok():
-            executor.spin_once(timeout_sec=SPIN_TURN_S)
+            turn()
 
     spinner = threading.Thread(target=spin, name="executor", daemon=True)
     spinner.start()
@@ -99,6 +101,21 @@ def spin_until_signal(executor: Executor, nodes: Iterable, stop: threading.Event
     for node in nodes:
         node.destroy_node()
     rclpy.try_shutdown()
+
+
+def _turn(executor) -> Callable[[], None]:
+    """One turn of ``executor``, at most `SPIN_TURN_S` long.
+
+    rclpy's Python executors: ``spin_once``.  rclpy's ``EventsExecutor``
+    (whose ``spin()`` in rclpy 7.1 delivers no message and keeps a core busy):
+    ``spin_until_future_complete`` on a future that never completes, which
+    handles every event of the turn in C++ and measured cheaper than its
+    ``spin_once`` (docs/intake.md#driving-the-eventsexecutor).
+    """
+    if isinstance(executor, Executor):
+        return lambda: executor.spin_once(timeout_sec=SPIN_TURN_S)
+    never = Future()
+    return lambda: executor.spin_until_future_complete(never, timeout_sec=SPIN_TURN_S)
 
 
 def leave(code: int) -> int:
