@@ -31,7 +31,10 @@ setup(
     extras_require={
         # A real ROS 2 Jazzy install brings rclpy and the messages itself.
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7.1,<7.2", "ros-jazzy-common-interfaces>=5.3,<5.4"],
-        "test": ["pytest>=8,<10", "hypothesis>=6.100,<7", "colcon-common-extensions>=0.3,<0.4"],
+        # ONNX policies (docs/controllers.md); onnxruntime cross-checks the JAX interpreter in the tests.
+        "policy": ["onnx>=1.17,<2", "onnxruntime>=1.20,<2"],
+        "test": ["pytest>=8,<10", "hypothesis>=6.100,<7", "colcon-common-extensions>=0.3,<0.4",
+                 "onnx>=1.17,<2", "onnxruntime>=1.20,<2"],
         # Peers compared in bench/spectrum_vs_peers.py.
         "bench": ["lyapax>=0.3,<0.4", "pynamicalsys>=1.7,<2"],
     },

@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor import lyapunov, parallel
+from lyap_monitor import closed_loop_jacobian, lyapunov, parallel
 from lyap_monitor.systems.base import System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, clear_divergence, diverged
 
@@ -163,15 +163,9 @@ class JacobianFn:
 
     # -- FD -------------------------------------------------------------------
     def _controller_terms(self, states, params):
-        """ctrl (n, nu) and ∂ctrl/∂x in tangent coordinates (n, nu, d), for all states in one call."""
+        """ctrl (n, nu), ∂ctrl/∂x (n, nu, d) and ∂c'/∂x (n, nc, d) in tangent coordinates, in one call."""
         self.n_traces += 1
-        s = self.system
-
-        def one(x):
-            ctrl = lambda delta: s.robot.controller(s.retract(x, delta), params)  # noqa: E731
-            zero = jnp.zeros(s.tangent_dim)
-            return ctrl(zero), jax.jacfwd(ctrl)(zero)
-        return jax.vmap(one)(states)
+        return jax.vmap(lambda x: closed_loop_jacobian.controller_terms(self.system, x, params))(states)
 
     def _fd_model(self, params) -> mujoco.MjModel:
         robot = self.system.robot
@@ -191,27 +185,27 @@ class JacobianFn:
         datas = self._fd_data(model)
         d = self.system.tangent_dim
         out = np.empty((states.shape[0], d, d))
-        ctrls, dctrl = (np.asarray(arr) for arr in
-                        self._ctrl_terms(jax.device_put(states), _as_jax_params(params)))
+        ctrls, dctrl, _, dnext = (np.asarray(arr) for arr in
+                                  self._ctrl_terms(jax.device_put(states), _as_jax_params(params)))
         chunks = [c for c in np.array_split(np.arange(states.shape[0]), self.threads) if c.size]
         if len(chunks) == 1:
-            self._fd_rows(model, datas[0], states, ctrls, dctrl, chunks[0], out)
+            self._fd_rows(model, datas[0], states, ctrls, dctrl, dnext, chunks[0], out)
         else:
-            for done in [self._pool.submit(self._fd_rows, model, data, states, ctrls, dctrl, c, out)
+            for done in [self._pool.submit(self._fd_rows, model, data, states, ctrls, dctrl, dnext, c, out)
                          for c, data in zip(chunks, datas)]:
                 done.result()
         return out
 
-    def _fd_rows(self, model, data, states, ctrls, dctrl, rows, out) -> None:
+    def _fd_rows(self, model, data, states, ctrls, dctrl, dnext, rows, out) -> None:
         """Write the FD Jacobians of ``states[rows]`` into ``out[rows]``, with ``data`` as scratch."""
         robot = self.system.robot
-        d, nu = self.system.tangent_dim, robot.nu
+        d, nu = 2 * robot.nv + robot.na, robot.nu  # the plant's tangent dimension (mjd_transitionFD's)
         a = np.zeros((d, d))
         b = np.zeros((d, nu))
         for i in rows:
             robot.load_c(data, states[i])
             data.ctrl[:] = ctrls[i]
-            out[i] = closed_loop_fd(model, data, robot.substeps, self.eps, self.centred, dctrl[i], a, b)
+            out[i] = closed_loop_fd(model, data, robot.substeps, self.eps, self.centred, dctrl[i], a, b, dnext[i])
 
     # -- public ---------------------------------------------------------------
     def device_jacobians(self, states: jax.Array, params) -> jax.Array:
@@ -235,12 +229,13 @@ class JacobianFn:
 
 
 def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, eps: float, centred: bool,
-                   dctrl: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+                   dctrl: np.ndarray, a: np.ndarray, b: np.ndarray, dnext: np.ndarray | None = None) -> np.ndarray:
     """dΦ (d, d) of one control period from the state in ``data`` (ctrl set), leaving ``data`` one period on.
 
     Per substep ``mjd_transitionFD`` gives ``A (d, d)``, ``B (d, nu)`` (written into the scratch
     ``a``, ``b``), then ``mj_step`` advances; the chain rule composes them, and the held control's
-    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``.  All NaN where MuJoCo
+    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``; with a controller state,
+    ``dnext (nc, d)`` (∂c'/∂x) completes the augmented map (`closed_loop_jacobian.compose`).  All NaN where MuJoCo
     flagged a diverging state meanwhile (`mjx_robot.diverged`: it auto-reset the data to qpos0).
     """
     clear_divergence(data)
@@ -248,9 +243,10 @@ def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, ep
         mujoco.mjd_transitionFD(model, data, eps, centred, a, b, None, None)
         m_acc, n_acc = (a.copy(), b.copy()) if sub == 0 else (a @ m_acc, a @ n_acc + b)
         mujoco.mj_step(model, data)
+    dnext = np.zeros((0, dctrl.shape[1])) if dnext is None else dnext
     if diverged(data):
-        return np.full_like(m_acc, np.nan)
-    return m_acc + n_acc @ dctrl
+        return np.full((dctrl.shape[1],) * 2, np.nan)
+    return closed_loop_jacobian.compose(m_acc, n_acc, dctrl, dnext)
 
 
 def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto",

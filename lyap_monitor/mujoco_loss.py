@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor import jacobians
+from lyap_monitor import closed_loop_jacobian, jacobians
 from lyap_monitor.jacobians import closed_loop_fd, has_contacts, mjx_unsupported
 from lyap_monitor.systems.base import ParameterError, System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, diverged
@@ -102,16 +102,13 @@ def default_threads() -> int:
 def _jitted(system: System):
     """Per system (hashed by identity): the jitted, batched controller terms and task cost.
 
-    ``control(xs (J, state_dim), params (leading J)) -> (ctrl (J, nu), ∂ctrl/∂δ (J, nu, d))``
-    in tangent coordinates, one call for all J rollouts of a step;
+    ``control(xs (J, state_dim), params (leading J)) -> (ctrl (J, nu), ∂ctrl/∂δ (J, nu, d), c' (J, nc),
+    ∂c'/∂δ (J, nc, d))`` in tangent coordinates (`closed_loop_jacobian.controller_terms`), one call for
+    all J rollouts of a step;
     ``cost(x0, states, params) -> (cost, metrics)``.
     """
-    robot = system.robot
-
     def control(x, params):
-        ctrl = lambda delta: robot.controller(system.retract(x, delta), params)  # noqa: E731
-        zero = jnp.zeros(system.tangent_dim, dtype=x.dtype)
-        return ctrl(zero), jax.jacfwd(ctrl)(zero)
+        return closed_loop_jacobian.controller_terms(system, x, params)
 
     cost = jax.jit(lambda x0, states, params: system.task.cost(x0, states, params, system.dt))
     return jax.jit(jax.vmap(control)), cost
@@ -182,21 +179,23 @@ class MujocoLoss:
         block = max(1, min(n, JACOBIAN_BLOCK_ENTRIES // (n_jobs * d * d)))
         jac = np.empty((n_jobs, block, d, d))
         chunks = [c for c in np.array_split(np.arange(n_jobs), min(self.threads, n_jobs)) if len(c)]
-        scratch = [(np.zeros((d, d)), np.zeros((d, robot.nu))) for _ in chunks]
+        p = 2 * robot.nv + robot.na  # the plant's tangent dimension (mjd_transitionFD's)
+        scratch = [(np.zeros((p, p)), np.zeros((p, robot.nu))) for _ in chunks]
         n_state = robot.nq + robot.nv + robot.na
 
-        def advance(i, chunk, a, b, ctrl, dctrl):
+        def advance(i, chunk, a, b, ctrl, dctrl, c_next, dnext):
             """Step ``i`` of the rollouts in ``chunk``: substeps with their FD Jacobians, into ``jac[:, i % block]``."""
             for j in chunk:
                 model, data = models[j], datas[j]
                 robot.load_c(data, xs[j])
                 data.ctrl[:] = ctrl[j]
                 jac[j, i % block] = closed_loop_fd(model, data, robot.substeps, JACOBIAN_EPS, self.centred,
-                                                   dctrl[j], a, b)
+                                                   dctrl[j], a, b, dnext[j])
                 x = states[j, i]
                 x[:] = xs[j]
                 x[:robot.nq], x[robot.nq:robot.nq + robot.nv] = data.qpos, data.qvel
                 x[robot.nq + robot.nv:n_state] = data.act
+                x[robot.layout.c_slice] = c_next[j]
                 if robot.has_clock:
                     x[-1] += system.dt
 
@@ -215,11 +214,11 @@ class MujocoLoss:
         pool = ThreadPoolExecutor(len(chunks)) if len(chunks) > 1 else None
         try:
             for i in range(n):
-                ctrl, dctrl = (np.asarray(v) for v in self._control(jnp.asarray(xs), stacked))
+                terms = [np.asarray(v) for v in self._control(jnp.asarray(xs), stacked)]
                 if pool is None:
-                    advance(i, chunks[0], *scratch[0], ctrl, dctrl)
+                    advance(i, chunks[0], *scratch[0], *terms)
                 else:
-                    for done in [pool.submit(advance, i, c, *sc, ctrl, dctrl) for c, sc in zip(chunks, scratch)]:
+                    for done in [pool.submit(advance, i, c, *sc, *terms) for c, sc in zip(chunks, scratch)]:
                         done.result()
                 xs = states[:, i]
                 if (i + 1) % block == 0 or i + 1 == n:

@@ -6,7 +6,9 @@ held for ``substeps`` timesteps, solver warm start zeroed at each period's
 start), the tangent Jacobian of one period is a centred finite difference in
 the coordinates of ``mj_integratePos`` / ``mj_differentiatePos`` (position
 tangent nv, velocity nv, activation na), and the spectrum is the QR (Benettin)
-method.  Tests compare the package's numbers against these.
+method.  A controller with its own state (an integrator, a previous action) is
+the `augmented_*` pair: the state gains ``c`` and the tangent ``dc``.  Tests compare
+the package's numbers against these.
 """
 from __future__ import annotations
 
@@ -84,3 +86,45 @@ def qr_spectrum(jacs, dt, skip=0):
     lam = np.sort(logs.mean(axis=0))[::-1] / dt
     robustness = float(np.mean([np.linalg.slogdet(j)[1] for j in jacs[skip:]]) / dt)
     return lam, robustness
+
+
+def augmented_rollout(model, qpos0, law, c0, substeps, n):
+    """States ``(qpos, qvel, act, c)`` of ``n`` periods under ``law(qpos, qvel, c) -> (ctrl, c_next)``,
+    a controller with state ``c`` evaluated at each period's start; lists of arrays."""
+    data = mujoco.MjData(model)
+    out = []
+    qpos, qvel, act, c = np.array(qpos0, float), np.zeros(model.nv), np.zeros(model.na), np.array(c0, float)
+    for _ in range(n):
+        out.append((qpos, qvel, act, c))
+        ctrl, c_next = law(qpos, qvel, c)
+        qpos, qvel, act = period(model, data, qpos, qvel, act, ctrl, substeps)
+        c = np.asarray(c_next, float)
+    return out
+
+
+def augmented_jacobians(model, states, law, substeps, eps=1e-6):
+    """Centred-FD Jacobians ``(n, d, d)``, ``d = 2nv + na + nc``, of the closed loop with controller state
+    (tangent ``(dq, dv, da, dc)``) at every state of ``states`` (from `augmented_rollout`)."""
+    data = mujoco.MjData(model)
+    nv, na = model.nv, model.na
+    out = []
+    for qpos, qvel, act, c in states:
+        d = 2 * nv + na + len(c)
+
+        def phi(delta):
+            qp = qpos.copy()
+            mujoco.mj_integratePos(model, qp, delta[:nv], 1.0)
+            qv, ac, cc = qvel + delta[nv:2 * nv], act + delta[2 * nv:2 * nv + na], c + delta[2 * nv + na:]
+            ctrl, c_next = law(qp, qv, cc)
+            return (*period(model, data, qp, qv, ac, ctrl, substeps), np.asarray(c_next, float))
+
+        jac = np.empty((d, d))
+        for k in range(d):
+            e = np.zeros(d)
+            e[k] = eps
+            plus, minus = phi(e), phi(-e)
+            dq = np.empty(nv)
+            mujoco.mj_differentiatePos(model, dq, 1.0, minus[0], plus[0])
+            jac[:, k] = np.concatenate([dq, plus[1] - minus[1], plus[2] - minus[2], plus[3] - minus[3]]) / (2 * eps)
+        out.append(jac)
+    return np.stack(out)

@@ -5,12 +5,16 @@ entries every 0.5 s until it answers once, and adopts every later change
 the simulator announces on ``/parameter_events`` (a newer event wins over a
 late initial answer).  Each accepted θ goes to ``on_theta``; the
 simulator's robot goes to ``on_robot`` (``None`` when it matches, else the
-message naming both robots).
+message naming both robots).  A node without a ``robot`` parameter (a
+ros2_control controller) is not checked; the θ entries it declares under
+their ROS names (``gains.<joint>.p``: `RobotInfo.param_aliases`) are followed
+like the simulator's.
 """
 from __future__ import annotations
 
 from typing import Callable
 
+import numpy as np
 from rcl_interfaces.msg import ParameterEvent
 from rcl_interfaces.srv import GetParameters
 from rclpy.parameter import Parameter, parameter_value_to_python
@@ -32,7 +36,8 @@ class SimulatorTheta:
         self._on_theta = on_theta
         self._on_robot = on_robot
         self._from_events = False
-        self._names = ["robot", *system.param_specs]
+        self._aliases = dict(system.robot.param_aliases) if system.robot is not None else {}
+        self._names = ["robot", *system.param_specs, *self._aliases]
         node.create_subscription(ParameterEvent, "/parameter_events", self._on_event,
                                  qos_profile_parameter_events)
         self._client = node.create_client(GetParameters, f"{self.simulator}/get_parameters")
@@ -58,7 +63,7 @@ class SimulatorTheta:
         self._adopt([Parameter.from_parameter_msg(m) for m in msgs], initial=False)
 
     def _adopt(self, parameters: list, initial: bool) -> None:
-        robot = [p.value for p in parameters if p.name == "robot"]
+        robot = [p.value for p in parameters if p.name == "robot" and p.value is not None]
         if robot:
             self._on_robot(None if robot[0] == self._system.name else
                            f"simulator runs {robot[0]!r}, monitor is set up for {self._system.name!r}")
@@ -66,7 +71,7 @@ class SimulatorTheta:
                 return
         if initial and self._from_events:
             return  # a parameter event already brought newer values
-        relevant = [p for p in parameters if p.name in self._system.param_specs]
+        relevant = [p for p in parameters if p.name in self._system.param_specs] + self._unaliased(parameters)
         if not relevant:
             return
         try:
@@ -76,3 +81,13 @@ class SimulatorTheta:
             return
         self._from_events |= not initial
         self._on_theta(self.theta, relevant)
+
+    def _unaliased(self, parameters: list) -> list:
+        """The θ entries that ``parameters`` set under their ROS names, as whole θ parameters."""
+        updates: dict[str, np.ndarray] = {}
+        for p in parameters:
+            if p.name in self._aliases and p.value is not None:
+                key, index = self._aliases[p.name]
+                vector = updates.setdefault(key, np.array(self.theta[key], dtype=np.float64, copy=True))
+                vector[index] = p.value
+        return [Parameter(key, value=vector.tolist()) for key, vector in updates.items()]

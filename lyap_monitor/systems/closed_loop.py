@@ -1,39 +1,21 @@
 """The closed loop of a user's robot model: model + controller spec -> robot `System`.
 
-Two modes (``docs/robot_models.md`` has worked examples):
+The spec names one controller law (``docs/controllers.md``; each law is a
+module of `lyap_monitor.systems.controllers` behind ``ctrl, c_next =
+law.step(x_plant, c, params)``): the model's own actuators with held ctrl
+(`servo_hold`, no law keys), a joint PD on torque actuators (`joint_pd`:
+``kp``/``kd``) or a PID as ros2_control computes it (`pid`: ``gains``).  This
+module checks the spec against the model, resolves joints and actuators,
+builds the start state ``x = (qpos, qvel, act, c, held)`` and how messages
+map onto it (`Wire`, `Recovery`), and hands the law to
+`mjx_robot.build_robot`.  Controller spec (YAML mapping; every key optional
+except as noted; ``docs/robot_models.md`` has worked examples)::
 
-**The model's actuators are the controller** (no ``kp``/``kd`` in the spec,
-or no spec at all; the default for a model with actuators).  Position,
-velocity and ``general`` gain/bias servos and motors act as the model says.
-Their ``ctrl`` is not a function of the state: it is carried in the state as
-*held* entries (``x = (qpos, qvel, act, held)``) that a step keeps constant,
-so the tangent map is the transition Jacobian with ctrl held over the
-control period.  The held ctrl comes from the spec's ``setpoint``, else from
-the keyframe's ``ctrl``, else 0; for recordings it is recovered per message
-from the recorded joint efforts by inverting the actuator's affine force law
-(`Recovery`).
-
-**An external joint controller on torque actuators** (``kp``/``kd`` given):
-on each joint of ``joints``, through its one torque actuator (a motor: fixed
-gain, no bias, no dynamics; ``ctrl = τ / gear``)::
-
-    τ = −kp (q − posture) − kd q̇ + τ_g + τ_ff        [N·m or N]
-
-``τ_g`` (``gravity_compensation: true``) is the gravity generalised force at
-the posture: ``qfrc_bias`` at q̇ = 0 in the x0 configuration with the PD
-joints at ``posture``, evaluated once (constant, so the controller's
-derivative is that of the PD terms; exact at the posture).  ``τ_ff``
-(``feedforward``) is a constant torque per joint.  The tangent map is
-``A + B·K`` with ``K`` the controller's derivative.  Actuators on other joints
-are held as in the first mode.  A model without any actuator (a URDF) gets an
-ideal torque motor (gear 1, unlimited) on each PD joint.
-
-Controller spec (YAML mapping; every key optional except as noted)::
-
-    joints: [q1, q2]           # PD joints (model names); needed with kp/kd
+    joints: [q1, q2]           # the law's joints (model names); needed with kp/kd or gains
     posture: [0.0, 0.0]        # q_ref [rad or m], one per joint
-    kp: [20.0, 20.0]           # N·m/rad (N/m for slides)
-    kd: [5.0, 5.0]             # N·m·s/rad
+    kp: [20.0, 20.0]           # PD: N·m/rad (N/m for slides)
+    kd: [5.0, 5.0]             # PD: N·m·s/rad
+    gains: {q1: {p: 20.0, i: 1.0, d: 5.0, i_clamp_max: 2.0, i_clamp_min: -2.0}, q2: ...}   # PID
     gravity_compensation: false
     feedforward: [0.0, 0.0]    # N·m
     setpoint: {actuator_or_joint: value}   # held ctrl (actuator units)
@@ -46,15 +28,11 @@ Controller spec (YAML mapping; every key optional except as noted)::
     joint_prefix: panda_       # message name = prefix + model name
     joint_map: {msg_name: model_name}
 
-Joints: hinge and slide joints are read from ``sensor_msgs/JointState``; a
-free joint anywhere in the model is the floating base (from
-``nav_msgs/Odometry``, then required); ball joints must be held.  Every
-mismatch between the spec and the model is a one-line `SpecError`.
+Every mismatch between the spec and the model is a one-line `SpecError`.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 
 import jax.numpy as jnp
@@ -62,19 +40,24 @@ import mujoco
 import numpy as np
 import yaml
 
-from lyap_monitor.errors import UserError
 from lyap_monitor.systems import mjx_robot, robot_model
-from lyap_monitor.systems.base import ParamSpec, System, Task
+from lyap_monitor.systems.base import System, Task
+from lyap_monitor.systems.controllers import jax_callable, joint_pd, onnx_policy, pid, servo_hold
+from lyap_monitor.systems.controllers import joints as joints_mod
+from lyap_monitor.systems.controllers.joints import joint_actuators, name_of as _name
+from lyap_monitor.systems.controllers.law import Law, Plant, SpecError
 
-SPEC_KEYS = ("joints", "posture", "kp", "kd", "gravity_compensation", "feedforward", "setpoint", "keyframe",
-             "base_body", "substeps", "timestep", "hold", "ignore", "joint_prefix", "joint_map")
+COMMON_KEYS = ("setpoint", "keyframe", "base_body", "substeps", "timestep", "hold", "ignore", "joint_prefix",
+               "joint_map")
+PD_KEYS = ("joints", "posture", "kp", "kd", "gravity_compensation", "feedforward")
+LAW_KEYS = {"servo_hold": PD_KEYS, "joint_pd": PD_KEYS,
+            "pid": ("joints", "posture", "gains", "gravity_compensation", "feedforward"),
+            "jax_callable": ("joints", "posture", "callable", "options"), "onnx_policy": ("joints", "posture", "policy")}
+SPEC_KEYS = tuple(dict.fromkeys(PD_KEYS + ("gains", "callable", "options", "policy") + COMMON_KEYS))
 FREE, BALL, SLIDE, HINGE = (int(t) for t in (mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_BALL,
                                               mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE))
 _OBJ = mujoco.mjtObj
-
-
-class SpecError(UserError):
-    """The model and the controller spec do not fit together, or the spec is malformed; one line."""
+__all__ = ["SpecError", "ControllerSpec", "parse_spec", "read_spec", "build", "load", "Recovery", "Wire"]
 
 
 # ---------------------------------------------------------------------------
@@ -83,7 +66,13 @@ class SpecError(UserError):
 
 @dataclasses.dataclass(frozen=True)
 class ControllerSpec:
-    """A parsed, shape-checked controller spec (module docstring); vectors are float64 (n_pd,)."""
+    """A parsed, shape-checked controller spec (module docstring); vectors are float64 (n_joints,).
+
+    ``law`` is the controller law's module name (``"servo_hold"``, ``"joint_pd"``, ``"pid"``,
+    ``"jax_callable"``, ``"onnx_policy"``); ``gains`` the PID's per-joint gains (`pid.parse_gains`);
+    ``callable`` and ``options`` a user law's factory and its arguments (`jax_callable`); ``policy``
+    an ONNX policy's declaration (`onnx_policy`).
+    """
 
     label: str
     joints: tuple[str, ...] = ()
@@ -101,10 +90,11 @@ class ControllerSpec:
     ignore: tuple[str, ...] = ()
     joint_prefix: str = ""
     joint_map: dict = dataclasses.field(default_factory=dict)
-
-    @property
-    def pd(self) -> bool:
-        return self.kp is not None
+    law: str = "servo_hold"
+    gains: dict | None = None
+    callable: str | None = None
+    options: dict = dataclasses.field(default_factory=dict)
+    policy: dict | None = None
 
 
 def _vector(data: dict, key: str, n: int, label: str, default=None) -> np.ndarray | None:
@@ -144,14 +134,25 @@ def parse_spec(data, label: str) -> ControllerSpec:
     unknown = sorted(set(data) - set(SPEC_KEYS))
     if unknown:
         raise SpecError(f"controller spec {label}: unknown key {unknown[0]!r} (known: {', '.join(SPEC_KEYS)})")
+    law = _law_of(data)
+    unknown = sorted(set(data) - set(LAW_KEYS[law]) - set(COMMON_KEYS))
+    if unknown:
+        known = ", ".join(LAW_KEYS[law] + COMMON_KEYS)
+        raise SpecError(f"controller spec {label}: unknown key {unknown[0]!r} for {LAW_TITLES[law]} (known: {known})")
     joints = _names(data, "joints", label)
-    gains = [k for k in ("kp", "kd", "posture") if k in data]
+    if law in ("pid", "onnx_policy") and not (joints and "posture" in data):
+        raise SpecError(f"controller spec {label}: {LAW_TITLES[law]} needs a non-empty 'joints' list and 'posture'")
+    if law == "jax_callable" and not (isinstance(data["callable"], str) and isinstance(data.get("options", {}), dict)):
+        raise SpecError(f"controller spec {label}: 'callable' must be a string 'module:function' or "
+                        f"'file.py:function', 'options' a mapping")
+    gains = [k for k in ("kp", "kd", "posture") if k in data] if law in ("joint_pd", "servo_hold") else ["kp"] * 3
     if gains and len(gains) < 3:
         raise SpecError(f"controller spec {label}: joint PD needs 'posture', 'kp' and 'kd' together")
     if gains and not joints:
         raise SpecError(f"controller spec {label}: 'kp'/'kd' need a non-empty 'joints' list")
     if joints and not gains:
-        raise SpecError(f"controller spec {label}: 'joints' lists PD joints and needs 'posture', 'kp', 'kd'")
+        raise SpecError(f"controller spec {label}: 'joints' lists the controlled joints and needs 'posture' with "
+                        f"'kp', 'kd' (PD) or 'gains' (PID)")
     n = len(joints)
     if len(set(joints)) != n:
         raise SpecError(f"controller spec {label}: 'joints' names a joint twice")
@@ -182,7 +183,26 @@ def parse_spec(data, label: str) -> ControllerSpec:
         keyframe=data.get("keyframe"), base_body=data.get("base_body"), substeps=substeps,
         timestep=None if timestep is None else float(timestep), hold=dict(hold),
         ignore=_names(data, "ignore", label), joint_prefix=data.get("joint_prefix", ""),
-        joint_map={str(k): str(v) for k, v in joint_map.items()})
+        joint_map={str(k): str(v) for k, v in joint_map.items()}, law=law,
+        gains=pid.parse_gains(data["gains"], joints, label) if law == "pid" else None,
+        callable=data.get("callable"), options=dict(data.get("options") or {}), policy=data.get("policy"))
+
+
+LAW_TITLES = {"servo_hold": "the model's own actuators", "joint_pd": "a joint PD (kp, kd)", "pid": "a PID (gains)",
+              "jax_callable": "a user's JAX controller (callable)", "onnx_policy": "an ONNX policy (policy)"}
+
+
+def _law_of(data: dict) -> str:
+    """The law a spec mapping names: ``kp``/``kd``/``posture`` a PD, ``gains`` a PID, nothing the servos."""
+    if "kp" in data or "kd" in data:
+        return "joint_pd"
+    if "gains" in data:
+        return "pid"
+    if "callable" in data:
+        return "jax_callable"
+    if "policy" in data:
+        return "onnx_policy"
+    return "joint_pd" if "posture" in data else "servo_hold"
 
 
 def read_spec(path: str | pathlib.Path) -> ControllerSpec:
@@ -262,28 +282,22 @@ class Wire:
 # Build
 # ---------------------------------------------------------------------------
 
-def _name(model, obj, i: int) -> str:
-    return mujoco.mj_id2name(model, obj, i) or f"#{i}"
+TORQUE_LAWS = {"joint_pd": ("PD", joint_pd.HINT), "pid": ("PID", pid.HINT)}  # law -> (role, hint)
 
 
-def _actuator_kind(model, a: int) -> str | None:
-    """``None`` for a torque input (motor), else a short description of the servo."""
-    bias = model.actuator_biasprm[a]
-    if int(model.actuator_dyntype[a]) != int(mujoco.mjtDyn.mjDYN_NONE):
-        return "an actuator with internal dynamics (dyntype != none)"
-    if int(model.actuator_gaintype[a]) != int(mujoco.mjtGain.mjGAIN_FIXED) or (
-            int(model.actuator_biastype[a]) != int(mujoco.mjtBias.mjBIAS_NONE) and np.any(bias[:3] != 0)):
-        if bias[1] != 0:
-            return f"a position servo (kp = {-bias[1]:g}): its ctrl is a position setpoint, not a torque"
-        if bias[2] != 0:
-            return f"a velocity servo (kv = {-bias[2]:g}): its ctrl is a velocity setpoint, not a torque"
-        return "not a pure torque input (gain/bias law)"
-    return None  # a motor (a scaled gain is still a torque input: ctrl = τ / (gear · gain))
+def _role(spec: ControllerSpec) -> tuple[str, str]:
+    """How messages name the spec's joints, and the hint for a wrong actuator."""
+    return TORQUE_LAWS.get(spec.law, ("controlled", "a policy's torque actions need a <motor>; or declare "
+                                                    "'action: position' for servos"))
 
 
-def _joint_actuators(model, jid: int) -> list[int]:
-    return [a for a in range(model.nu) if int(model.actuator_trntype[a]) == int(mujoco.mjtTrn.mjTRN_JOINT)
-            and model.actuator_trnid[a, 0] == jid]
+def _driven(model, spec: ControllerSpec, label: str):
+    """The law's joints resolved to their actuators (torque inputs for PD and PID), or ``None``."""
+    if not spec.joints:
+        return None
+    torque = spec.law in TORQUE_LAWS or (spec.law == "onnx_policy" and isinstance(spec.policy, dict)
+                                         and spec.policy.get("action", "torque") == "torque")
+    return joints_mod.resolve(model, spec.joints, label, *_role(spec), torque=torque)
 
 
 def _keyframe(model, spec: ControllerSpec | None, keyframe: str | None, label: str) -> int | None:
@@ -296,22 +310,9 @@ def _keyframe(model, spec: ControllerSpec | None, keyframe: str | None, label: s
     return keys.index(name)
 
 
-def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
-          keyframe: str | None = None) -> System:
-    """The robot `System` of a loaded model under a controller spec (module docstring).
-
-    Args:
-      loaded: from `robot_model.load` (its MjSpec is edited: timestep, added motors).
-      spec: the controller spec, or ``None`` (the model's actuators are the controller).
-      keyframe: start-state keyframe, overriding the spec's (default ``home`` if present, else qpos0).
-
-    Raises:
-      SpecError, robot_model.ModelError: one line for every mismatch.
-    """
-    label = loaded.source
-    spec = spec or ControllerSpec(label="(none)")
-    notes = list(loaded.notes)
-    mjspec = loaded.spec
+def _compile(loaded: robot_model.Loaded, spec: ControllerSpec, notes: list) -> mujoco.MjModel:
+    """The compiled model with the spec's timestep, and torque motors added to a model without actuators."""
+    label, mjspec = loaded.source, loaded.spec
     if spec.timestep is not None:
         mjspec.option.timestep = spec.timestep
     joint_names_spec = {j.name for j in mjspec.joints}
@@ -319,18 +320,21 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
         if name not in joint_names_spec:
             raise SpecError(f"model {label} has no joint {name!r} (controller spec {spec.label}; "
                             f"joints: {sorted(joint_names_spec)})")
-    if spec.pd and len(mjspec.actuators) == 0:
+    if spec.joints and len(mjspec.actuators) == 0:
         for name in spec.joints:
             motor = mjspec.add_actuator()
             motor.name, motor.target, motor.trntype = f"{name}_motor", name, int(mujoco.mjtTrn.mjTRN_JOINT)
         notes.append(f"model has no actuators: ideal torque motors (gear 1, unlimited) added on the "
-                     f"{len(spec.joints)} PD joints")
+                     f"{len(spec.joints)} {_role(spec)[0]} joints")
     model = robot_model.compile_spec(loaded)
-    if not spec.pd and model.nu == 0:
+    if spec.law == "servo_hold" and model.nu == 0:
         raise SpecError(f"model {label} has no actuators and no controller: give a controller spec with "
                         f"joint PD gains (joints, posture, kp, kd)")
+    return model
 
-    # joints: floating base, held, on the wire
+
+def _joints(model, spec: ControllerSpec, label: str) -> tuple[list[str], list[int], str | None]:
+    """``(joint names, the JointState joints, the floating base body or None)``; checks free, ball and held joints."""
     types = [int(t) for t in model.jnt_type]
     jname = [_name(model, _OBJ.mjOBJ_JOINT, j) for j in range(model.njnt)]
     free = [j for j in range(model.njnt) if types[j] == FREE]
@@ -351,8 +355,7 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
         if name not in jname or types[jname.index(name)] == FREE:
             raise SpecError(f"controller spec {spec.label}: 'hold' names {name!r}, not a hinge, slide or "
                             f"ball joint of model {label}")
-    wire_joints = [j for j in range(model.njnt) if types[j] in (HINGE, SLIDE)
-                   and jname[j] not in spec.hold]
+    wire_joints = [j for j in range(model.njnt) if types[j] in (HINGE, SLIDE) and jname[j] not in spec.hold]
     for j in range(model.njnt):
         if types[j] == BALL and jname[j] not in spec.hold:
             raise SpecError(f"model {label}: ball joint {jname[j]!r} cannot be read from a JointState; "
@@ -360,60 +363,20 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
     for name in spec.joints:
         if name in spec.hold:
             raise SpecError(f"controller spec {spec.label}: PD joint {name!r} is also held")
+    return jname, wire_joints, base_body
 
-    # actuators: PD torque inputs and held ctrl
-    pd_act, gear = [], []
-    for name in spec.joints:
-        jid = jname.index(name)
-        if types[jid] not in (HINGE, SLIDE):
-            raise SpecError(f"model {label}: PD joint {name!r} is not a hinge or slide joint")
-        acts = _joint_actuators(model, jid)
-        if len(acts) != 1:
-            raise SpecError(f"model {label}: PD joint {name!r} needs exactly one actuator with a joint "
-                            f"transmission; has {len(acts)}")
-        kind = _actuator_kind(model, acts[0])
-        if kind is not None:
-            raise SpecError(f"model {label}: actuator {_name(model, _OBJ.mjOBJ_ACTUATOR, acts[0])!r} on PD joint "
-                            f"{name!r} is {kind}; drop kp/kd from the spec to use the model's actuators as the "
-                            f"controller, or make it a <motor>")
-        pd_act.append(acts[0])
-        gear.append(float(model.actuator_gear[acts[0], 0] * model.actuator_gainprm[acts[0], 0]))
-    held_act = [a for a in range(model.nu) if a not in pd_act]
+
+def _recovery(model, wire_joints: list[int], held_act: list[int], setpoint_act: set,
+              held_start: int) -> tuple[Recovery | None, list[str]]:
+    """The held ctrl recoverable from recorded efforts (`Recovery`), and the actuators that are not."""
+    nq = int(model.nq)
     act_names = [_name(model, _OBJ.mjOBJ_ACTUATOR, a) for a in range(model.nu)]
-    key = _keyframe(model, spec, keyframe, label)
-    held_default = np.asarray(model.key_ctrl[key][held_act] if key is not None else np.zeros(len(held_act)))
-    setpoint_act = set()
-    for name, value in spec.setpoint.items():
-        if name in act_names:
-            a = act_names.index(name)
-        elif name in jname and len(_joint_actuators(model, jname.index(name))) == 1:
-            a = _joint_actuators(model, jname.index(name))[0]
-        else:
-            raise SpecError(f"controller spec {spec.label}: setpoint {name!r} is neither an actuator nor a joint "
-                            f"with one actuator of model {label} (actuators: {act_names})")
-        if a in pd_act:
-            raise SpecError(f"controller spec {spec.label}: setpoint {name!r} is on a PD joint")
-        held_default[held_act.index(a)] = float(value)
-        setpoint_act.add(a)
-
-    # start state and template
-    nq, nv, na = int(model.nq), int(model.nv), int(model.na)
-    qpos0 = np.array(model.key_qpos[key] if key is not None else model.qpos0)
-    act0 = np.array(model.key_act[key]) if key is not None and na else np.zeros(na)
-    for name, value in spec.hold.items():
-        if value is not None:
-            qpos0[model.jnt_qposadr[jname.index(name)]] = value
-    layout = mjx_robot.TangentLayout.from_model(model, False, len(held_act))
-    x0 = np.concatenate([qpos0, np.zeros(nv), act0, held_default])
-    held_start = nq + nv + na
-
-    # recovery of held ctrl from efforts
     wire_index = {j: i for i, j in enumerate(wire_joints)}
     rows, unrecovered = [], []
     for slot, a in enumerate(held_act):
         jid = int(model.actuator_trnid[a, 0])
         ok = (a not in setpoint_act and int(model.actuator_trntype[a]) == int(mujoco.mjtTrn.mjTRN_JOINT)
-              and jid in wire_index and len(_joint_actuators(model, jid)) == 1
+              and jid in wire_index and len(joint_actuators(model, jid)) == 1
               and int(model.actuator_dyntype[a]) == int(mujoco.mjtDyn.mjDYN_NONE)
               and int(model.actuator_gaintype[a]) in (int(mujoco.mjtGain.mjGAIN_FIXED), int(mujoco.mjtGain.mjGAIN_AFFINE))
               and int(model.actuator_biastype[a]) in (int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE)))
@@ -427,11 +390,72 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
                 else np.zeros(3))
         rows.append((slot, wire_index[jid], int(model.jnt_qposadr[jid]), nq + int(model.jnt_dofadr[jid]),
                      float(model.actuator_gear[a, 0]), gain, bias))
-    recovery = None
-    if rows:
-        slot, joint, qi, vi, g, gain, bias = zip(*rows)
-        recovery = Recovery(held_start + np.asarray(slot), np.asarray(joint), np.asarray(qi), np.asarray(vi),
-                            np.asarray(g), np.stack(gain), np.stack(bias))
+    if not rows:
+        return None, unrecovered
+    slot, joint, qi, vi, g, gain, bias = zip(*rows)
+    return Recovery(held_start + np.asarray(slot), np.asarray(joint), np.asarray(qi), np.asarray(vi),
+                    np.asarray(g), np.stack(gain), np.stack(bias)), unrecovered
+
+
+def _make_law(plant: Plant, spec: ControllerSpec) -> Law:
+    """The spec's law (its own module builds it)."""
+    if spec.law in TORQUE_LAWS:
+        tau = joints_mod.constant_torque(plant.model, plant.joints, plant.qpos0, spec.posture, spec.feedforward,
+                                         spec.gravity_compensation)
+        if spec.law == "pid":
+            return pid.make(plant, spec.posture, spec.gains, tau)
+        return joint_pd.make(plant, spec.posture, spec.kp, spec.kd, tau)
+    if spec.law == "jax_callable":
+        return jax_callable.make(plant, spec.callable, spec.options)
+    if spec.law == "onnx_policy":
+        return onnx_policy.make(plant, spec.posture, spec.policy)
+    return servo_hold.make(plant)
+
+
+def _fold(law: Law, plant_end: int):
+    """``(controller(x, θ) -> ctrl, next_state(x, θ) -> c_next or None)`` of the law on the full state
+    ``x = (qpos, qvel, act, c, held)``, with ``c`` at ``x[plant_end:plant_end + nc]``."""
+    nc = law.nc
+    if nc == 0:
+        return (lambda x, params: law.step(x, x[:0], params)[0]), None
+
+    def split(x):
+        return jnp.concatenate([x[:plant_end], x[plant_end + nc:]]), x[plant_end:plant_end + nc]
+    return (lambda x, params: law.step(*split(x), params)[0]), (lambda x, params: law.step(*split(x), params)[1])
+
+
+def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
+          keyframe: str | None = None) -> System:
+    """The robot `System` of a loaded model under a controller spec (module docstring).
+
+    Args:
+      loaded: from `robot_model.load` (its MjSpec is edited: timestep, added motors).
+      spec: the controller spec, or ``None`` (the model's actuators are the controller).
+      keyframe: start-state keyframe, overriding the spec's (default ``home`` if present, else qpos0).
+
+    Raises:
+      SpecError, robot_model.ModelError: one line for every mismatch.
+    """
+    label, spec, notes = loaded.source, spec or ControllerSpec(label="(none)"), list(loaded.notes)
+    model = _compile(loaded, spec, notes)
+    jname, wire_joints, base_body = _joints(model, spec, label)
+    driven = _driven(model, spec, label)
+    key = _keyframe(model, spec, keyframe, label)
+    held_act, held_default, setpoint_act = servo_hold.held_controls(
+        model, [] if driven is None else list(driven.act), key, spec.setpoint, spec.label, label)
+    nq, nv, na = int(model.nq), int(model.nv), int(model.na)
+    qpos0 = np.array(model.key_qpos[key] if key is not None else model.qpos0)
+    act0 = np.array(model.key_act[key]) if key is not None and na else np.zeros(na)
+    for name, value in spec.hold.items():
+        if value is not None:
+            qpos0[model.jnt_qposadr[jname.index(name)]] = value
+    plant = Plant(model=model, label=label, spec_label=spec.label, dt=float(model.opt.timestep) * spec.substeps,
+                  qpos0=qpos0, joints=driven, hold=servo_hold.make_hold(int(model.nu), held_act, nq + nv + na),
+                  n_held=len(held_act))
+    law = _make_law(plant, spec)
+    x0 = np.concatenate([qpos0, np.zeros(nv), act0, law.c0, held_default])
+    held_start = nq + nv + na + law.nc
+    recovery, unrecovered = _recovery(model, wire_joints, held_act, setpoint_act, held_start)
     reverse = {v: k for k, v in spec.joint_map.items()}
     wire = Wire(names=tuple(reverse.get(jname[j], spec.joint_prefix + jname[j]) for j in wire_joints),
                 ignore=frozenset(spec.ignore), template=x0.copy(), held_start=held_start, recovery=recovery,
@@ -440,52 +464,19 @@ def build(loaded: robot_model.Loaded, spec: ControllerSpec | None = None, *,
         if model_name not in [jname[j] for j in wire_joints]:
             raise SpecError(f"controller spec {spec.label}: joint_map target {model_name!r} is not a "
                             f"JointState joint of model {label}")
-
-    # controller
-    pd_qpos = np.array([model.jnt_qposadr[jname.index(n)] for n in spec.joints], dtype=int)
-    pd_dof = np.array([model.jnt_dofadr[jname.index(n)] for n in spec.joints], dtype=int)
-    tau_const = np.zeros(len(spec.joints))
-    if spec.pd:
-        tau_const = spec.feedforward.copy()
-        if spec.gravity_compensation:
-            data = mujoco.MjData(model)
-            data.qpos[:] = qpos0
-            data.qpos[pd_qpos] = spec.posture
-            mujoco.mj_forward(model, data)
-            tau_const += data.qfrc_bias[pd_dof]
-    nu = int(model.nu)
-    pd_act_j, held_act_j = jnp.asarray(pd_act, dtype=int), jnp.asarray(held_act, dtype=int)
-    gear_j, posture_j = jnp.asarray(gear), jnp.asarray(spec.posture if spec.pd else np.zeros(0))
-    tau_j, n_held = jnp.asarray(tau_const), len(held_act)
-
-    def controller(x, params):
-        ctrl = jnp.zeros(nu, dtype=x.dtype)
-        if n_held:
-            ctrl = ctrl.at[held_act_j].set(x[held_start:held_start + n_held])
-        if pd_act:
-            tau = -params["Kp"] * (x[pd_qpos] - posture_j) - params["Kd"] * x[nq + pd_dof] + tau_j
-            ctrl = ctrl.at[pd_act_j].set(tau / gear_j)
-        return ctrl
-
-    if spec.pd:
-        params = {"Kp": spec.kp, "Kd": spec.kd}
-        # [0, inf): the box map is then theta = e^u, a log-parametrisation at any scale of gains
-        specs = {"Kp": ParamSpec((len(spec.joints),), 0.0, math.inf, "N·m/rad", "joint stiffness gains"),
-                 "Kd": ParamSpec((len(spec.joints),), 0.0, math.inf, "N·m·s/rad", "joint damping gains")}
-        mode = f"joint PD on {len(spec.joints)} torque actuators"
-    else:
-        params, specs = {}, {}
-        mode = f"its own {nu} actuators, ctrl held"
-    if n_held and spec.pd:
-        mode += f", {n_held} actuators held"
+    controller, next_state = _fold(law, nq + nv + na)
+    mode = law.description + (f", {len(held_act)} actuators held" if held_act and driven is not None else "")
     hardware = mjx_robot.FixedHardware(model, loaded.name)
+    task = (_posture_task(driven.qpos, driven.dof, spec.posture, nv, 2 * nv + na + law.nc)
+            if driven is not None and spec.posture is not None else None)
     return mjx_robot.build_robot(
         name=loaded.name, summary=f"{label} ({loaded.fmt}) under {mode}", mj_model=model,
         joint_names=tuple(jname[j] for j in wire_joints), base_body=base_body, substeps=spec.substeps,
         has_clock=False, controller=controller, mj_model_for=hardware.mj_model_for,
-        mjx_model_for=hardware.mjx_model_for, x0=x0, params=params, param_specs=specs, default_steps=1000,
-        task=_posture_task(pd_qpos, pd_dof, spec.posture, nv, layout.tangent_dim) if spec.pd else None,
-        n_held=layout.n_held, wire=wire, notes=tuple(notes))
+        mjx_model_for=hardware.mjx_model_for, x0=x0, params=dict(law.params), param_specs=dict(law.param_specs),
+        default_steps=1000, task=task, n_held=len(held_act), wire=wire, notes=tuple(notes),
+        next_state=next_state, n_controller_state=law.nc, controller_state_labels=law.state_labels,
+        param_aliases=law.aliases)
 
 
 def _posture_task(qpos_index, dof_index, posture, nv: int, tangent_dim: int) -> Task:

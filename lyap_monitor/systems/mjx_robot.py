@@ -8,16 +8,18 @@ timesteps.  With the controller folded in, one period is the autonomous map
 
 State layout
 ------------
-``x = concat(qpos (nq,), qvel (nv,), act (na,), held (n_held,)[, t])`` in
-float64.  ``act`` are MuJoCo's actuator activations (stateful actuators;
-empty for most robots).  ``held`` are controls carried by the state and held
+``x = concat(qpos (nq,), qvel (nv,), act (na,), c (nc,), held (n_held,)[, t])``
+in float64.  ``act`` are MuJoCo's actuator activations (stateful actuators;
+empty for most robots).  ``c`` is the controller's own state (a PID's
+integral, a policy's previous action; `lyap_monitor.systems.controllers`),
+updated by the step and a tangent direction.  ``held`` are controls carried by the state and held
 by ``step`` (the setpoints of servo actuators that are their own controller,
 see `lyap_monitor.systems.closed_loop`).  The optional last entry ``t`` [s]
 is a gait clock (quadruped): ``step`` advances it by ``dt``.  The map is
 autonomous on (x, held, t); the trivial directions of ``held`` and ``t``
 (exponent 0) are excluded from the tangent space: ``retract`` leaves them
 unchanged and ``difference`` ignores them.  The tangent space has dimension
-``2 nv + na``, the size of ``mjd_transitionFD``'s A matrix.
+``2 nv + na + nc``; its first ``2 nv + na`` are those of ``mjd_transitionFD``'s A matrix.
 
 Tangent space
 -------------
@@ -135,6 +137,7 @@ class TangentLayout:
       na: actuator activations in ``x`` (tangent directions).
       ball_qpos, ball_dof: addresses of ball joints (4 qpos, 3 dofs each).
       n_held: held controls in ``x`` (not tangent directions).
+      nc: the controller's state in ``x`` (tangent directions after ``act``).
     """
 
     nq: int
@@ -146,9 +149,10 @@ class TangentLayout:
     ball_qpos: tuple[int, ...] = ()
     ball_dof: tuple[int, ...] = ()
     n_held: int = 0
+    nc: int = 0
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel, has_clock: bool, n_held: int = 0) -> "TangentLayout":
+    def from_model(cls, model: mujoco.MjModel, has_clock: bool, n_held: int = 0, nc: int = 0) -> "TangentLayout":
         types = np.asarray(model.jnt_type)
         free = np.flatnonzero(types == mujoco.mjtJoint.mjJNT_FREE)
         ball = np.flatnonzero(types == mujoco.mjtJoint.mjJNT_BALL)
@@ -156,15 +160,21 @@ class TangentLayout:
                    tuple(int(model.jnt_qposadr[j]) for j in free),
                    tuple(int(model.jnt_dofadr[j]) for j in free), has_clock, int(model.na),
                    tuple(int(model.jnt_qposadr[j]) for j in ball),
-                   tuple(int(model.jnt_dofadr[j]) for j in ball), int(n_held))
+                   tuple(int(model.jnt_dofadr[j]) for j in ball), int(n_held), int(nc))
 
     @property
     def tangent_dim(self) -> int:
-        return 2 * self.nv + self.na
+        return 2 * self.nv + self.na + self.nc
 
     @property
     def state_dim(self) -> int:
-        return self.nq + self.nv + self.na + self.n_held + int(self.has_clock)
+        return self.nq + self.nv + self.na + self.nc + self.n_held + int(self.has_clock)
+
+    @property
+    def c_slice(self) -> slice:
+        """Where the controller's state sits in ``x``."""
+        start = self.nq + self.nv + self.na
+        return slice(start, start + self.nc)
 
     def euclidean(self) -> tuple[np.ndarray, np.ndarray]:
         """qpos and dof indices of the hinge and slide coordinates (those that simply add)."""
@@ -206,8 +216,8 @@ def differentiate_pos(layout: TangentLayout, qpos_a: jax.Array, qpos_b: jax.Arra
 
 
 def make_tangent_ops(layout: TangentLayout):
-    """``(retract, difference)`` for states ``x = (qpos, qvel, act, held[, t])`` (see module docstring)."""
-    nq, nv, na = layout.nq, layout.nv, layout.na
+    """``(retract, difference)`` for states ``x = (qpos, qvel, act, c, held[, t])`` (see module docstring)."""
+    nq, nv, na = layout.nq, layout.nv, layout.na + layout.nc
     n = nq + nv + na
 
     def retract(x: jax.Array, delta: jax.Array) -> jax.Array:
@@ -283,6 +293,10 @@ class RobotInfo:
       has_clock: whether ``x`` ends with the gait clock ``t`` [s].
       layout: the `TangentLayout`.
       controller: pure JAX ``(x (state_dim,), params) -> ctrl (nu,)`` (actuator units).
+      next_state: pure JAX ``(x, params) -> c_next (nc,)``, the controller's state after the
+        period, or ``None`` for a controller without state.
+      param_aliases: ``{ros_name: (θ key, index)}``: single θ entries under the names a ROS
+        controller node declares (``gains.<joint>.p``), for the nodes that follow one.
       mj_model_for: ``params -> mujoco.MjModel`` with the hardware parameters
         applied (a fresh compiled C model; numpy, not traced).
       mjx_model_for: ``params -> mjx.Model`` with the hardware parameters
@@ -312,7 +326,10 @@ class RobotInfo:
     hardware_keys: tuple[str, ...]
     wire: Any = None
     notes: tuple[str, ...] = ()
+    next_state: Callable | None = None
+    param_aliases: Mapping[str, tuple[str, int]] = dataclasses.field(default_factory=dict)
     _controller_jit: Callable = dataclasses.field(repr=False, compare=False, default=None)
+    _next_state_jit: Callable = dataclasses.field(repr=False, compare=False, default=None)
 
     @property
     def dt(self) -> float:
@@ -326,9 +343,10 @@ class RobotInfo:
 
     def pack_state(self, qpos, qvel, t: float = 0.0, act=None, held=None) -> np.ndarray:
         """``x`` (state_dim,) from qpos (nq,), qvel (nv,), the clock t [s] (kept only if used),
-        act (na,) and the held controls (n_held,) (zeros when ``None``)."""
+        act (na,) and the held controls (n_held,) (zeros when ``None``; the controller state is 0)."""
         parts = [np.asarray(qpos, np.float64).reshape(self.nq), np.asarray(qvel, np.float64).reshape(self.nv),
                  np.zeros(self.na) if act is None else np.asarray(act, np.float64).reshape(self.na),
+                 np.zeros(self.layout.nc),
                  np.zeros(self.n_held) if held is None else np.asarray(held, np.float64).reshape(self.n_held)]
         if self.has_clock:
             parts.append(np.array([t], np.float64))
@@ -368,14 +386,17 @@ class RobotInfo:
         rounding differences.
 
         Returns:
-          ``x_next`` (state_dim,) numpy.
+          ``x_next`` (state_dim,) numpy, the controller's state (if any) advanced by ``next_state``.
         """
         x = np.asarray(x, np.float64)
         self.load_c(mj_data, x)
         mj_data.ctrl[:] = self.ctrl_numpy(x, params) if ctrl is None else ctrl
         for _ in range(self.substeps):
             mujoco.mj_step(mj_model, mj_data)
-        return self.read_c(mj_data, x)
+        out = self.read_c(mj_data, x)
+        if self.next_state is not None:
+            out[self.layout.c_slice] = np.asarray(self._next_state_jit(jnp.asarray(x), params))
+        return out
 
     def read_c(self, mj_data: mujoco.MjData, x) -> np.ndarray:
         """The state after a period that started at ``x``: qpos, qvel, act from ``mj_data``;
@@ -407,12 +428,13 @@ class LazyStep:
 
 
 def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Controller,
-              mjx_model_for: Callable, substeps: int, timestep: float) -> Callable:
+              mjx_model_for: Callable, substeps: int, timestep: float, next_state: Callable | None = None) -> Callable:
     """``step(x, params) -> x_next``: one control period with MJX (see module docstring).
 
     The controller is evaluated once at the period's start and held for
     ``substeps`` MJX steps of ``timestep`` seconds; ``mjx_model_for(params)``
-    applies the hardware parameters (traced).
+    applies the hardware parameters (traced); ``next_state(x, params)`` (if given) is the
+    controller's state after the period.
     """
     substeps = int(substeps)
     h = float(timestep)
@@ -445,6 +467,8 @@ def make_step(*, mj_model: mujoco.MjModel, layout: TangentLayout, controller: Co
         else:
             data, _ = jax.lax.scan(substep, data, None, length=substeps)
         tail = x[nq + nv + na:]
+        if next_state is not None:
+            tail = jnp.concatenate([next_state(x, params), tail[layout.nc:]])
         if layout.has_clock:
             tail = tail.at[-1].add(dt)
         return jnp.concatenate([data.qpos, data.qvel, data.act if na else data.qvel[:0], tail])
@@ -456,15 +480,18 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
                 base_body: str | None, substeps: int, has_clock: bool, controller: Controller,
                 mj_model_for, mjx_model_for, x0: np.ndarray, params: dict, param_specs: dict[str, ParamSpec],
                 default_steps: int, default_transient: int = 0, task: Task | None = None, n_held: int = 0,
-                wire: Any = None, notes: tuple[str, ...] = ()) -> System:
+                wire: Any = None, notes: tuple[str, ...] = (), next_state: Callable | None = None,
+                n_controller_state: int = 0, controller_state_labels: tuple[str, ...] = (),
+                param_aliases: Mapping[str, tuple[str, int]] | None = None) -> System:
     """Assemble the `System` (with a `RobotInfo` in ``robot``, and its optimisation ``task``) of one robot.
 
     The MJX step is built on its first call (`LazyStep`); ``mjx_model_for`` is
-    not called before.  MuJoCo's warnings are routed to Python's logging
+    not called before.  A controller with state gives ``next_state`` (the state after a period,
+    ``n_controller_state`` entries, tangent labels ``controller_state_labels``).  MuJoCo's warnings are routed to Python's logging
     (`lyap_monitor.mujoco_log`: no ``MUJOCO_LOG.TXT`` in the working directory).
     """
     mujoco_log.install()
-    layout = TangentLayout.from_model(mj_model, has_clock, n_held)
+    layout = TangentLayout.from_model(mj_model, has_clock, n_held, n_controller_state)
     timestep = float(mj_model.opt.timestep)
     info = RobotInfo(
         mj_model=mj_model, joint_names=tuple(joint_names), floating_base=bool(layout.free_qpos),
@@ -472,11 +499,14 @@ def build_robot(*, name: str, summary: str, mj_model: mujoco.MjModel, joint_name
         timestep=timestep, substeps=int(substeps), has_clock=has_clock, layout=layout,
         controller=controller, mj_model_for=mj_model_for, mjx_model_for=mjx_model_for,
         hardware_keys=tuple(k for k, s in param_specs.items() if s.kind == "hardware"),
-        wire=wire, notes=tuple(notes), _controller_jit=jax.jit(controller))
+        wire=wire, notes=tuple(notes), next_state=next_state, param_aliases=dict(param_aliases or {}),
+        _controller_jit=jax.jit(controller),
+        _next_state_jit=None if next_state is None else jax.jit(next_state))
     step = LazyStep(lambda: make_step(mj_model=mj_model, layout=layout, controller=controller,
-                                      mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep))
+                                      mjx_model_for=mjx_model_for, substeps=substeps, timestep=timestep,
+                                      next_state=next_state))
     retract, difference = make_tangent_ops(layout)
-    labels = tangent_labels(mj_model)
+    labels = tangent_labels(mj_model) + tuple(controller_state_labels)
     return System(
         name=name, summary=summary, dt=info.dt, step=step, x0=np.asarray(x0, np.float64),
         params={k: np.asarray(v, np.float64) for k, v in params.items()}, param_specs=param_specs,
