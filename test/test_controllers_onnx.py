@@ -165,3 +165,14 @@ def test_bad_policy_is_one_line(case, fragment, policy, tmp_path, capsys):
     assert main(["analyze", "--model", str(MODEL), "--controller", str(tmp_path / "spec.yaml"), "--steps", "5"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err and fragment in err, err
+
+
+def test_optimize_tunes_the_policy_action_scale(policy, tmp_path, capsys):
+    capsys.readouterr()
+    assert main(["optimize", "--model", str(MODEL), "--controller", policy["spec"], "--iterations", "2",
+                 "--keys", "action_scale", "--horizon-steps", "20", "--backend", "mujoco", "--threads", "1",
+                 "--no-figures", "--out", str(tmp_path / "out")]) == 0
+    doc = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert doc["optimized"]["loss"] <= doc["nominal"]["loss"]
+    assert np.isfinite([doc["nominal"]["robustness"], doc["optimized"]["robustness"]]).all()
+    assert len(doc["optimized"]["params"]["action_scale"]) == 3
