@@ -176,3 +176,26 @@ def test_optimize_tunes_the_policy_action_scale(policy, tmp_path, capsys):
     assert doc["optimized"]["loss"] <= doc["nominal"]["loss"]
     assert np.isfinite([doc["nominal"]["robustness"], doc["optimized"]["robustness"]]).all()
     assert len(doc["optimized"]["params"]["action_scale"]) == 3
+
+
+def test_position_actions_drive_the_servo_setpoints(tmp_path):
+    """On the servo arm, ``action: position``: ctrl = posture + scale · a at the policy's joints (onnxruntime's a)."""
+    from lyap_monitor.systems import closed_loop
+    rng = np.random.default_rng(3)
+    joints = ["shoulder_pan", "shoulder_lift", "elbow"]
+    weights = [(rng.normal(size=(9, 8)) / 3, rng.normal(size=8)), (rng.normal(size=(8, 3)) / 3, rng.normal(size=3))]
+    path = _export(tmp_path / "servo.onnx", weights)
+    posture = [0.1, -0.3, 0.5]
+    (tmp_path / "spec.yaml").write_text(json.dumps({"joints": joints, "posture": posture, "policy": {
+        "file": "servo.onnx", "action": "position", "action_scale": [0.2, 0.3, 0.4], "scales": {"joint_vel": 0.5}}}))
+    system = closed_loop.load(MODEL.with_name("arm6_servo.xml"), tmp_path / "spec.yaml")
+    x = np.array(system.x0)
+    robot = system.robot
+    x[robot.nq:robot.nq + 3] = [0.3, -0.2, 0.1]
+    x[robot.layout.c_slice] = [0.05, -0.1, 0.2]  # the previous action
+    ctrl = robot.ctrl_numpy(x, system.params)
+    obs = np.concatenate([x[:3] - posture, 0.5 * x[robot.nq:robot.nq + 3], x[robot.layout.c_slice]])[None]
+    a = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(None, {"obs": obs})[0][0]
+    np.testing.assert_allclose(ctrl[:3], np.asarray(posture) + np.array([0.2, 0.3, 0.4]) * a, rtol=1e-12)
+    model = robot.mj_model
+    np.testing.assert_array_equal(ctrl[3:], model.key_ctrl[0][3:])  # the other servos hold the keyframe
