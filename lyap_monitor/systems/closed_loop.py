@@ -125,15 +125,8 @@ def _mapping(data: dict, key: str, label: str, values: str) -> dict:
     return value
 
 
-def parse_spec(data, label: str) -> ControllerSpec:
-    """Check a spec mapping (module docstring) and return it as a `ControllerSpec`."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise SpecError(f"controller spec {label} must be a YAML mapping (keys: {', '.join(SPEC_KEYS)})")
-    unknown = sorted(set(data) - set(SPEC_KEYS))
-    if unknown:
-        raise SpecError(f"controller spec {label}: unknown key {unknown[0]!r} (known: {', '.join(SPEC_KEYS)})")
+def _law_and_joints(data: dict, label: str) -> tuple[str, tuple[str, ...]]:
+    """The law a spec mapping names and its joints, checked: no key the law does not take, the keys it needs."""
     law = _law_of(data)
     unknown = sorted(set(data) - set(LAW_KEYS[law]) - set(COMMON_KEYS))
     if unknown:
@@ -145,17 +138,31 @@ def parse_spec(data, label: str) -> ControllerSpec:
     if law == "jax_callable" and not (isinstance(data["callable"], str) and isinstance(data.get("options", {}), dict)):
         raise SpecError(f"controller spec {label}: 'callable' must be a string 'module:function' or "
                         f"'file.py:function', 'options' a mapping")
-    gains = [k for k in ("kp", "kd", "posture") if k in data] if law in ("joint_pd", "servo_hold") else ["kp"] * 3
-    if gains and len(gains) < 3:
-        raise SpecError(f"controller spec {label}: joint PD needs 'posture', 'kp' and 'kd' together")
-    if gains and not joints:
-        raise SpecError(f"controller spec {label}: 'kp'/'kd' need a non-empty 'joints' list")
-    if joints and not gains:
-        raise SpecError(f"controller spec {label}: 'joints' lists the controlled joints and needs 'posture' with "
-                        f"'kp', 'kd' (PD) or 'gains' (PID)")
-    n = len(joints)
-    if len(set(joints)) != n:
+    if law in ("joint_pd", "servo_hold"):
+        gains = [k for k in ("kp", "kd", "posture") if k in data]
+        if gains and len(gains) < 3:
+            raise SpecError(f"controller spec {label}: joint PD needs 'posture', 'kp' and 'kd' together")
+        if gains and not joints:
+            raise SpecError(f"controller spec {label}: 'kp'/'kd' need a non-empty 'joints' list")
+        if joints and not gains:
+            raise SpecError(f"controller spec {label}: 'joints' lists the controlled joints and needs 'posture' "
+                            f"with 'kp', 'kd' (PD) or 'gains' (PID)")
+    if len(set(joints)) != len(joints):
         raise SpecError(f"controller spec {label}: 'joints' names a joint twice")
+    return law, joints
+
+
+def parse_spec(data, label: str) -> ControllerSpec:
+    """Check a spec mapping (module docstring) and return it as a `ControllerSpec`."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise SpecError(f"controller spec {label} must be a YAML mapping (keys: {', '.join(SPEC_KEYS)})")
+    unknown = sorted(set(data) - set(SPEC_KEYS))
+    if unknown:
+        raise SpecError(f"controller spec {label}: unknown key {unknown[0]!r} (known: {', '.join(SPEC_KEYS)})")
+    law, joints = _law_and_joints(data, label)
+    n = len(joints)
     setpoint = _mapping(data, "setpoint", label, "number")
     for key, value in setpoint.items():
         if not isinstance(value, (int, float)) or not np.isfinite(value):
