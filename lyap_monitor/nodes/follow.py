@@ -1,7 +1,7 @@
 """Follow a running simulator's θ: one ``get_parameters`` at start-up, then ``/parameter_events``.
 
 `SimulatorTheta` asks the simulator node for ``robot`` and the robot's θ
-entries every 0.5 s until it answers once, and adopts every later change
+entries every 0.5 s until it answers once (then for each ROS name below), and adopts every later change
 the simulator announces on ``/parameter_events`` (a newer event wins over a
 late initial answer).  Each accepted θ goes to ``on_theta``; the
 simulator's robot goes to ``on_robot`` (``None`` when it matches, else the
@@ -37,24 +37,30 @@ class SimulatorTheta:
         self._on_robot = on_robot
         self._from_events = False
         self._aliases = dict(system.robot.param_aliases) if system.robot is not None else {}
-        self._names = ["robot", *system.param_specs, *self._aliases]
+        # a node answers nothing to a request naming one parameter it lacks: the ROS names one by one
+        self._groups = [["robot", *system.param_specs], *([name] for name in self._aliases)]
+        self._answers: list = []
         node.create_subscription(ParameterEvent, "/parameter_events", self._on_event,
                                  qos_profile_parameter_events)
         self._client = node.create_client(GetParameters, f"{self.simulator}/get_parameters")
         self._future = None
-        self._timer = node.create_timer(0.5, self._poll)
+        self._timer = node.create_timer(0.5 if not self._aliases else 0.1, self._poll)
 
     def _poll(self) -> None:
         if self._future is None:
             if self._client.service_is_ready():
-                self._future = self._client.call_async(GetParameters.Request(names=self._names))
+                names = self._groups[len(self._answers)]
+                self._future = self._client.call_async(GetParameters.Request(names=names))
             return
         if not self._future.done():
             return
-        self._timer.cancel()
-        values = [Parameter(n, value=parameter_value_to_python(v))
-                  for n, v in zip(self._names, self._future.result().values)]
-        self._adopt(values, initial=True)
+        names = self._groups[len(self._answers)]
+        self._answers.append([Parameter(n, value=parameter_value_to_python(v))
+                              for n, v in zip(names, self._future.result().values)])
+        self._future = None
+        if len(self._answers) == len(self._groups):
+            self._timer.cancel()
+            self._adopt([p for answer in self._answers for p in answer], initial=True)
 
     def _on_event(self, event: ParameterEvent) -> None:
         if event.node != self.simulator:
