@@ -7,8 +7,8 @@ tangent coordinates of ``mjd_transitionFD``'s A matrix: every perturbed start
 (``x_i ⊕ ±ε e_j`` with ``u_i``, and ``x_i`` with ``u_i ± ε e_k``, one-sided
 at a control limit as ``mjd_transitionFD`` does) is rolled out over the
 whole period, all of a call's starts in one ``mujoco.rollout`` call on a
-persistent pool of MuJoCo C threads that runs without the GIL;
-`closed_loop` folds in the controller's derivative, ``dΦ = M + N · ∂u/∂x``.
+persistent pool of MuJoCo C threads that runs without the GIL; the
+controller's derivative is folded in by `lyap_monitor.closed_loop_jacobian.compose`.
 A state whose rollouts MuJoCo stopped (a divergence warning and auto-reset,
 or any other warning) gets all-NaN ``M`` and ``N``.  Why rollouts of whole
 periods, and what they cost: docs/fd_rollout.md.
@@ -38,11 +38,6 @@ class PlantDerivatives(NamedTuple):
 
     m: np.ndarray
     n_u: np.ndarray
-
-
-def closed_loop(plant: PlantDerivatives, dctrl: np.ndarray) -> np.ndarray:
-    """``dΦ = M + N · ∂u/∂x`` (n, d, d) from the plant's derivatives and ``dctrl`` (n, nu, d)."""
-    return plant.m + plant.n_u @ dctrl
 
 
 def _state_slices(model: mujoco.MjModel) -> dict[str, slice]:
@@ -86,7 +81,8 @@ class PeriodFD:
         self._datas: list[mujoco.MjData] = []
         self._template = np.empty(0)
         self._slices: dict[str, slice] = {}
-        d, nu, c = layout.tangent_dim, self.nu, 1 + self.centred
+        self.plant_dim = 2 * layout.nv + layout.na  # the plant's tangent directions (no controller state)
+        d, nu, c = self.plant_dim, self.nu, 1 + self.centred
         # rows of the K starts per state: the base, c·d state perturbations, c·nu control ones
         self.rollouts_per_state = 1 + c * (d + nu)
         self._dx = np.zeros((self.rollouts_per_state, d))
@@ -114,7 +110,7 @@ class PeriodFD:
     def _starts(self, states: np.ndarray, ctrls: np.ndarray, sides) -> tuple[np.ndarray, np.ndarray]:
         """Start states (n, K, nstate) and held controls (n, K, nu) of every rollout."""
         lay, sl = self.layout, self._slices
-        nq, nv, na, nu, d = lay.nq, lay.nv, lay.na, self.nu, lay.tangent_dim
+        nq, nv, na, nu, d = lay.nq, lay.nv, lay.na, self.nu, self.plant_dim
         n, k = len(states), self.rollouts_per_state
         x = states[:, None, :]
         start = np.empty((n, k, self._template.size))
@@ -144,7 +140,7 @@ class PeriodFD:
 
     def _control_columns(self, end: np.ndarray, sides) -> np.ndarray:
         """∂Φ/∂u as rows (n, nu, d) from the end states, one-sided where a side leaves the ctrlrange."""
-        d, nu, eps = self.layout.tangent_dim, self.nu, self.eps
+        d, nu, eps = self.plant_dim, self.nu, self.eps
         base, first = end[:, :1], 1 + (1 + self.centred) * d
         fwd, back = (s[:, :, None] for s in sides)
         if not self.centred:
@@ -159,7 +155,7 @@ class PeriodFD:
         if self._pool is None:
             raise RuntimeError("PeriodFD used after close()")
         self._bind(model)
-        d, nu = self.layout.tangent_dim, self.nu
+        d, nu = self.plant_dim, self.nu
         n, k, nstep = len(states), self.rollouts_per_state, self.substeps
         sides = _ctrl_sides(model, ctrls, self.eps)
         start, u = self._starts(states, ctrls, sides)

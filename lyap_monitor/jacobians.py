@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from lyap_monitor import fd_rollout, lyapunov, parallel
+from lyap_monitor import closed_loop_jacobian, fd_rollout, lyapunov, parallel
 from lyap_monitor.choices import FD_DIFFERENCES  # noqa: F401  (re-exported: centred or forward)
 from lyap_monitor.choices import JACOBIAN_BACKEND_CHOICES as BACKEND_CHOICES  # "auto" + BACKENDS
 from lyap_monitor.choices import JACOBIAN_BACKENDS as BACKENDS  # ("mjx", "fd")
@@ -162,15 +162,9 @@ class JacobianFn:
 
     # -- FD -------------------------------------------------------------------
     def _controller_terms(self, states, params):
-        """ctrl (n, nu) and ∂ctrl/∂x in tangent coordinates (n, nu, d), for all states in one call."""
+        """ctrl (n, nu), ∂ctrl/∂x (n, nu, d) and ∂c'/∂x (n, nc, d) in tangent coordinates, in one call."""
         self.n_traces += 1
-        s = self.system
-
-        def one(x):
-            ctrl = lambda delta: s.robot.controller(s.retract(x, delta), params)  # noqa: E731
-            zero = jnp.zeros(s.tangent_dim)
-            return ctrl(zero), jax.jacfwd(ctrl)(zero)
-        return jax.vmap(one)(states)
+        return jax.vmap(lambda x: closed_loop_jacobian.controller_terms(self.system, x, params))(states)
 
     def _fd_model(self, params) -> mujoco.MjModel:
         robot = self.system.robot
@@ -179,8 +173,9 @@ class JacobianFn:
             self._fd_models = {key: robot.mj_model_for(params)}  # keep the latest only
         return self._fd_models[key]
 
-    def controller_terms(self, states: np.ndarray, params) -> tuple[np.ndarray, np.ndarray]:
-        """ctrl (n, nu) and ∂ctrl/∂x in tangent coordinates (n, nu, d) at ``states`` (n, state_dim).
+    def controller_terms(self, states: np.ndarray, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ctrl (n, nu), ∂ctrl/∂x (n, nu, d) and ∂c'/∂x (n, nc, d) in tangent coordinates at ``states``
+        (n, state_dim).
 
         Jitted calls over chunks of `CONTROLLER_CHUNK` states (the last one
         padded by repeating its last state): one program whatever n, and each
@@ -192,8 +187,7 @@ class JacobianFn:
         padded = np.concatenate([states, np.repeat(states[-1:], -n % c, axis=0)])
         jparams = _as_jax_params(params)
         parts = [self._ctrl_terms(jax.device_put(padded[i:i + c]), jparams) for i in range(0, n, c)]
-        return (np.concatenate([np.asarray(p[0]) for p in parts])[:n],
-                np.concatenate([np.asarray(p[1]) for p in parts])[:n])
+        return tuple(np.concatenate([np.asarray(p[j]) for p in parts])[:n] for j in (0, 1, 3))
 
     def plant_derivatives(self, states: np.ndarray, params, ctrls: np.ndarray) -> fd_rollout.PlantDerivatives:
         """``M`` (n, d, d) and ``N`` (n, d, nu) of one period from ``states`` with ``ctrls`` (n, nu) held
@@ -201,8 +195,9 @@ class JacobianFn:
         return self._plant(self._fd_model(params), states, ctrls)
 
     def _fd(self, states: np.ndarray, params) -> np.ndarray:
-        ctrls, dctrl = self.controller_terms(states, params)
-        return fd_rollout.closed_loop(self.plant_derivatives(states, params, ctrls), dctrl)
+        ctrls, dctrl, dnext = self.controller_terms(states, params)
+        plant = self.plant_derivatives(states, params, ctrls)
+        return closed_loop_jacobian.compose(plant.m, plant.n_u, dctrl, dnext)
 
     def close(self) -> None:
         """Stop the fd backend's MuJoCo threads now (else when garbage collected); idempotent.
@@ -234,12 +229,13 @@ class JacobianFn:
 
 
 def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, eps: float, centred: bool,
-                   dctrl: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+                   dctrl: np.ndarray, a: np.ndarray, b: np.ndarray, dnext: np.ndarray | None = None) -> np.ndarray:
     """dΦ (d, d) of one control period from the state in ``data`` (ctrl set), leaving ``data`` one period on.
 
     Per substep ``mjd_transitionFD`` gives ``A (d, d)``, ``B (d, nu)`` (written into the scratch
     ``a``, ``b``), then ``mj_step`` advances; the chain rule composes them, and the held control's
-    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``.  All NaN where MuJoCo
+    tangent derivative ``dctrl (nu, d)`` folds in: ``dΦ = M + N · dctrl``; with a controller state,
+    ``dnext (nc, d)`` (∂c'/∂x) completes the augmented map (`closed_loop_jacobian.compose`).  All NaN where MuJoCo
     flagged a diverging state meanwhile (`mjx_robot.diverged`: it auto-reset the data to qpos0).
     One state per call: the ``mujoco`` optimiser's loss (`lyap_monitor.mujoco_loss`) uses it; the
     ``fd`` backend differentiates whole periods in batches instead (`lyap_monitor.fd_rollout`).
@@ -249,9 +245,10 @@ def closed_loop_fd(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, ep
         mujoco.mjd_transitionFD(model, data, eps, centred, a, b, None, None)
         m_acc, n_acc = (a.copy(), b.copy()) if sub == 0 else (a @ m_acc, a @ n_acc + b)
         mujoco.mj_step(model, data)
+    dnext = np.zeros((0, dctrl.shape[1])) if dnext is None else dnext
     if diverged(data):
-        return np.full_like(m_acc, np.nan)
-    return m_acc + n_acc @ dctrl
+        return np.full((dctrl.shape[1],) * 2, np.nan)
+    return closed_loop_jacobian.compose(m_acc, n_acc, dctrl, dnext)
 
 
 def make_jacobian_fn(system: System, backend: str = "mjx", *, batch: str = "auto",
