@@ -72,8 +72,8 @@ def test_analyze_vanderpol_mjx_text(capsys):
     assert code == 0, err
     assert "robustness L_lambda" in out and "1/s" in out
     rows = {ln.split()[0]: float(ln.split()[1]) for ln in out.splitlines() if ln.strip()[:2] in ("1 ", "2 ")}
-    # the same 18 s by the numpy rewrite of the Euler map (printed to 1e-6 1/s); λ1 near 0 on the cycle
-    expected = independent_flows.euler_vanderpol_qr(2.0, 1e-3, 18000, transient=2000)
+    # the same 20 s after 2 s by the numpy rewrite of the Euler map (printed to 1e-6 1/s); λ1 near 0 on the cycle
+    expected = independent_flows.euler_vanderpol_qr(2.0, 1e-3, 20000, transient=2000)
     assert [rows["1"], rows["2"]] == pytest.approx(expected.tolist(), abs=2e-6)
     assert abs(rows["1"]) < 0.1 and rows["2"] < -2.0
 
