@@ -8,6 +8,8 @@ is the time between two upward zero crossings of q.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -34,12 +36,23 @@ def vanderpol_cycle_exponents(mu: float, transient_s: float = 30.0) -> tuple[flo
 
 def euler_vanderpol_qr(mu: float, dt: float, n: int, transient: int = 0) -> np.ndarray:
     """Exponents [1/s], descending, of the explicit-Euler Van der Pol map (q, v) -> (q + dt v,
-    v + dt(μ(1 − q²)v − q)) from (1, 0): QR over ``n`` steps after ``transient`` (the basis carried through)."""
-    q, v, basis, logs = 1.0, 0.0, np.eye(2), np.zeros(2)
+    v + dt(μ(1 − q²)v − q)) from (1, 0): QR (2×2 Gram–Schmidt in plain floats) over ``n`` steps after
+    ``transient``, the basis carried through."""
+    q, v = 1.0, 0.0
+    (a11, a12), (a21, a22) = (1.0, 0.0), (0.0, 1.0)  # the orthonormal basis, by rows: columns (a11, a21), (a12, a22)
+    log1 = log2 = 0.0
     for i in range(transient + n):
-        jac = np.array([[1.0, dt], [dt * (-2.0 * mu * q * v - 1.0), 1.0 + dt * mu * (1.0 - q * q)]])
-        basis, r = np.linalg.qr(jac @ basis)
+        j11, j12, j21, j22 = 1.0, dt, dt * (-2.0 * mu * q * v - 1.0), 1.0 + dt * mu * (1.0 - q * q)
+        c1 = (j11 * a11 + j12 * a21, j21 * a11 + j22 * a21)
+        c2 = (j11 * a12 + j12 * a22, j21 * a12 + j22 * a22)
+        r11 = math.hypot(*c1)
+        u = (c1[0] / r11, c1[1] / r11)
+        r12 = u[0] * c2[0] + u[1] * c2[1]
+        w = (c2[0] - r12 * u[0], c2[1] - r12 * u[1])
+        r22 = math.hypot(*w)
+        (a11, a12), (a21, a22) = (u[0], w[0] / r22), (u[1], w[1] / r22)
         if i >= transient:
-            logs += np.log(np.abs(np.diag(r)))
+            log1 += math.log(r11)
+            log2 += math.log(r22)
         q, v = q + dt * v, v + dt * (mu * (1.0 - q * q) * v - q)
-    return np.sort(logs)[::-1] / (n * dt)
+    return np.sort([log1, log2])[::-1] / (n * dt)
