@@ -18,25 +18,30 @@ model does not explain the data).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, message_fields, settings, systems
+from lyap_monitor import settings, systems
+from lyap_monitor.cli import HelpFormatter, UsageError
+from lyap_monitor.cli.common import (add_model_arguments, load_params, print_json, progress, system_from_args,
+                                     to_jsonable)
 from lyap_monitor.monitor_settings import MonitorSettings
-from lyap_monitor.cli import UsageError
-from lyap_monitor import residual
-from lyap_monitor.cli.common import add_model_arguments, load_params, print_json, system_from_args, to_jsonable
+
+# A window estimate varying by less than this fraction of its magnitude (or this many 1/s near 0) is drawn
+# flat: far above float64 rounding of a window's mean of log|det| terms, far below any change of the
+# robot (docs/bag.md#the-figures-axis-range).
+FLAT_RELATIVE = 1e-6
+FLAT_ABSOLUTE = 1e-9
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("bag", help="windowed spectrum of a rosbag2 recording (MCAP or sqlite3)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     p.add_argument("recording", help="rosbag2 directory, or its .mcap/.db3 file")
-    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {systems.robot_names()}")
+    p.add_argument("--robot", default=None, help=f"robot of the recording, one of {', '.join(systems.robot_names())} (or give --model)")
     add_model_arguments(p)
     p.add_argument("--params", default=None, help="YAML/JSON file of parameter overrides (θ of the run)")
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
@@ -48,8 +53,9 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def table(result: bag.Analysis) -> str:
-    """CSV text: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+def table(result) -> str:
+    """CSV text of a `bag.Analysis`: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+    from lyap_monitor import message_fields
     d = result.exponents.shape[1]
     lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s", "model_residual",
                        *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
@@ -61,10 +67,33 @@ def table(result: bag.Analysis) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
+def flat_limits(values, relative: float = FLAT_RELATIVE, absolute: float = FLAT_ABSOLUTE) -> tuple[float, float] | None:
+    """y-limits ``(lo, hi)`` that draw ``values`` as flat when they vary by less than their own error, else ``None``.
+
+    The floor is ``max(relative · max|values|, absolute)`` (same unit as the
+    values): when the finite values spread over less than it, the axis spans
+    the floor on either side of their middle, so a change in the 10th digit
+    is not drawn as a swing; otherwise ``None`` (matplotlib's own range).
+    """
+    finite = np.asarray(values, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        return None
+    lo, hi = float(finite.min()), float(finite.max())
+    floor = max(relative * max(abs(lo), abs(hi)), absolute)
+    if hi - lo >= floor:
+        return None
+    middle = 0.5 * (lo + hi)
+    return middle - floor, middle + floor
+
+
+def draw(result, title: str):
+    """The figure of ``spectrum.png``: window λ_j and L_λ over the stamps (a matplotlib Figure)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from lyap_monitor import message_fields
     t = message_fields.ns_to_seconds(result.stamps_ns)
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5), layout="constrained")
     d = result.exponents.shape[1]
@@ -82,17 +111,28 @@ def plot(result: bag.Analysis, path: pathlib.Path, title: str) -> None:
     ax1.set_title(title)
     ax2.plot(t, result.robustness, color="k", lw=1.2)
     ax2.set_ylabel("L_λ [1/s]")
-    for ax in (ax1, ax2):
+    for ax, values in ((ax1, result.exponents), (ax2, result.robustness)):
         ax.ticklabel_format(axis="y", useOffset=False, style="plain")  # values as they are, no "+1.5e3"
+        limits = flat_limits(values)
+        if limits is not None:
+            ax.set_ylim(*limits)
     ax2.set_xlabel("stamp [s]")
     for restart in t[1:][np.diff(result.generations) != 0]:
         for ax in (ax1, ax2):
             ax.axvline(restart, color="r", ls=":", lw=0.8)
+    return fig
+
+
+def plot(result, path: pathlib.Path, title: str) -> None:
+    """Write `draw`'s figure to ``path`` (PNG)."""
+    import matplotlib.pyplot as plt
+    fig = draw(result, title)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
 def run(args) -> int:
+    from lyap_monitor import bag, residual
     if (args.robot is None) == (args.model is None) or (args.model is None and args.controller is not None):
         raise UsageError("give either --robot NAME or --model FILE [--controller SPEC.yaml]")
     system = system_from_args(args) if args.model is not None else systems.get(args.robot)
@@ -100,8 +140,10 @@ def run(args) -> int:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     monitor = settings.from_arguments(MonitorSettings, args)  # a ParameterError is a UserError: one line
     theta = load_params(system, args.params)
-    result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
-                         joint_topic=args.joint_states, odom_topic=args.odom)
+    total = bag.message_count(args.recording, [args.joint_states, args.odom])
+    with progress("bag", total, "messages", "reading") as bar:
+        result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
+                             joint_topic=args.joint_states, odom_topic=args.odom, progress=bar.update)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))
