@@ -272,8 +272,11 @@ def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage, relia
             simulator.stop()
         assert recorder.stop() == 0, recorder.log()
     assert "closed:" in recorder.log()
-    result = bag.analyze(out, SYSTEM, theta=SYSTEM.params,
-                         settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
+    try:
+        result = bag.analyze(out, SYSTEM, theta=SYSTEM.params,
+                             settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
+    except bag.BagError as exc:  # (seen once, mcap + best effort: an empty bag; the log says what was counted)
+        pytest.fail(f"{exc}\nrecorder log:\n{recorder.log()[-2000:]}\nsimulator log:\n{simulator.log()[-1000:]}")
     c = result.counters
     assert c["received"] >= 1000 and len(result.stamps_ns) >= (c["received"] - TRANSIENT) // HOP - 1
     assert sum(v for k, v in c.items() if k.startswith("rejected_")) == 0
