@@ -311,6 +311,12 @@ class FakeSimulator:
     def values(self) -> dict:
         return {k: list(self.probe.node.get_parameter(k).value) for k in THETA}
 
+    def reset(self) -> None:
+        """The nominal θ again, so that each test starts where an improvement exists (any test order)."""
+        self.refuse, self.batches = None, []
+        assert all(r.successful for r in self.probe.node.set_parameters(
+            [Parameter(k, value=[float(v) for v in SYSTEM.params[k]]) for k in THETA]))
+
 
 @pytest.fixture(scope="module")
 def compiled():
@@ -329,6 +335,7 @@ def compiled():
 
 def test_optimize_twice_concurrently(compiled):
     fake, _ = compiled
+    fake.reset()
     client = fake.probe.client(Trigger, "/optimizer/optimize")
     assert client.wait_for_service(timeout_sec=10.0)
     calls = [client.call_async(Trigger.Request()), client.call_async(Trigger.Request())]  # at once, no sleep
@@ -345,6 +352,7 @@ def test_optimize_twice_concurrently(compiled):
 def test_optimize_applies_all_gains_or_none(compiled):
     """The gains go in one atomic request: a simulator refusing Kc keeps its old Kp and Kd too."""
     fake, _ = compiled
+    fake.reset()
     before = fake.values()
     fake.refuse, fake.batches = "Kc", []
     try:
@@ -360,6 +368,7 @@ def test_optimize_applies_all_gains_or_none(compiled):
 def test_optimize_non_finite_rollout_fails_and_applies_nothing(compiled):
     """m = 10 g with Kd = 199 N·m·s/rad: explicit Euler grows ~19× per 1 ms step, overflowing in 0.3 s."""
     fake, opt = compiled
+    fake.reset()
     assert all(r.successful for r in fake.probe.node.set_parameters(
         [Parameter("m", value=[0.01, 0.01]), Parameter("Kd", value=[199.0, 199.0])]))
     before = fake.values()
