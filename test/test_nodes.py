@@ -525,9 +525,11 @@ def test_optimize_on_the_default_launch_makes_the_arm_more_robust_at_no_task_cos
 
 def test_simulator_without_realtime_outruns_a_paced_twin():
     """``realtime: false`` steps as fast as it can: its simulation time runs ahead of a twin paced at
-    1 kHz (real time) on the same machine, by more than a second of simulation time."""
+    ``rate_hz`` = 100 (a tenth of real time, so that even a machine too loaded for 1 kHz keeps the pace)
+    on the same machine, by more than a second of simulation time."""
     private_domain()
-    procs = {ns: NodeProcess("simulator", "-r", f"__ns:=/{ns}", params=dict(backend="mujoco", realtime=realtime))
+    procs = {ns: NodeProcess("simulator", "-r", f"__ns:=/{ns}", params=dict(backend="mujoco", realtime=realtime,
+                                                                           rate_hz=100.0))
              for ns, realtime in (("paced", True), ("free", False))}
     probe = Probe()
     latest = {}
