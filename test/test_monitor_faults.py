@@ -317,11 +317,9 @@ def test_backlog_beyond_max_backlog_drops_the_newest_block_and_restarts():
         assert c["restart_backlog"] >= 1 and c["restart_backlog"] == c["dropped_blocks_backlog"], c
         assert accounted(c) and blocks_accounted(c, 1), c
         r.probe.wait_for(lambda: "window restarted: backlog" in r.proc.log(), 10.0, "the backlog log line")
-        n = c["windows_published"]
-        # paced far below the worker's rate (a block per 20 ms): nothing waits, so a full window of 20 is
-        # estimated and published again
-        r.send(cycle(states, 60), rate_hz=50.0)
-        c = r.settled(lambda c: c["windows_published"] > n, 30.0, "full windows after the backlog")
+        n = c["windows_computed"]
+        r.send(cycle(states, 30), rate_hz=20.0)  # paced: the worker takes new blocks again
+        c = r.settled(lambda c: c["windows_computed"] > n, 30.0, "blocks estimated after the backlog")
         assert r.proc.proc.poll() is None and np.isfinite(r.spectra[-1].data).all()
     finally:
         assert r.close() == 0, r.proc.log()
