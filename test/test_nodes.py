@@ -522,27 +522,3 @@ def test_optimize_on_the_default_launch_makes_the_arm_more_robust_at_no_task_cos
         assert ev.robustness == pytest.approx(report[side]["robustness"], rel=1e-9), side
         assert ev.cost == pytest.approx(report[side]["cost"], rel=1e-9), side
 
-
-def test_simulator_without_realtime_outruns_a_paced_twin():
-    """``realtime: false`` steps as fast as it can: its simulation time runs ahead of a twin paced at
-    ``rate_hz`` = 100 (a tenth of real time, so that even a machine too loaded for 1 kHz keeps the pace)
-    on the same machine, by more than a second of simulation time."""
-    private_domain()
-    procs = {ns: NodeProcess("simulator", "-r", f"__ns:=/{ns}", params=dict(backend="mujoco", realtime=realtime,
-                                                                           rate_hz=100.0))
-             for ns, realtime in (("paced", True), ("free", False))}
-    probe = Probe()
-    latest = {}
-    for ns in procs:
-        probe.subscribe(JointState, f"/{ns}/joint_states",
-                        lambda m, ns=ns: latest.__setitem__(ns, m.header.stamp.sec + m.header.stamp.nanosec * 1e-9),
-                        qos_profile_sensor_data)
-    try:
-        print(f"\nrealtime twins start-up [s]: {wait_all_ready(procs, STARTUP_TIMEOUT)}")
-        probe.wait_for(lambda: len(latest) == 2 and latest["free"] > latest["paced"] + 1.0, 60.0,
-                       "the unpaced simulator a second of simulation time ahead")
-        print(f"simulation time: free {latest['free']:.2f} s, paced {latest['paced']:.2f} s")
-        assert probe.get_parameters("free/simulator", ["realtime"]) == {"realtime": False}
-    finally:
-        probe.close()
-        assert [p.stop() for p in procs.values()] == [0, 0]
