@@ -140,7 +140,7 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     lines = ["| monitor | robot | backend | states/s | messages/s | executor thread [% of a core] | "
-             "executor µs per state | estimator thread [%] | rest of the process [%] | process [%] |",
+             "executor µs per state | estimator thread [%] | other threads (DDS, FD pool) [%] | process [%] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['label']} | {r['robot']} | {r['backend']} | {r['rate']:.0f} | "
