@@ -32,7 +32,7 @@ import time
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians
 from lyap_monitor.nodes import domain
-from monitor_rate import MODEL_WINDOW_HOP, WINDOW_HOP, Publisher, build_messages, robot_under_test
+from monitor_rate import MODEL_WINDOW_HOP, WINDOW_HOP, Listener, Publisher, build_messages, robot_under_test
 
 # Runs the monitor and writes {thread name: native id} to argv[1] every 0.5 s.
 WRAPPER = """
@@ -76,7 +76,7 @@ def start(robot_args, backend: str, window: int, hop: int, ids: str, pythonpath:
                             cwd=pythonpath)
 
 
-def measure(proc, ids_path: str, publisher, messages, rate: float, seconds: float) -> dict:
+def measure(proc, ids_path: str, publisher, listener, messages, rate: float, seconds: float) -> dict:
     """Replay ``messages`` at ``rate``; CPU shares of the monitor's threads over the middle ``seconds``."""
     import threading
     margin = 3.0
@@ -91,14 +91,17 @@ def measure(proc, ids_path: str, publisher, messages, rate: float, seconds: floa
         result.update(before=before, after=after, wall=t1 - t0)
 
     sampler = threading.Thread(target=sample)
+    received = listener.counters()["samples_received"]
     sampler.start()
     publisher.replay(messages[:count], rate)
     sampler.join()
+    time.sleep(2.5)  # the monitor's 1 Hz diagnostics
+    received = listener.counters()["samples_received"] - received
     names = json.loads(pathlib.Path(ids_path).read_text())
     used = {tid: result["after"][tid] - result["before"].get(tid, 0) for tid in result["after"]}
     share = {name: used.get(tid, 0) / 1e9 / result["wall"] for name, tid in names.items()}
     total = sum(used.values()) / 1e9 / result["wall"]
-    return dict(rate=rate, sent=count, executor=share.get("executor", float("nan")),
+    return dict(rate=rate, sent=count, received=received, executor=share.get("executor", float("nan")),
                 estimator=share.get("estimator", float("nan")),
                 other=total - share.get("executor", 0) - share.get("estimator", 0), total=total)
 
@@ -109,7 +112,7 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
     log = tempfile.NamedTemporaryFile("w+", prefix=f"bench-intake-{system.name}-", suffix=".log", delete=False)
     ids = log.name + ".threads.json"
     proc = start(robot_args, args.backend, window, hop, ids, args.monitor_pythonpath, log)
-    publisher = Publisher()
+    publisher, listener = Publisher(), Listener(system.name)
     rows = []
     try:
         t0 = time.perf_counter()
@@ -121,13 +124,14 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
         messages = build_messages(system, jacobians.c_trajectory(system, system.params, n))
         time.sleep(2.0)  # discovery
         for rate in args.rates:
-            row = measure(proc, ids, publisher, messages, rate, args.seconds)
+            row = measure(proc, ids, publisher, listener, messages, rate, args.seconds)
             row.update(robot=f"{system.name} (d={system.tangent_dim})", label=args.label,
                        topics=2 if messages[0][1] is not None else 1, backend=args.backend)
             rows.append(row)
             print(row, flush=True)
             time.sleep(2.0)
     finally:
+        listener.close()
         publisher.close()
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGINT)
@@ -139,12 +143,13 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| monitor | robot | backend | states/s | messages/s | executor thread [% of a core] | "
+    lines = ["| monitor | robot | backend | states/s | messages/s | JointStates received / sent | "
+             "executor thread [% of a core] | "
              "executor µs per state | estimator thread [%] | other threads (DDS, FD pool) [%] | process [%] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['label']} | {r['robot']} | {r['backend']} | {r['rate']:.0f} | "
-                     f"{r['rate'] * r['topics']:.0f} | {100 * r['executor']:.1f} | "
+                     f"{r['rate'] * r['topics']:.0f} | {r['received']} / {r['sent']} | {100 * r['executor']:.1f} | "
                      f"{1e6 * r['executor'] / r['rate']:.0f} | {100 * r['estimator']:.1f} | "
                      f"{100 * r['other']:.1f} | {100 * r['total']:.1f} |")
     return "\n".join(lines)
