@@ -410,7 +410,7 @@ def test_floating_base_over_dds(robot, dim, base):
     """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor (both contact robots)."""
     private_domain()
     procs = [NodeProcess("simulator", params=dict(robot=robot, backend="mujoco")),
-             NodeProcess("monitor", params=dict(robot=robot, backend="fd", fd_differences="forward", fd_threads=2,
+             NodeProcess("monitor", params=dict(robot=robot, backend="fd", fd_differences="forward", max_threads=2,
                                                 window=200, hop=50, transient=50))]
     probe = Probe()
     spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
