@@ -69,6 +69,7 @@ def start(robot_args, backend: str, window: int, hop: int, ids: str, pythonpath:
         env["PYTHONPATH"] = pythonpath
     args = [sys.executable, "-c", WRAPPER, ids, "--ros-args", *robot_args, "-p", f"backend:={backend}",
             "-p", f"fd_differences:={differences or 'centred'}", "-p", f"fd_threads:={threads or 1}",
+            "-p", f"max_threads:={threads or 1}",  # the setting's name since the merge of 21 Dec; both for before/after
             "-p", f"window:={window}", "-p", f"hop:={hop}", "-p", "transient:=0",
             "-p", "param_source:=own", "-p", "queue_depth:=5000"]
     # ``-c`` puts the working directory first on sys.path: run in the checkout whose monitor is wanted.
