@@ -264,8 +264,11 @@ def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage, relia
         probe.subscribe(JointState, "/joint_states", lambda m: latest.append(m.header.stamp.sec), qos_profile_sensor_data)
         simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
         simulator.wait_for_log("ready", 120.0)
-        # ≥ 1000 steps, however slowly a loaded machine runs the 1 kHz simulator: wait for a stamp of 2 s
-        probe.wait_for(lambda: latest and latest[-1] >= 2, 120.0, "2 s of simulation time")
+        # the recorder's own match with the simulator may come later than the probe's (discovery under
+        # load): from its first message on, ≥ 1000 steps however slowly a loaded machine runs the simulator
+        recorder.wait_for_log("first message on /joint_states", 60.0)
+        first = latest[-1] if latest else 0
+        probe.wait_for(lambda: latest and latest[-1] >= first + 2, 120.0, "2 s of simulation time recorded")
         assert simulator.stop() == 0
     finally:
         probe.close()

@@ -97,9 +97,16 @@ class Recorder(Node):
         self.get_logger().info(f"ready: recording {sorted(wanted)} to {path} ({storage})")
 
     def _enqueue_for(self, topic: str):
+        """The raw callback of ``topic``; its first message is logged once ("first message on <topic>")."""
+        first = [True]
+
         def enqueue(raw: bytes) -> None:
-            if not self._closed:
-                self._queue.put((topic, self.get_clock().now().nanoseconds, raw))
+            if self._closed:
+                return
+            self._queue.put((topic, self.get_clock().now().nanoseconds, raw))
+            if first[0]:
+                first[0] = False
+                self.get_logger().info(f"first message on {topic}")
         return enqueue
 
     def _write_all(self, path: pathlib.Path, storage, types: dict, opened: threading.Event) -> None:
