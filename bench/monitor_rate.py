@@ -17,15 +17,22 @@ jump back to 0).  From the monitor's ``/diagnostics`` counters:
 
 * received: JointState messages the monitor counted, of those sent;
 * gaps: window restarts on a stamp gap (a lost message) or on backlog;
-* windows: estimator updates computed, of ``sent / hop`` expected.
+* windows: estimator updates computed, of ``sent / hop`` expected;
+* sampled fraction (min and mean of the monitor's /diagnostics during the
+  replay), subsampled blocks, the median published standard error of L_λ;
+* L_λ against the full-window value computed here offline from the same
+  states with the same backend: the share of subsampled windows within 2
+  published standard errors, and the largest difference of the exact ones;
+* the monitor process's CPU time per second of replay [cores].
 
 A rate is *sustained* when every message arrived, no window restarted,
 every update was computed, and the latency did not grow over the replay
 (median of the last quarter of windows minus that of the first < 100 ms;
 otherwise a backlog is building up and would eventually overflow).  Latency
 is measured end to end: from publishing the last state of a hop (this
-process) to receiving its ``~/spectrum`` in a separate listener process, so
-that the publisher's busy loop does not delay the receipt (median and 95th
+process) to receiving its ``~/robustness`` (every published window has one,
+with or without a spectrum) in a separate listener process, so that the
+publisher's busy loop does not delay the receipt (median and 95th
 percentile, ms); and the monitor's own receive→publish time.
 
 Prints a markdown table (and writes it to ``--out``).
@@ -124,8 +131,9 @@ class Publisher:
 
 
 def listen(robot: str) -> None:
-    """``--listen ROBOT``: print ``spectrum <perf_counter>`` per ``/monitor/spectrum`` and
-    ``status <json>`` per diagnostics status of the monitor, until stdin closes.
+    """``--listen ROBOT``: print ``robustness <perf_counter> <value>`` per ``/monitor/robustness``,
+    ``stderr <value>`` per ``/monitor/robustness_stderr`` and ``status <json>`` per diagnostics
+    status of the monitor, until stdin closes.
 
     A process of its own, so that the publisher's busy loop in the parent cannot
     delay the receive times (perf_counter is CLOCK_MONOTONIC, the same clock in
@@ -137,7 +145,7 @@ def listen(robot: str) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from std_msgs.msg import Float64MultiArray
+    from std_msgs.msg import Float64
     rclpy.init()
     node = Node("rate_bench_listener")
     name = f"lyap_monitor: {robot}"
@@ -148,8 +156,10 @@ def listen(robot: str) -> None:
                 print("status", json.dumps({kv.key: kv.value for kv in s.values}), flush=True)
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
-    node.create_subscription(Float64MultiArray, "/monitor/spectrum",
-                             lambda m: print("spectrum", time.perf_counter(), flush=True), 100)
+    node.create_subscription(Float64, "/monitor/robustness",
+                             lambda m: print("robustness", time.perf_counter(), repr(m.data), flush=True), 100)
+    node.create_subscription(Float64, "/monitor/robustness_stderr",
+                             lambda m: print("stderr", repr(m.data), flush=True), 100)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     threading.Thread(target=executor.spin, daemon=True).start()
@@ -169,7 +179,10 @@ class Listener:
         self.proc = subprocess.Popen([sys.executable, __file__, "--listen", robot], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True, env=dict(os.environ))
         self.status: dict | None = None
-        self.spectra: list[float] = []
+        self.statuses: list[dict] = []
+        self.spectra: list[float] = []  # receive times of ~/robustness (one per published window)
+        self.values: list[float] = []
+        self.stderrs: list[float] = []
         self.ready = threading.Event()
         threading.Thread(target=self._read, daemon=True).start()
         if not self.ready.wait(60.0):
@@ -178,17 +191,22 @@ class Listener:
     def _read(self):
         for line in self.proc.stdout:
             kind, _, rest = line.partition(" ")
-            if kind == "spectrum":
-                self.spectra.append(float(rest))
+            if kind == "robustness":
+                t, value = rest.split()
+                self.spectra.append(float(t))
+                self.values.append(float(value))
+            elif kind == "stderr":
+                self.stderrs.append(float(rest))
             elif kind == "status":
                 self.status = self._json.loads(rest)
+                self.statuses.append(self.status)
             elif kind.strip() == "listening":
                 self.ready.set()
 
     def counters(self) -> dict:
         s = self.status or {}
         return {k: int(s.get(k, 0)) for k in ("samples_received", "windows_computed", "restart_stamp_gap",
-                                               "restart_backlog")}
+                                               "restart_backlog", "subsampled_blocks")}
 
     def close(self):
         self.proc.stdin.close()
@@ -241,13 +259,18 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
         startup = time.perf_counter() - t0
         n = int(max(rates) * seconds)
         n -= n % hop
-        messages = build_messages(system, jacobians.c_trajectory(system, system.params, n))
+        xs = jacobians.c_trajectory(system, system.params, n)
+        messages = build_messages(system, xs)
+        full = full_window_values(system, xs, backend, window, hop)
         time.sleep(2.0)  # discovery
         for rate in rates:
             count = int(rate * seconds) - int(rate * seconds) % hop
             before = bench.counters()
-            first_spectrum = len(bench.spectra)
+            first_spectrum, first_status = len(bench.spectra), len(bench.statuses)
+            first_value, first_stderr = len(bench.values), len(bench.stderrs)
+            cpu_before = cpu_seconds(proc.pid)
             sent_at = publisher.replay(messages[:count], rate)
+            cpu = (cpu_seconds(proc.pid) - cpu_before) / (sent_at[-1] - sent_at[0]) if count > 1 else float("nan")
             time.sleep(3.0 + 2 * hop / rate)
             after = bench.counters()
             delta = {k: after[k] - before[k] for k in after}
@@ -260,6 +283,9 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
             sustained = (delta["samples_received"] == count and delta["restart_stamp_gap"] == 0
                          and delta["restart_backlog"] == 0 and delta["windows_computed"] == count // hop
                          and growth < MAX_LATENCY_GROWTH_MS)
+            quality = compare(bench.values[first_value:], bench.stderrs[first_stderr:], full)
+            fractions = [float(st["sampled_fraction"]) for st in bench.statuses[first_status:]
+                         if st.get("sampled_fraction", "nan") != "nan"]
             rows.append(dict(robot=f"{robot} (d={system.tangent_dim})", backend=backend, rate=rate, sent=count,
                              achieved=count / (sent_at[-1] - sent_at[0]) if count > 1 else float("nan"),
                              received=delta["samples_received"], gaps=delta["restart_stamp_gap"]
@@ -267,6 +293,9 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
                              expected=count // hop, growth=growth, lat_med=float(np.median(latency)),
                              lat_p95=float(np.percentile(latency, 95)),
                              internal=float((bench.status or {}).get("publish_latency_ms", "nan")),
+                             fraction_min=min(fractions, default=float("nan")),
+                             fraction_mean=float(np.mean(fractions)) if fractions else float("nan"),
+                             subsampled=delta["subsampled_blocks"], cpu=cpu, **quality,
                              sustained=sustained, startup=startup))
             print(rows[-1], flush=True)
     finally:
@@ -281,16 +310,51 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
     return rows
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (and its reaped children: none here) from /proc."""
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def full_window_values(system, xs: np.ndarray, backend: str, window: int, hop: int) -> np.ndarray:
+    """Offline L_λ [1/s] of every full window of the replayed states ``xs``, from all their Jacobians.
+
+    The k-th is the window ending at state ``window − 1 + k·hop``, the one the
+    monitor publishes k-th after a replay starts (same backend and differences).
+    """
+    from lyap_monitor import samples
+    name = backend.partition("-x")[0]
+    fn = jacobians.make_jacobian_fn(system, name.partition("-")[0], centred=name.partition("-")[2] != "forward")
+    log_det, valid = samples.log_abs_det(*fn(xs, system.params))
+    ends = range(window, xs.shape[0] + 1, hop)
+    return np.array([log_det[e - window:e][valid[e - window:e]].mean() / system.dt for e in ends])
+
+
+def compare(values: list[float], stderrs: list[float], full: np.ndarray) -> dict:
+    """The published L_λ against the offline full-window values: share within 2 published standard
+    errors (subsampled windows), largest difference of the exact ones (standard error 0)."""
+    k = min(len(values), len(stderrs), len(full))
+    v, se, f = np.asarray(values[:k]), np.asarray(stderrs[:k]), full[:k]
+    sampled = se > 0
+    return dict(within_2se=float(np.mean(np.abs(v - f)[sampled] <= 2 * se[sampled])) if sampled.any()
+                else float("nan"),
+                exact_diff=float(np.max(np.abs(v - f)[~sampled])) if (~sampled).any() else float("nan"),
+                stderr_med=float(np.median(se[sampled])) if sampled.any() else 0.0, compared=k)
+
+
 def table(rows: list[dict]) -> str:
     lines = ["| robot | backend | target Hz | achieved Hz | received / sent | window restarts | "
              "windows / expected | latency median / p95 [ms] | latency growth [ms] | monitor recv→pub [ms] | "
-             "sustained |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "sampled fraction min / mean | subsampled blocks | L_λ stderr median [1/s] | "
+             "within 2 SE of offline full / exact windows max diff [1/s] | monitor CPU [cores] | sustained |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['robot']} | {r['backend']} | {r['rate']} | {r['achieved']:.0f} | "
                      f"{r['received']} / {r['sent']} | {r['gaps']} | {r['windows']} / {r['expected']} | "
                      f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['growth']:.0f} | {r['internal']:.1f} | "
-                     f"{'yes' if r['sustained'] else 'no'} |")
+                     f"{r['fraction_min']:.2f} / {r['fraction_mean']:.2f} | {r['subsampled']} | "
+                     f"{r['stderr_med']:.3g} | {r['within_2se']:.0%} / {r['exact_diff']:.1e} ({r['compared']}) | "
+                     f"{r['cpu']:.2f} | {'yes' if r['sustained'] else 'no'} |")
     starts = sorted({(r['robot'], r['backend'], round(r['startup'], 1)) for r in rows})
     lines.append("")
     lines.append("Monitor start-up incl. JIT compile [s]: " + ", ".join(f"{a}/{b}: {c}" for a, b, c in starts))

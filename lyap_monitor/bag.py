@@ -6,8 +6,9 @@ order they were logged, feeds their fields into the same
 `lyap_monitor.samples.SampleStream` the live monitor uses (same rejections,
 restarts and counters), and advances every completed block through the same
 estimator step (`lyap_monitor.samples.feed`: the robot's Jacobian
-backend and `lyap_monitor.lyapunov.stream_update`).  The result is one row
-per window, as the monitor publishes it.  All exponents are per second.
+backend and `lyap_monitor.lyapunov.stream_update`; with a sample fraction
+below 1, the monitor's stratified subsample).  The result is one row per
+window, as the monitor publishes it.  All exponents are per second.
 
 `write_bag` is the inverse for tests and the ``recorder`` node: it serialises
 messages with the ROS 2 Jazzy typestore of ``rosbags`` (no rclpy).
@@ -22,7 +23,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from lyap_monitor import jacobians, message_fields, residual, samples
+from lyap_monitor import budget, jacobians, message_fields, residual, samples
 from lyap_monitor.errors import UserError
 from lyap_monitor.monitor_settings import MonitorSettings
 
@@ -50,6 +51,11 @@ class Analysis(NamedTuple):
       non_finite_jacobians: Jacobians dropped as non-finite.
       model_residual: ``(n,)`` median one-step prediction residual over the
         window (`lyap_monitor.residual`; NaN where no pair was one period apart).
+      robustness_stderr: ``(n,)`` standard error of ``robustness`` (0 for a fully computed window).
+      sampled_fraction: ``(n,)`` share of the window's states whose Jacobians were computed.
+      has_spectrum: ``(n,)`` whether ``exponents`` is a window spectrum (NaN rows after a subsampled block).
+      block_fraction: the share of each block's states computed (``settings.sample_fraction``,
+        or the one ``max_cpu`` chose).
     """
 
     stamps_ns: np.ndarray
@@ -61,6 +67,10 @@ class Analysis(NamedTuple):
     counters: dict
     non_finite_jacobians: int
     model_residual: np.ndarray
+    robustness_stderr: np.ndarray
+    sampled_fraction: np.ndarray
+    has_spectrum: np.ndarray
+    block_fraction: float
 
 
 def resolve(path: str | pathlib.Path) -> pathlib.Path:
@@ -100,7 +110,7 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
 
 
 def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(),
-            joint_topic: str = "/joint_states", odom_topic: str = "/odom") -> Analysis:
+            joint_topic: str = "/joint_states", odom_topic: str = "/odom", max_cpu: float | None = None) -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 
     Args:
@@ -108,8 +118,14 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
       system: the robot `System` whose joints the recording carries.
       theta: parameter values for the Jacobians.
       settings: window, hop, transient [steps], max_gap_periods [periods],
-        backend, fd_differences, fd_threads, method: the monitor's settings.
+        backend, fd_differences, fd_threads, method, sample_fraction, seed: the
+        monitor's settings.  With ``sample_fraction`` below 1 every block's L_λ
+        terms come from the same stratified subsample the live monitor draws
+        with that fraction and seed (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
       joint_topic, odom_topic: topic names (odometry only for a floating base).
+      max_cpu: instead of ``sample_fraction``: core-seconds of Jacobians per
+        second of data; the fraction is chosen from the cost measured on the
+        first block (computed whole) and used for every later block.
 
     Raises:
       BagError: missing topic, unreadable recording, joint names of another
@@ -119,30 +135,61 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
     s = settings
     stream = samples.SampleStream(layout, dt=system.dt, hop=s.hop, transient=s.transient,
                                   max_gap_periods=s.max_gap_periods)
-    jac_fn = jacobians.make_jacobian_fn(system, s.backend, centred=s.fd_differences == "centred",
-                                        threads=s.fd_threads)
+    jac_fn = budget.TimedJacobians(jacobians.make_jacobian_fn(system, s.backend, centred=s.fd_differences == "centred",
+                                                              threads=s.fd_threads))
     est = samples.EMPTY_WINDOW
     tracker = residual.Residuals(system, theta, s.window)
     rows, non_finite = [], 0
+    fraction = s.sample_fraction if max_cpu is None else None
     for topic, msg in messages(resolve(path), topics, why):
         block = (stream.add_joint_state_message(msg) if topic == joint_topic
                  else stream.add_odometry_message(msg))
         if block is None:
             continue
-        est, result, bad = samples.feed(est, block.generation, block.states, jac_fn, theta,
-                                        method=s.method, window=s.window, dt=system.dt)
+        if fraction is None:
+            fraction = _fraction_for(max_cpu, jac_fn, block.states, theta, system.dt)
+        m = samples.sample_size(s.hop, fraction)
+        est, result, bad = samples.feed(est, block.generation, block.states, jac_fn, theta, method=s.method,
+                                        window=s.window, dt=system.dt,
+                                        sample=samples.subsample(block, m, s.seed) if m < s.hop else None)
         non_finite += bad
-        rows.append((int(block.stamps[-1]), block.generation, np.sort(result.exponents)[::-1],
-                     result.sum, np.sort(result.cumulative)[::-1], result.n_window,
+        rows.append((int(block.stamps[-1]), block.generation, *_row(result, system.tangent_dim),
                      tracker.update(block.generation, block.states, block.stamps)))
     counters = stream.counters()
     if not rows:
         raise _no_data(stream, system, layout, joint_topic,
                        f"no complete window: {counters['received']} messages, {counters['accepted']} states "
                        f"accepted after a transient of {s.transient}, need {s.hop} per window")
-    stamps, gens, exps, sums, cums, nwin, resid = zip(*rows)
+    stamps, gens, exps, sums, cums, nwin, stderr, frac, spec, resid = zip(*rows)
     return Analysis(np.asarray(stamps, np.int64), np.asarray(gens), np.stack(exps), np.asarray(sums),
-                    np.stack(cums), np.asarray(nwin), counters, non_finite, np.asarray(resid))
+                    np.stack(cums), np.asarray(nwin), counters, non_finite, np.asarray(resid),
+                    np.asarray(stderr), np.asarray(frac), np.asarray(spec), float(fraction))
+
+
+def _fraction_for(max_cpu: float, jac_fn: budget.TimedJacobians, states: np.ndarray, theta, dt: float) -> float:
+    """The share of a block's states whose Jacobians take ``max_cpu`` core-seconds per second of data.
+
+    Timed on the block's ``states (hop, state_dim)`` after a first call that compiles.
+    """
+    jac_fn(states, theta)
+    jac_fn.seconds = 0.0
+    jac_fn(states, theta)
+    return min(1.0, max_cpu * dt / max(jac_fn.seconds / states.shape[0], 1e-12))
+
+
+def _row(result: samples.Estimate, d: int) -> tuple:
+    """``(exponents, L_λ, cumulative, n_window, stderr, sampled fraction, has spectrum)`` of one block.
+
+    A fully computed stretch reports the QR estimator as it stands (also while
+    the window fills, as before); after a subsampled block the exponents are
+    NaN and L_λ is the stratified estimate.
+    """
+    spec, sampled = result.spectrum, result.sampled
+    if spec is not None and sampled.fraction == 1.0:
+        return (np.sort(spec.exponents)[::-1], spec.sum, np.sort(spec.cumulative)[::-1], spec.n_window, 0.0, 1.0,
+                result.has_spectrum)
+    nan = np.full(d, np.nan)
+    return nan, sampled.value, nan, sampled.n_states, sampled.stderr, sampled.fraction, False
 
 
 def model_residual(path, system, *, theta, joint_topic: str = "/joint_states", odom_topic: str = "/odom",

@@ -575,3 +575,152 @@ def window_estimate(state: StreamState, dt: float, n_dropped_before: int | None 
         n_used=n_used,
         n_dropped=n_dropped,
     )
+
+
+# ---------------------------------------------------------------------------
+# L_λ of a window from a stratified random subsample of its states
+# ---------------------------------------------------------------------------
+# L_λ of a window is the mean of per-state terms ℓ_i = log|det dΦ(x_i)| / dt: any random subset of the
+# window's states estimates it without bias, with no chain of Jacobians.  Reasons and coverage:
+# docs/monitor.md#a-latency-budget-instead-of-a-backlog.
+
+PER_STRATUM = 2  # states drawn per stratum: the fewest that give a within-stratum variance
+
+
+def stratified_sample(n: int, m: int, key) -> tuple[np.ndarray, np.ndarray]:
+    """A stratified random sample of ``m`` of ``n`` consecutive states, a pure function of ``key``.
+
+    The ``n`` states are cut into ``k = m // 2`` contiguous strata of nearly
+    equal size (``np.array_split``); two states are drawn without replacement
+    in each (three in the first when ``m`` is odd).  ``m >= n`` takes every
+    state, in one stratum.
+
+    Args:
+      n: states in the block.
+      m: states to draw (at least ``min(n, 2)``).
+      key: sequence of non-negative integers seeding ``numpy.random.SeedSequence``
+        (the same key gives the same sample on every machine).
+
+    Returns:
+      ``(indices (min(m, n),) ascending, strata (n,))``: the drawn states and
+      every state's stratum label ``0 … k-1``.
+    """
+    n, m = int(n), int(m)
+    if n < 1 or m < min(n, PER_STRATUM):
+        raise ValueError(f"need n >= 1 and m >= min(n, {PER_STRATUM}); got n={n}, m={m}")
+    if m >= n:
+        return np.arange(n), np.zeros(n, dtype=np.int64)
+    k = m // PER_STRATUM
+    sizes = np.array([len(s) for s in np.array_split(np.arange(n), k)])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    draws = np.full(k, PER_STRATUM)
+    draws[0] += m - PER_STRATUM * k
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(v) for v in key])))
+    u = rng.random((k, int(sizes.max())))
+    u[np.arange(sizes.max())[None, :] >= sizes[:, None]] = np.inf  # past each stratum's end
+    order = np.argsort(u, axis=1, kind="stable")
+    picked = [starts[h] + order[h, :draws[h]] for h in range(k)]
+    return np.sort(np.concatenate(picked)), np.repeat(np.arange(k, dtype=np.int64), sizes)
+
+
+class SampledWindow(NamedTuple):
+    """The per-state terms of the last W states of a run, for `stratified_estimate`; immutable.
+
+    Attributes:
+      ell: ``(W,)`` ``log|det dΦ(x_i)| / dt`` [1/s] where computed and valid, else 0.
+      computed: ``(W,)`` whether the state's Jacobian was computed.
+      valid: ``(W,)`` computed and finite (non-singular).
+      stratum: ``(W,)`` stratum label, unique over the run (increasing with time).
+      n: states held (at most W).
+      pos: next slot to write.
+      next_label: first stratum label of the next block.
+    """
+
+    ell: np.ndarray
+    computed: np.ndarray
+    valid: np.ndarray
+    stratum: np.ndarray
+    n: int
+    pos: int
+    next_label: int
+
+
+class SampledL(NamedTuple):
+    """`stratified_estimate` of a window: L_λ [1/s], its standard error [1/s], the fraction of states computed."""
+
+    value: float
+    stderr: float
+    fraction: float
+    n_states: int
+
+
+def sampled_init(window: int) -> SampledWindow:
+    """An empty `SampledWindow` of ``window`` states."""
+    w = int(window)
+    return SampledWindow(np.zeros(w), np.zeros(w, bool), np.zeros(w, bool), np.zeros(w, np.int64), 0, 0, 0)
+
+
+def sampled_update(win: SampledWindow, strata: np.ndarray, indices: np.ndarray, log_det: np.ndarray,
+                   valid: np.ndarray, dt: float) -> SampledWindow:
+    """``win`` with the next block appended: ``strata (n,)`` of `stratified_sample`, the computed
+    ``indices (m,)``, their ``log|det dΦ| (m,)`` per step and ``valid (m,)``."""
+    n, w = strata.shape[0], win.ell.shape[0]
+    ell, computed, ok, stratum = (np.zeros(n), np.zeros(n, bool), np.zeros(n, bool), strata + win.next_label)
+    computed[indices] = True
+    ok[indices] = valid
+    ell[indices] = np.where(valid, log_det, 0.0) / dt
+    slots = (win.pos + np.arange(n)) % w
+    arrays = [a.copy() for a in (win.ell, win.computed, win.valid, win.stratum)]
+    for a, new in zip(arrays, (ell, computed, ok, stratum)):
+        a[slots] = new[-w:] if n > w else new
+    return SampledWindow(*arrays, min(w, win.n + n), int((win.pos + n) % w), int(stratum.max()) + 1)
+
+
+def stratified_estimate(win: SampledWindow) -> SampledL:
+    """The window's L_λ from its computed states, and the standard error of that estimate.
+
+    The stratified estimator ``Σ_h w_h ȳ_h`` over the strata in the window
+    (``ȳ_h`` the mean of the stratum's valid computed terms, ``w_h`` its share
+    of the window's valid states, estimated from the computed ones), with the
+    variance ``Σ_h w_h² (1 − m_h/N_h) s_h² / m_h`` (``s_h²`` the within-stratum
+    sample variance; a fully computed stratum adds nothing, so a fully
+    computed window is the exact mean with standard error 0).  A stratum cut
+    by the window's start with a single computed state borrows ``s²`` of the
+    nearest stratum; one with none is left out.  NaN for an empty window.
+    """
+    held = slice(0, win.n)
+    labels, inv = np.unique(win.stratum[held], return_inverse=True)
+    comp, ok, ell = win.computed[held], win.valid[held], win.ell[held]
+    size = np.bincount(inv, minlength=labels.size).astype(float)
+    n_comp = np.bincount(inv, comp, minlength=labels.size)
+    n_ok = np.bincount(inv, ok, minlength=labels.size)
+    used = n_ok > 0
+    if not used.any():
+        return SampledL(float("nan"), float("nan"), float(comp.mean()) if win.n else 0.0, win.n)
+    mean = np.bincount(inv, ell, minlength=labels.size) / np.maximum(n_ok, 1)
+    dev = np.where(ok, ell - mean[inv], 0.0)
+    s2 = np.bincount(inv, dev * dev, minlength=labels.size) / np.maximum(n_ok - 1, 1)
+    full = n_comp == size
+    own = used & (n_ok >= PER_STRATUM)
+    borrow = used & ~full & ~own
+    if borrow.any():
+        if not own.any():
+            return _summary(mean, size, n_comp, n_ok, used, None, comp, win.n)
+        donors = np.flatnonzero(own)
+        nearest = donors[np.abs(np.flatnonzero(borrow)[:, None] - donors[None, :]).argmin(axis=1)]
+        s2 = s2.copy()
+        s2[borrow] = s2[nearest]
+    return _summary(mean, size, n_comp, n_ok, used, s2, comp, win.n)
+
+
+def _summary(mean, size, n_comp, n_ok, used, s2, comp, n_states) -> SampledL:
+    """`SampledL` from per-stratum statistics (``s2`` None: standard error unknown, NaN)."""
+    est_size = np.where(used, size * n_ok / np.maximum(n_comp, 1), 0.0)  # valid states, estimated
+    w = est_size / est_size.sum()
+    value = float(np.sum(w[used] * mean[used]))
+    if s2 is None:
+        stderr = float("nan")
+    else:
+        fpc = np.where(used, 1.0 - n_ok / np.maximum(est_size, 1e-300), 0.0)
+        stderr = float(np.sqrt(max(0.0, np.sum((w * w * np.maximum(fpc, 0.0) * s2 / np.maximum(n_ok, 1))[used]))))
+    return SampledL(value, stderr, float(comp.mean()), int(n_states))

@@ -35,6 +35,13 @@ class MonitorSettings:
     method: str = setting("qr", "qr: Lyapunov exponents; svd: the paper's per-step estimator "
                           "(only the sum is meaningful)", choices=lyapunov.METHODS)
 
+    sample_fraction: float = setting(1.0, "largest share of each block's states whose Jacobians are "
+                                     "computed (below 1: L_lambda from a stratified random subsample, "
+                                     "no spectrum; the node also lowers it to meet max_latency_s)",
+                                     lower=0.0, upper=1.0)
+    seed: int = setting(0, "seed of the subsample draws (the same seed draws the same states live and "
+                        "in lyap bag)", lower=0, upper=2**31 - 1)
+
     def __post_init__(self):
         check(self)
         if self.hop > self.window:

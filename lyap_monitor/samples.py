@@ -265,24 +265,110 @@ class SampleStream:
 
 # --- the estimator step --------------------------------------------------------
 
+CHUNKS = 10  # a subsampled block's Jacobians are computed in calls of ceil(hop / CHUNKS) states
+
+
 class Windowed(NamedTuple):
-    """Estimator state: the generation it belongs to and the `lyapunov.StreamState` (or ``None``)."""
+    """Estimator state of one run: its generation, the QR `lyapunov.StreamState` over the run's
+    consecutive fully computed blocks (``None`` before the first, and after a subsampled block
+    broke the chain), and the per-state terms of the window (`lyapunov.SampledWindow`)."""
 
     generation: int | None
     state: lyapunov.StreamState | None
+    terms: lyapunov.SampledWindow | None = None
 
 
 EMPTY_WINDOW = Windowed(None, None)
 
 
+class Estimate(NamedTuple):
+    """What one `feed` reports (per second).
+
+    Attributes:
+      spectrum: the QR `lyapunov.WindowEstimate` of the run's latest fully
+        computed stretch; ``None`` when this block was subsampled.
+      sampled: `lyapunov.stratified_estimate` of the last ``window`` states.
+      complete: the window is an estimate to publish: ``window`` valid steps
+        of consecutive full blocks (the spectrum too), or ``window`` states of
+        which some were subsampled (L_λ and its standard error only).
+      has_spectrum: the window's spectrum (``spectrum.exponents``) is valid.
+      robustness: the window's L_λ (``spectrum.sum`` when ``has_spectrum``,
+        else ``sampled.value``); NaN unless ``complete``.
+      stderr: its standard error (0 for a fully computed window).
+    """
+
+    spectrum: lyapunov.WindowEstimate | None
+    sampled: lyapunov.SampledL
+    complete: bool
+    has_spectrum: bool
+    robustness: float
+    stderr: float
+
+
+def chunk_size(hop: int) -> int:
+    """States per Jacobian call of a subsampled block (a few compiled batch sizes, see `sample_sizes`)."""
+    return max(lyapunov.PER_STRATUM, -(-int(hop) // CHUNKS))
+
+
+def sample_sizes(hop: int) -> tuple[int, ...]:
+    """The states per block a subsample may have, ascending: 2, the multiples of `chunk_size` below ``hop``, ``hop``.
+
+    Their Jacobians are computed in calls of 2, `chunk_size` or ``hop``
+    states, so a backend that compiles per batch size compiles three programs.
+    """
+    c = chunk_size(hop)
+    return tuple(sorted({min(hop, lyapunov.PER_STRATUM), hop, *(k * c for k in range(1, CHUNKS) if k * c < hop)}))
+
+
+def sample_size(hop: int, fraction: float) -> int:
+    """The largest of `sample_sizes` at most ``fraction · hop`` (the smallest if none is)."""
+    sizes = sample_sizes(hop)
+    fitting = [m for m in sizes if m <= fraction * hop + 1e-9]
+    return fitting[-1] if fitting else sizes[0]
+
+
+def subsample(block: Block, m: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """`lyapunov.stratified_sample` of ``m`` of ``block``'s states: ``(indices (m,), strata (hop,))``.
+
+    A pure function of ``(seed, the run's first stamp, the block's first
+    stamp, hop, m)``: the live monitor and ``lyap bag`` draw the same states
+    of the same recording.
+    """
+    hop = block.states.shape[0]
+    key = (int(seed), int(block.first_ns), int(block.stamps[0]), hop, int(m))
+    return lyapunov.stratified_sample(hop, int(m), key)
+
+
+def _jacobian_calls(jacobian_fn, states: np.ndarray, theta, hop: int):
+    """Jacobians of ``states (m, state_dim)`` in calls of ``hop``, 2 or `chunk_size` states."""
+    m = states.shape[0]
+    if m == hop or m <= lyapunov.PER_STRATUM:
+        return jacobian_fn(states, theta)
+    c = chunk_size(hop)
+    parts = [jacobian_fn(states[i:i + c], theta) for i in range(0, m, c)]
+    return np.concatenate([p.jacobians for p in parts]), np.concatenate([p.finite for p in parts])
+
+
+def log_abs_det(jacs: np.ndarray, finite: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``log|det J_i|`` per step ``(n,)`` of ``jacs (n, d, d)`` and whether each is valid (finite, non-singular)."""
+    safe = np.where(finite[:, None, None], jacs, np.eye(jacs.shape[1]))
+    _, value = np.linalg.slogdet(safe)
+    return value, finite & np.isfinite(value)
+
+
 def feed(est: Windowed, generation: int, states: np.ndarray, jacobian_fn, theta, *, method: str,
-         window: int, dt: float) -> tuple[Windowed, lyapunov.WindowEstimate, int]:
+         window: int, dt: float, sample: tuple[np.ndarray, np.ndarray] | None = None
+         ) -> tuple[Windowed, Estimate, int]:
     """Advance ``est`` by the Jacobians of ``states (hop, state_dim)`` (one `Block`'s states).
 
     A block of a new generation (the stream restarted) starts a fresh
-    estimator.  ``method="qr"`` gives Lyapunov exponents; ``"svd"`` is the
-    paper's per-step estimator, whose window sums alone are Lyapunov
-    quantities (docs/design.md#qr-or-svd).
+    estimator.  A full block (``sample`` None) advances the QR estimator as
+    well as the window's per-state terms; ``method="qr"`` gives Lyapunov
+    exponents, ``"svd"`` the paper's per-step estimator, whose window sums
+    alone are Lyapunov quantities (docs/design.md#qr-or-svd).  A subsampled
+    block (``sample`` from `subsample`) computes only the drawn states'
+    Jacobians: it enters L_λ's stratified estimate, and it breaks the chain
+    the spectrum needs (the QR estimator starts afresh at the next full block).
 
     Args:
       est: from `EMPTY_WINDOW` or a previous `feed`.
@@ -293,13 +379,29 @@ def feed(est: Windowed, generation: int, states: np.ndarray, jacobian_fn, theta,
       method: ``"qr"`` or ``"svd"``.
       window: window length [steps].
       dt: seconds per step.
+      sample: ``(indices (m,), strata (hop,))`` of `subsample`, or ``None`` for every state.
 
     Returns:
-      ``(new Windowed, WindowEstimate (per second), number of non-finite Jacobians)``.
+      ``(new Windowed, Estimate, number of non-finite Jacobians)``.
     """
-    state = est.state
-    if generation != est.generation or state is None:
-        state = lyapunov.stream_init(jacobian_fn.system.tangent_dim, window)
-    jacs, finite = jacobian_fn(states, theta)
-    state, estimate = lyapunov.stream_update(state, jacs, dt, method=method)
-    return Windowed(generation, state), estimate, int(np.sum(~finite))
+    hop = states.shape[0]
+    if generation != est.generation or est.terms is None:
+        est = Windowed(generation, None, lyapunov.sampled_init(window))
+    indices, strata = sample if sample is not None else (np.arange(hop), np.zeros(hop, dtype=np.int64))
+    full = indices.shape[0] == hop
+    jacs, finite = _jacobian_calls(jacobian_fn, states[indices], theta, hop)
+    log_det, valid = log_abs_det(jacs, finite)
+    terms = lyapunov.sampled_update(est.terms, strata, indices, log_det, valid, dt)
+    sampled = lyapunov.stratified_estimate(terms)
+    state, spectrum = None, None
+    if full:
+        state = est.state if est.state is not None else lyapunov.stream_init(jacobian_fn.system.tangent_dim,
+                                                                               window)
+        state, spectrum = lyapunov.stream_update(state, jacs, dt, method=method)
+    has_spectrum = spectrum is not None and spectrum.n_window >= window
+    complete = has_spectrum or (sampled.n_states >= window and sampled.fraction < 1.0)
+    robustness = spectrum.sum if has_spectrum else (sampled.value if complete else float("nan"))
+    stderr = 0.0 if has_spectrum else (sampled.stderr if complete else float("nan"))
+    return (Windowed(generation, state, terms), Estimate(spectrum, sampled, complete, has_spectrum,
+                                                         float(robustness), float(stderr)),
+            int(np.sum(~finite)))

@@ -303,3 +303,84 @@ def test_bad_controller_spec_value_is_a_one_line_error(tmp_path, capsys, extra, 
     err = _error(capsys, ["bag", str(tmp_path / "run"), "--model", str(tmp_path / "arm.xml"),
                           "--controller", str(tmp_path / "pd.yaml")])
     assert fragment in err
+
+
+def test_sample_fraction_and_max_cpu_are_reproducible_offline(tmp_path, run_states, capsys):
+    """``--sample-fraction F --seed S`` twice: the same rows bit for bit; ``--max-cpu`` prints the F that
+    reproduces it; at ``--sample-fraction 1`` the rows are the default run's."""
+    bag.write_bag(tmp_path / "run", records(run_states))
+
+    def run(*extra, out):
+        assert main(["bag", str(tmp_path / "run"), *ARGS, "--out", str(tmp_path / out), "--no-figure",
+                     *extra]) == 0
+        return json.loads((tmp_path / out / "spectrum.json").read_text())
+    default, whole = run(out="a"), run("--sample-fraction", "1", out="b")
+    assert default["robustness"] == whole["robustness"] and default["exponents"] == whole["exponents"]
+    assert all(se == 0.0 for se in whole["robustness_stderr"])
+    first, second = (run("--sample-fraction", "0.3", "--seed", "5", out=o) for o in ("c", "d"))
+    assert first["robustness"] == second["robustness"] and first["robustness_stderr"] == second["robustness_stderr"]
+    other = run("--sample-fraction", "0.3", "--seed", "6", out="e")
+    assert other["robustness"] != first["robustness"]
+    full = np.asarray(default["robustness"])[np.asarray(default["n_window"]) >= WINDOW]
+    sampled = np.asarray(first["robustness"])[np.asarray(first["n_window"]) >= WINDOW]
+    stderr = np.asarray(first["robustness_stderr"])[np.asarray(first["n_window"]) >= WINDOW]
+    assert sampled.size == full.size > 0 and np.all(stderr > 0)
+    assert np.all(np.abs(sampled - full) <= 5 * stderr)
+    assert all(f == pytest.approx(0.3) for f, n in zip(first["sampled_fraction"], first["n_window"]) if n >= WINDOW)
+    capsys.readouterr()
+    chosen = run("--max-cpu", "1e-6", out="f")  # far too little for every Jacobian: the fewest states
+    printed = capsys.readouterr().out
+    assert "subsampled: 2 of 50 states per block" in printed, printed
+    fraction = f"{chosen['block_sampled_fraction']:.6g}"
+    assert f"--sample-fraction {fraction} --seed 0" in printed
+    again = run("--sample-fraction", fraction, out="g")
+    assert again["robustness"] == chosen["robustness"]
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--max-cpu", "0.5", "--sample-fraction", "0.5"]) == 2
+    assert "either --max-cpu or --sample-fraction" in capsys.readouterr().err
+
+
+@pytest.mark.ros
+def test_subsampled_live_estimates_equal_lyap_bag_bit_for_bit(tmp_path, run_states):
+    """A monitor told to compute 30 % of each block (seed 11) and ``lyap bag --sample-fraction 0.3 --seed 11``
+    on the same states publish the same L_λ and standard errors, bit for bit."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from ros_harness import NodeProcess, Probe, private_domain
+    private_domain()
+    settings = MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd", sample_fraction=0.3,
+                               seed=11)
+    monitor = NodeProcess("monitor", params=dict(
+        robot="manipulator", backend="fd", param_source="own", window=WINDOW, hop=HOP, transient=TRANSIENT,
+        sample_fraction=0.3, seed=11, max_latency_s=600.0))
+    probe = Probe()
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    values = probe.collect(Float64, "/monitor/robustness", reliable)
+    errors = probe.collect(Float64, "/monitor/robustness_stderr", reliable)
+    pub = probe.publisher(JointState, "/joint_states", reliable)
+    expected = (N - TRANSIENT - WINDOW) // HOP + 1
+    try:
+        monitor.wait_for_log("ready", 300.0)
+        probe.wait_for(lambda: pub.get_subscription_count() >= 1, 20.0, "monitor subscription")
+        time.sleep(1.0)
+        for k, x in enumerate(run_states):
+            pos, vel = message_fields.joint_fields(x, LAYOUT)
+            msg = JointState(name=list(LAYOUT.joint_names), position=list(pos), velocity=list(vel))
+            msg.header.stamp.sec, msg.header.stamp.nanosec = message_fields.ns_to_stamp(k * DT_NS)
+            pub.publish(msg)
+            time.sleep(1 / 250)
+        probe.wait_for(lambda: len(values) >= expected and len(errors) >= expected, 60.0, "live windows")
+        time.sleep(0.5)
+    finally:
+        probe.close()
+        assert monitor.stop() == 0, monitor.log()
+    assert len(values) == len(errors) == expected, (len(values), expected, monitor.log()[-2000:])
+    bag.write_bag(tmp_path / "run", [(t, m, ns, msg) for t, m, ns, msg in records(run_states)])
+    offline = bag.analyze(tmp_path / "run", SYSTEM, theta=SYSTEM.params, settings=settings)
+    complete = offline.n_window >= WINDOW
+    assert np.all(offline.sampled_fraction[complete] < 1) and not offline.has_spectrum.any()
+    np.testing.assert_array_equal([m.data for m in values], offline.robustness[complete])
+    np.testing.assert_array_equal([m.data for m in errors], offline.robustness_stderr[complete])
+    print(f"\nlive vs offline at 30 %: {expected} windows equal bit for bit "
+          f"(L_lambda {values[-1].data:.6g} ± {errors[-1].data:.3g} 1/s)")

@@ -25,7 +25,7 @@ import pathlib
 
 import numpy as np
 
-from lyap_monitor import bag, message_fields, settings, systems
+from lyap_monitor import bag, message_fields, samples, settings, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.cli import UsageError
 from lyap_monitor import residual
@@ -42,6 +42,10 @@ def add_parser(sub) -> None:
     p.add_argument("--joint-states", default="/joint_states", help="JointState topic")
     p.add_argument("--odom", default="/odom", help="Odometry topic (floating-base robots)")
     settings.add_arguments(p, MonitorSettings)
+    p.add_argument("--max-cpu", type=float, default=None, metavar="CORES",
+                   help="instead of --sample-fraction: core-seconds of Jacobians per second of data; the "
+                        "fraction is chosen from the cost measured on the first block (printed, so "
+                        "--sample-fraction reproduces the run)")
     p.add_argument("--out", default="bag_out", help="directory for spectrum.csv/.json/.png")
     p.add_argument("--no-figure", action="store_true", help="skip spectrum.png")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -49,14 +53,17 @@ def add_parser(sub) -> None:
 
 
 def table(result: bag.Analysis) -> str:
-    """CSV text: stamp_s, generation, n_window, robustness, model_residual, lambda_1..lambda_d (1/s)."""
+    """CSV text: stamp_s, generation, n_window, robustness, model_residual, robustness standard error,
+    sampled fraction, lambda_1..lambda_d (1/s; empty-valued NaN after a subsampled block)."""
     d = result.exponents.shape[1]
     lines = [",".join(["stamp_s", "generation", "n_window", "robustness_per_s", "model_residual",
+                       "robustness_stderr_per_s", "sampled_fraction",
                        *(f"lambda_{j}_per_s" for j in range(1, d + 1))])]
     for i in range(result.stamps_ns.shape[0]):
         lines.append(",".join([f"{message_fields.ns_to_seconds(result.stamps_ns[i]):.9f}", str(result.generations[i]),
                                str(result.n_window[i]), repr(float(result.robustness[i])),
-                               repr(float(result.model_residual[i])),
+                               repr(float(result.model_residual[i])), repr(float(result.robustness_stderr[i])),
+                               repr(float(result.sampled_fraction[i])),
                                *(repr(float(v)) for v in result.exponents[i])]))
     return "\n".join(lines) + "\n"
 
@@ -99,9 +106,13 @@ def run(args) -> int:
     if system.robot is None:
         raise UsageError(f"{args.robot} is not a robot; robots: {systems.robot_names()}")
     monitor = settings.from_arguments(MonitorSettings, args)  # a ParameterError is a UserError: one line
+    if args.max_cpu is not None and not (np.isfinite(args.max_cpu) and args.max_cpu > 0):
+        raise UsageError(f"--max-cpu must be a positive number of cores; got {args.max_cpu}")
+    if args.max_cpu is not None and monitor.sample_fraction != 1.0:
+        raise UsageError("give either --max-cpu or --sample-fraction, not both")
     theta = load_params(system, args.params)
     result = bag.analyze(args.recording, system, theta=theta, settings=monitor,
-                         joint_topic=args.joint_states, odom_topic=args.odom)
+                         joint_topic=args.joint_states, odom_topic=args.odom, max_cpu=args.max_cpu)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "spectrum.csv").write_text(table(result))
@@ -112,11 +123,15 @@ def run(args) -> int:
         "non_finite_jacobians": result.non_finite_jacobians,
         "final_model_residual": float(result.model_residual[-1]),
         "model_residual_threshold": residual.THRESHOLD,
+        "block_sampled_fraction": result.block_fraction,
+        "final_robustness_stderr": float(result.robustness_stderr[-1]),
     }
     (out / "spectrum.json").write_text(json.dumps(to_jsonable({
         **summary, "stamps_ns": result.stamps_ns, "generations": result.generations,
         "n_window": result.n_window, "exponents": result.exponents, "robustness": result.robustness,
-        "cumulative": result.cumulative, "model_residual": result.model_residual}), indent=1))
+        "cumulative": result.cumulative, "model_residual": result.model_residual,
+        "robustness_stderr": result.robustness_stderr, "sampled_fraction": result.sampled_fraction,
+        "has_spectrum": result.has_spectrum}), indent=1))
     if not args.no_figure:
         plot(result, out / "spectrum.png", f"{system.name}: {args.recording}")
     if args.json:
@@ -130,6 +145,11 @@ def run(args) -> int:
           f"restarts {restarts or 'none'}")
     print(f"last window: L_lambda = {summary['final_robustness']:.6g} 1/s, lambda = "
           f"{np.array2string(result.exponents[-1], precision=4)} 1/s")
+    if result.block_fraction < 1.0:
+        size = samples.sample_size(monitor.hop, result.block_fraction)
+        print(f"subsampled: {size} of {monitor.hop} states per block (--sample-fraction "
+              f"{result.block_fraction:.6g} --seed {monitor.seed}); L_lambda standard error of the last window "
+              f"{summary['final_robustness_stderr']:.3g} 1/s; no spectrum from subsampled windows")
     if system.robot.wire is not None and system.robot.wire.unrecovered:
         print(f"note: ctrl of {list(system.robot.wire.unrecovered)} held at the spec's setpoint or the keyframe's "
               "ctrl (not recoverable from joint efforts)")

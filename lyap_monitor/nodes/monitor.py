@@ -1,74 +1,17 @@
-"""The ``monitor`` node: Lyapunov spectrum of the robot states it receives.
+"""The ``monitor`` node: Lyapunov spectrum and L_λ of the robot states it receives, within a latency budget.
 
-Pipeline
---------
-``joint_states`` (best effort, so it hears reliable publishers too) and, for
-a floating base, ``odom`` with the identical stamp (both relative names: a
-``__ns`` remap moves a whole robot) go field by field into a
-`lyap_monitor.samples.SampleStream` (decoding by joint name, rejection of
-invalid messages, stamp checks, transient skip, blocks of ``hop`` states, all
-counters — the same code ``lyap bag`` runs offline).  Every completed block is
-queued to a worker thread, which computes the tangent-space Jacobians
-``dΦ(x_i; θ)`` and advances the streaming estimator
-(`lyap_monitor.samples.feed`); the subscription callback never calls JAX.  Jacobians come from
-`lyap_monitor.jacobians` (``mjx``: jitted ``jacfwd`` of the same ``System.step``
-the simulator steps; ``fd``: MuJoCo C ``mjd_transitionFD`` with the
-controller's derivative folded in), which flags non-finite ones.  θ follows the simulator's parameters
-(``param_source: simulator``, through ``/parameter_events`` and an initial
-``get_parameters``) so the Jacobians match the running controller, or is the
-monitor's own θ parameters (``param_source: own``).
-
-Consecutive states must be one step apart: a stamp that goes backwards,
-repeats, advances by more than ``max_gap_periods`` periods or by less than
-half a period restarts the window and the cumulative estimate (counted by
-reason), and ``transient`` states are then ignored again.  When more than
-``max_backlog`` blocks wait for the worker, the newest is dropped and the
-stream restarts with reason ``backlog``.
-
-Joint names: until the first state is accepted, ``names_error_after``
-JointStates whose names are not the robot's joints make the node log an
-ERROR naming the expected and the received joints and report ERROR on
-/diagnostics (the robot parameter does not match the publisher); it keeps
-listening and recovers as soon as matching messages arrive.
-
-Parameters
-----------
-`lyap_monitor.nodes.robot_source.ModelSettings` (model, controller,
-robot_description, robot_description_topic, robot_description_wait_s: the
-user's own robot; its name is then the default of
-``robot``) and two tables: `lyap_monitor.monitor_settings.MonitorSettings` (window, hop,
-transient, max_gap_periods, backend, fd_differences, fd_threads, method; the
-same table ``lyap bag`` uses) and `NodeSettings` (robot, param_source,
-simulator_node, queue_depth, max_backlog, names_error_after, and the four
-settable thresholds [1/s]); plus ``compile_cache_dir``
-(`lyap_monitor.compile_cache`) and, with ``param_source: own``, the robot's θ.
-
-Outputs (all exponents per second)
-----------------------------------
-Only a full window (``window`` valid steps since the start or the last
-restart) is an estimate: ``~/window_stamp``, ``~/spectrum`` and
-``~/robustness`` are published once per ``hop`` from then on, nothing while
-the window fills.  ``~/spectrum`` (Float64MultiArray, window exponents,
-descending; one dimension labelled ``exponent_per_second``, size = stride =
-d), ``~/window_stamp`` (std_msgs/Header published just before each
-``~/spectrum``: stamp = the window's last state, frame_id =
-``generation=<g> first_stamp_ns=<ns>``, the stamp where that run of the
-window began — how ``lyap bag`` results are aligned with the live ones),
-``~/robustness`` (Float64: window L_λ = Σλ), ``~/spectrum_cumulative``
-(every hop, also while the window fills: the spectrum since the start or the
-last restart), ``/diagnostics`` (one status ``lyap_monitor: <robot>``,
-prefixed by the namespace outside ``/``; one condition each for the window
-estimate — ERROR if L_λ > error_robustness or λ1 > error_lambda1 or not
-finite, WARN above the warn thresholds, STALE while the window fills —, the
-simulator's robot, the start-up joint names and the model — WARN "model
-does not explain the data" when the window's median one-step prediction
-residual (`lyap_monitor.residual`, value ``model_residual``) exceeds
-``residual.THRESHOLD`` —, combined by
-`lyap_monitor.nodes.status.StatusBoard`; values listed in
-`Monitor._diagnostics`).
+``joint_states`` (+ ``odom``) go through `lyap_monitor.samples.SampleStream`
+into blocks of ``hop`` states; a worker thread computes their Jacobians
+(`lyap_monitor.jacobians`), all of them or, when it cannot keep up within
+``max_latency_s``, a stratified random subsample (`lyap_monitor.budget`), and
+publishes the window's ``~/spectrum`` (fully computed windows only),
+``~/robustness`` with ``~/robustness_stderr``, ``~/window_stamp``,
+``~/spectrum_cumulative`` and ``/diagnostics``, all per second.  Pipeline,
+restarts, the budget, parameters and outputs: docs/monitor.md.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import queue
 import sys
@@ -85,7 +28,7 @@ from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
-from lyap_monitor import jacobians, lyapunov, message_fields, residual, samples, systems
+from lyap_monitor import budget, jacobians, message_fields, residual, samples, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.nodes import params, robot_source, shutdown, status
 from lyap_monitor.nodes.follow import SimulatorTheta
@@ -96,6 +39,7 @@ DEFAULT_ROBOT = "manipulator"
 PARAM_SOURCES = ("simulator", "own")
 DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
+RECENT = 200  # windows over which the latency quantiles and the spectrum's duty cycle are reported
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
 
@@ -109,10 +53,11 @@ def spectrum_message(values: np.ndarray) -> Float64MultiArray:
     return msg
 
 
-def diagnostic_level(robustness: float, lambda1: float, thresholds: dict) -> tuple[bytes, str]:
-    """``(level, reason)`` from the window L_λ and λ1 [1/s] and the four thresholds."""
-    if not (np.isfinite(robustness) and np.isfinite(lambda1)):
+def diagnostic_level(robustness: float, lambda1: float | None, thresholds: dict) -> tuple[bytes, str]:
+    """``(level, reason)`` from the window L_λ and λ1 [1/s] (None: no spectrum) and the four thresholds."""
+    if not (np.isfinite(robustness) and (lambda1 is None or np.isfinite(lambda1))):
         return DiagnosticStatus.ERROR, "estimate not finite"
+    lambda1 = -np.inf if lambda1 is None else lambda1
     if robustness > thresholds["error_robustness"]:
         return DiagnosticStatus.ERROR, f"L_lambda {robustness:.4g} 1/s > {thresholds['error_robustness']:g}"
     if lambda1 > thresholds["error_lambda1"]:
@@ -137,8 +82,12 @@ class NodeSettings:
                                   "node's namespace)")
     queue_depth: int = setting(1000, "depth of the best-effort joint_states/odom subscriptions",
                                unit="messages", lower=1, upper=100_000)
-    max_backlog: int = setting(50, "blocks queued for the worker before the newest is dropped (restart)",
+    max_backlog: int = setting(50, "blocks queued for the worker before the newest is dropped (restart; "
+                               "a safety net: the latency budget keeps the queue short)",
                                unit="blocks", lower=1, upper=100_000)
+    max_latency_s: float = setting(0.0, "latency budget from a block's last state to its publication: "
+                                   "the worker computes the Jacobians of as many of the block's states as "
+                                   "fit (0: two hops, 2 hop dt)", unit="s", lower=0.0, upper=3600.0)
     names_error_after: int = setting(10, "JointStates with foreign joint names, before any valid one, that "
                                      "raise the start-up ERROR", unit="messages", lower=1, upper=1_000_000)
     warn_robustness: float = setting(-1.0, "WARN when the window L_lambda exceeds this", unit="1/s",
@@ -152,6 +101,10 @@ class NodeSettings:
 
     def __post_init__(self):
         check(self)
+
+    def latency_budget_s(self, hop: int, dt: float) -> float:
+        """``max_latency_s``, or two hops of data when it is 0 [s]."""
+        return self.max_latency_s if self.max_latency_s > 0 else 2.0 * hop * dt
 
     @property
     def thresholds(self) -> dict[str, float]:
@@ -185,10 +138,17 @@ class Monitor(Node):
         self._blocks = 0  # blocks queued for the worker so far
 
         # Worker side.
-        self._jacobians = jacobians.make_jacobian_fn(self.system, s.backend,
-                                                     centred=s.fd_differences == "centred",
-                                                     threads=s.fd_threads)
+        self._jacobians = budget.TimedJacobians(jacobians.make_jacobian_fn(
+            self.system, s.backend, centred=s.fd_differences == "centred", threads=s.fd_threads))
         self._queue: queue.Queue = queue.Queue()
+        self._costs = budget.Costs(float("nan"), float("nan"), float("nan"))
+        self._arrived: float | None = None  # when the last block was queued (executor thread)
+        self._interval_s = float("nan")  # averaged seconds between blocks (executor thread)
+        self._block_fraction = 1.0  # share of the last block's states computed
+        self._result: samples.Estimate | None = None
+        self._recent_latency: collections.deque = collections.deque(maxlen=RECENT)
+        self._recent_spectrum: collections.deque = collections.deque(maxlen=RECENT)
+        self._subsampled_blocks = 0
         self._stop = threading.Event()
         self._windows = 0
         self._dropped_blocks = 0
@@ -208,6 +168,7 @@ class Monitor(Node):
         self._pub_spec = self.create_publisher(Float64MultiArray, "~/spectrum", 10)
         self._pub_cum = self.create_publisher(Float64MultiArray, "~/spectrum_cumulative", 10)
         self._pub_rob = self.create_publisher(Float64, "~/robustness", 10)
+        self._pub_stderr = self.create_publisher(Float64, "~/robustness_stderr", 10)
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         sensor = QoSProfile(depth=self.node_settings.queue_depth, reliability=qos_profile_sensor_data.reliability,
                             durability=qos_profile_sensor_data.durability,
@@ -228,16 +189,27 @@ class Monitor(Node):
         self._warm_up()
         self.get_logger().info(
             f"ready: robot={self.system.name} d={self.system.tangent_dim} window={s.window} hop={s.hop} "
-            f"backend={self._jacobians.backend} method={s.method} (compile {time.perf_counter() - start:.1f} s)")
+            f"backend={self._jacobians.fn.backend} method={s.method} latency budget "
+            f"{self.node_settings.latency_budget_s(s.hop, self.system.dt):g} s (compile {time.perf_counter() - start:.1f} s)")
         self._worker = threading.Thread(target=self._work, name="estimator", daemon=True)
         self._worker.start()
 
     # --- start-up ---------------------------------------------------------
     def _warm_up(self) -> None:
-        """Compile the Jacobians and the estimator update for ``hop`` states once."""
-        states = np.repeat(np.asarray(self.system.x0, dtype=np.float64)[None], self.settings.hop, axis=0)
-        samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=self.settings.method,
-                    window=self.settings.window, dt=self.system.dt)
+        """Compile the Jacobians (every batch size a subsample uses) and the estimator update once; time them."""
+        s, x0 = self.settings, np.asarray(self.system.x0, dtype=np.float64)
+        states = np.repeat(x0[None], s.hop, axis=0)
+        for m in sorted({samples.chunk_size(s.hop), min(s.hop, 2)}):
+            if m < s.hop:
+                self._jacobians(states[:m], self.theta)
+        for _ in range(2):  # the second call measures the costs the budget starts from
+            self._jacobians.seconds = 0.0
+            start = time.perf_counter()
+            samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=s.method,
+                         window=s.window, dt=self.system.dt)
+            self._costs = budget.observe(budget.Costs(float("nan"), float("nan"), float("nan")),
+                                         n_jacobians=s.hop, full=True, jacobian_s=self._jacobians.seconds,
+                                         block_s=time.perf_counter() - start)
         self._model_residual(-1, states, np.zeros(len(states), dtype=np.int64), self.theta)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -363,7 +335,11 @@ class Monitor(Node):
                                                 f"waiting for the worker; dropped the newest)")
             return
         self._blocks += 1
-        self._queue.put((block, self.theta, time.perf_counter()))
+        now = time.perf_counter()
+        if self._arrived is not None:
+            self._interval_s = budget.average(self._interval_s, now - self._arrived)
+        self._arrived = now
+        self._queue.put((block, self.theta, now))
 
     # --- estimating (worker thread) --------------------------------------------
     def _work(self) -> None:
@@ -375,16 +351,28 @@ class Monitor(Node):
             except queue.Empty:
                 continue
             start = time.perf_counter()
-            est, result, non_finite = samples.feed(est, block.generation, block.states, self._jacobians, theta,
-                                                  method=s.method, window=s.window, dt=self.system.dt)
+            m = budget.states_to_compute(
+                self._costs, s.hop, age_s=start - received, queued=self._queue.qsize(),
+                interval_s=self._interval_s, max_latency_s=self.node_settings.latency_budget_s(s.hop, self.system.dt),
+                max_fraction=s.sample_fraction)
+            self._jacobians.seconds = 0.0
+            est, result, non_finite = samples.feed(
+                est, block.generation, block.states, self._jacobians, theta, method=s.method, window=s.window,
+                dt=self.system.dt, sample=samples.subsample(block, m, s.seed) if m < s.hop else None)
             self._residual = self._model_residual(block.generation, block.states, block.stamps, theta)
             done = time.perf_counter()
-            self._dropped += result.n_dropped_update
+            self._costs = budget.observe(self._costs, n_jacobians=m, full=m == s.hop,
+                                         jacobian_s=self._jacobians.seconds, block_s=done - start)
+            self._block_fraction = m / s.hop
+            self._subsampled_blocks += m < s.hop
+            self._dropped += result.spectrum.n_dropped_update if result.spectrum is not None else 0
             self._non_finite += non_finite
             self._windows += 1
             self._publish(result, block)
             self._compute_ms = (done - start) * 1e3
             self._latency_ms = (time.perf_counter() - received) * 1e3
+            if result.complete:
+                self._recent_latency.append(self._latency_ms)
 
     def _model_residual(self, generation: int, states: np.ndarray, stamps: np.ndarray, theta) -> float:
         """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
@@ -406,39 +394,68 @@ class Monitor(Node):
             self.board.clear("model")
         return value
 
-    def _publish(self, est: lyapunov.WindowEstimate, block: samples.Block) -> None:
-        """Publish the cumulative spectrum; the window's only once it holds ``window`` valid steps."""
-        self._estimate = est
-        self._pub_cum.publish(spectrum_message(np.sort(est.cumulative)[::-1]))
-        if est.n_window < self.settings.window:  # a partial window is no estimate: progress only
-            self.board.set("estimate", status.STALE,
-                           f"window filling: {est.n_window}/{self.settings.window} steps")
+    def _publish(self, result: samples.Estimate, block: samples.Block) -> None:
+        """Publish the cumulative spectrum (full blocks); the window's only once it is complete (`samples.Estimate`)."""
+        self._result = result
+        if result.spectrum is not None:
+            self._estimate = result.spectrum
+            self._pub_cum.publish(spectrum_message(np.sort(result.spectrum.cumulative)[::-1]))
+        self._report_budget(result)
+        if not result.complete:  # a partial window is no estimate: progress only
+            filled = result.spectrum.n_window if result.spectrum is not None else result.sampled.n_states
+            self.board.set("estimate", status.STALE, f"window filling: {filled}/{self.settings.window} steps")
             self._publish_diagnostics()
             return
-        # The core keeps Lyapunov index order; the topics carry the values descending, so λ1 is first.
-        window_desc = np.sort(est.exponents)[::-1]
-        self._lambda1 = float(window_desc[0])
-        stamp = Header(frame_id=f"generation={block.generation} first_stamp_ns={block.first_ns}")
-        stamp.stamp.sec, stamp.stamp.nanosec = message_fields.ns_to_stamp(block.stamps[-1])
-        self._pub_stamp.publish(stamp)
-        self._pub_spec.publish(spectrum_message(window_desc))
-        self._pub_rob.publish(Float64(data=float(est.sum)))
+        self._recent_spectrum.append(result.has_spectrum)
+        if result.has_spectrum:
+            # The core keeps Lyapunov index order; the topics carry the values descending, so λ1 is first.
+            window_desc = np.sort(result.spectrum.exponents)[::-1]
+            self._lambda1 = float(window_desc[0])
+            stamp = Header(frame_id=f"generation={block.generation} first_stamp_ns={block.first_ns}")
+            stamp.stamp.sec, stamp.stamp.nanosec = message_fields.ns_to_stamp(block.stamps[-1])
+            self._pub_stamp.publish(stamp)
+            self._pub_spec.publish(spectrum_message(window_desc))
+        else:
+            self._lambda1 = float("nan")  # no spectrum from a subsampled window
+        self._pub_rob.publish(Float64(data=result.robustness))
+        self._pub_stderr.publish(Float64(data=result.stderr))
         self._full_windows += 1
-        self.board.set("estimate", *diagnostic_level(float(est.sum), self._lambda1,
-                                                     self.node_settings.thresholds))
+        level, reason = diagnostic_level(result.robustness, self._lambda1 if result.has_spectrum else None,
+                                         self.node_settings.thresholds)
+        if not result.has_spectrum and np.isfinite(result.robustness):
+            reason += f" (± {result.stderr:.2g}; lambda1 unknown: no spectrum)"
+        self.board.set("estimate", level, reason)
         self._publish_diagnostics()
 
+    def _report_budget(self, result: samples.Estimate) -> None:
+        """WARN while the window's L_λ comes from part of its states; cleared once it is whole again."""
+        fraction = result.sampled.fraction
+        if fraction < 1.0:
+            self.board.set("budget", status.WARN, f"monitor behind: L_lambda from {100 * fraction:.0f} % of "
+                                                  f"states (standard error {result.sampled.stderr:.2g} 1/s)")
+            self._warn("budget", 5.0, lambda: f"monitor behind: computing {100 * self._block_fraction:.0f} % "
+                                              f"of each block's Jacobians to stay within the latency budget")
+        elif self.board.get("budget") is not None:
+            self.board.clear("budget")
+            self.get_logger().info("monitor caught up: L_lambda from every state again")
+
     def _diagnostics(self) -> DiagnosticStatus:
-        est = self._estimate
-        full = self._full_windows > 0 and est is not None and est.n_window >= self.settings.window
+        est, result = self._estimate, self._result
+        full = self._full_windows > 0 and result is not None and result.complete
+        latency = np.asarray(self._recent_latency) if self._recent_latency else np.array([np.nan])
         values = {
-            "robustness": f"{est.sum:.6g}" if full else "nan",
-            "lambda1": f"{self._lambda1:.6g}" if full else "nan",
+            "robustness": f"{result.robustness:.6g}" if full else "nan",
+            "robustness_stderr": f"{result.stderr:.6g}" if full else "nan",
+            "sampled_fraction": f"{result.sampled.fraction:.4g}" if result is not None else "nan",
+            "block_sampled_fraction": f"{self._block_fraction:.4g}",
+            "lambda1": f"{self._lambda1:.6g}" if full and result.has_spectrum else "nan",
             "cumulative_robustness": f"{est.cumulative_sum:.6g}" if est else "nan",
             "model_residual": f"{self._residual:.6g}",
-            "window_steps": str(est.n_window if est else 0),
+            "window_steps": str(result.sampled.n_states if result else 0),
             "windows_computed": str(self._windows),
             "windows_published": str(self._full_windows),
+            "subsampled_blocks": str(self._subsampled_blocks),
+            "spectrum_duty_cycle": (f"{np.mean(self._recent_spectrum):.3g}" if self._recent_spectrum else "nan"),
             **{("samples_received" if k == "received" else k): str(n)
                for k, n in self.stream.counters().items()},
             "dropped_blocks_backlog": str(self._dropped_blocks),
@@ -446,8 +463,12 @@ class Monitor(Node):
             "non_finite_jacobians": str(self._non_finite),
             "compute_latency_ms": f"{self._compute_ms:.3f}",
             "publish_latency_ms": f"{self._latency_ms:.3f}",
+            "publish_latency_p50_ms": f"{np.median(latency):.3f}",
+            "publish_latency_p95_ms": f"{np.percentile(latency, 95):.3f}",
+            "latency_budget_ms": f"{1e3 * self.node_settings.latency_budget_s(self.settings.hop, self.system.dt):.3f}",
+            "jacobian_cost_ms": f"{1e3 * self._costs.per_jacobian_s:.4f}",
             "backlog_blocks": str(self._queue.qsize()),
-            "backend": self._jacobians.backend,
+            "backend": self._jacobians.fn.backend,
             "method": self.settings.method,
         }
         return self.board.status(values)
