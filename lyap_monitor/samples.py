@@ -35,7 +35,9 @@ The per-sample path allocates nothing but the handed-out block (one
 distinct name order.
 
 `feed` is the estimator step both consumers apply to each block: the robot's
-Jacobians (`lyap_monitor.jacobians`) into `lyapunov.stream_update`.
+Jacobians (`lyap_monitor.jacobians`) of all its states into
+`lyapunov.stream_update`, or of the stratified subsample `subsample` draws
+into L_λ's estimate alone (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
 """
 from __future__ import annotations
 
