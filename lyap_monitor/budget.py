@@ -2,9 +2,10 @@
 
 The worker measures what a Jacobian and a block's other work cost (`Costs`,
 wall seconds, exponential averages) and, for each block it takes, picks the
-largest of `lyap_monitor.samples.sample_sizes` whose work ends within the
-latency budget (counting the blocks still waiting) and within `UTILISATION` of
-the interval between blocks, so that no backlog builds up
+largest of `lyap_monitor.samples.sample_sizes` whose work ends within `AIM`
+of the latency budget (counting the blocks still waiting; the rest is left for
+what the averages did not foresee) and within `UTILISATION` of the interval
+between blocks, so that no backlog builds up
 (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
 """
 from __future__ import annotations
@@ -16,7 +17,8 @@ from typing import NamedTuple
 from lyap_monitor import samples
 
 UTILISATION = 0.85  # share of the interval between blocks the worker may spend on one block
-SMOOTHING = 0.3  # weight of the newest measurement in the exponential averages
+AIM = 0.5  # share of the latency budget a block's planned wait and work may take (the rest: the unforeseen)
+SMOOTHING = 0.3  # weight of the newest measurement in the averages (a rise of a cost is taken at once)
 
 
 class Costs(NamedTuple):
@@ -27,9 +29,14 @@ class Costs(NamedTuple):
     sampled_block_s: float
 
 
-def average(old: float, new: float) -> float:
+def smoothed(old: float, new: float) -> float:
     """Exponential average of a measurement (the first one is taken as it is)."""
     return new if not math.isfinite(old) else (1 - SMOOTHING) * old + SMOOTHING * new
+
+
+def average(old: float, new: float) -> float:
+    """Exponential average of a cost as it falls; a rise (and the first measurement) is taken at once."""
+    return new if not math.isfinite(old) or new > old else smoothed(old, new)
 
 
 def observe(costs: Costs, *, n_jacobians: int, full: bool, jacobian_s: float, block_s: float) -> Costs:
@@ -66,7 +73,7 @@ def states_to_compute(costs: Costs, hop: int, *, age_s: float, queued: int, inte
 
     def fits(m: int) -> bool:
         work = known(costs.full_block_s if m == hop else costs.sampled_block_s) + m * c
-        on_time = age_s + work + waiting <= max_latency_s
+        on_time = age_s + work + waiting <= AIM * max_latency_s
         return on_time and (not math.isfinite(interval_s) or work <= UTILISATION * interval_s)
     allowed = [m for m in sizes if m <= max_fraction * hop + 1e-9] or sizes[:1]
     fitting = [m for m in allowed if fits(m)]

@@ -1,10 +1,12 @@
 """The monitor's latency budget under a CPU hog, over real DDS (issue 25): bounded latency, no restart,
 the "monitor behind" WARN with a standard error, and its recovery once the hog ends.
 
-The monitor runs the 7-DoF test arm (d = 18, centred FD, about 1.3 ms of CPU per Jacobian here)
+The monitor runs the 7-DoF test arm (d = 18, forward FD, about 0.7 ms of CPU per Jacobian here)
 from its model and controller spec; this process publishes the arm's states at 200 Hz, so the
-Jacobians need about a quarter of a core.  Six processes spinning on the machine's two cores
-leave each thread less than that for a few seconds.
+Jacobians need about a seventh of a core.  Six processes spinning on the machine's two cores, each in a
+session of its own (the scheduler shares the CPU between sessions first, so spinners in this
+test's session would only slow this process) and at a higher priority where that is allowed (as
+a robot's own control stack would run), leave the monitor less than that for a few seconds.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 MODEL, SPEC = ROOT / "test" / "models" / "arm7_gripper.xml", ROOT / "bench" / "specs" / "arm7_pd.yaml"
 RATE_HZ, WINDOW, HOP, BUDGET_S = 200.0, 400, 50, 0.5
 QUIET_S, HOG_S, AFTER_S, SPINNERS = 4.0, 8.0, 8.0, 6
+SPIN = "import os\ntry:\n    os.nice(-5)\nexcept OSError:\n    pass\nwhile True:\n    pass\n"
 
 
 def _values(status) -> dict:
@@ -42,7 +45,7 @@ def test_cpu_hog_bounds_latency_warns_and_recovers():
     layout = message_fields.layout_for(system)
     states = jacobians.c_trajectory(system, system.params, 1000)
     monitor = NodeProcess("monitor", params=dict(model=str(MODEL), controller=str(SPEC), backend="fd",
-                                                 param_source="own", window=WINDOW, hop=HOP, transient=0,
+                                                 fd_differences="forward", param_source="own", window=WINDOW, hop=HOP, transient=0,
                                                  max_latency_s=BUDGET_S))
     probe = Probe()
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics", 1000)
@@ -60,7 +63,8 @@ def test_cpu_hog_bounds_latency_warns_and_recovers():
             t = k / RATE_HZ
             if t >= QUIET_S and "hog" not in marks:
                 marks["hog"] = len(diagnostics), len(spectra)
-                spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(SPINNERS)]
+                spinners = [subprocess.Popen([sys.executable, "-c", SPIN], start_new_session=True)
+                            for _ in range(SPINNERS)]
             if t >= QUIET_S + HOG_S and "after" not in marks:
                 for p in spinners:
                     p.kill()

@@ -7,6 +7,7 @@ live monitor).  No ROS.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -97,12 +98,18 @@ def test_a_subsampled_block_breaks_the_spectrum_and_a_full_window_restores_it(ar
     assert not full_again[10].has_spectrum and not full_again[11].has_spectrum and full_again[11].complete
 
 
+@functools.cache
+def _recorded(robot: str, n: int):
+    """``log|det dΦ|`` per step and its validity along ``n`` states of the robot's run (after 200 steps)."""
+    system = systems.get(robot)
+    fn = jacobians.make_jacobian_fn(system, "fd", centred=False)
+    xs = jacobians.c_trajectory(system, system.params, n + 200)[200:]
+    return samples.log_abs_det(*fn(xs, system.params))
+
+
 def _coverage(system, window: int, hop: int, n_windows: int, fraction: float, seeds: int):
     """|estimate − full| / SE over ``n_windows`` recorded windows × ``seeds`` draws."""
-    fn = jacobians.make_jacobian_fn(system, "fd", centred=False)
-    n = window * n_windows
-    xs = jacobians.c_trajectory(system, system.params, n + 200)[200:]
-    log_det, valid = samples.log_abs_det(*fn(xs, system.params))
+    log_det, valid = _recorded(system.name, window * n_windows)
     m = samples.sample_size(hop, fraction)
     z = []
     for w in range(n_windows):
@@ -132,8 +139,9 @@ def test_standard_error_covers_the_full_value(robot, window, hop, fraction):
 
 def test_budget_computes_everything_when_it_fits_and_fewer_when_behind():
     costs = budget.Costs(per_jacobian_s=1e-3, full_block_s=2e-3, sampled_block_s=1e-3)
-    kw = dict(age_s=0.0, queued=0, interval_s=0.2, max_latency_s=0.2)
+    kw = dict(age_s=0.0, queued=0, interval_s=0.2, max_latency_s=0.4)  # plans for half of it: 0.2 s
     assert budget.states_to_compute(costs, 100, **kw) == 100  # 0.102 s of work, 0.2 s between blocks
+    assert budget.states_to_compute(costs, 100, **{**kw, "max_latency_s": 0.2}) == 90  # 0.1 s
     assert budget.states_to_compute(costs, 100, **{**kw, "interval_s": 0.05}) == 40  # 85 % of 50 ms
     assert budget.states_to_compute(costs, 100, **{**kw, "age_s": 0.15}) == 40  # 50 ms left
     assert budget.states_to_compute(costs, 100, **{**kw, "queued": 20}) == 100  # 20 × 3 ms waiting still fit
@@ -144,3 +152,7 @@ def test_budget_computes_everything_when_it_fits_and_fewer_when_behind():
     assert budget.states_to_compute(unknown, 100, **kw) == 100
     seen = budget.observe(unknown, n_jacobians=100, full=True, jacobian_s=0.1, block_s=0.12)
     assert seen.per_jacobian_s == pytest.approx(1e-3) and seen.full_block_s == pytest.approx(0.02)
+    slower = budget.observe(seen, n_jacobians=10, full=False, jacobian_s=0.02, block_s=0.021)
+    assert slower.per_jacobian_s == pytest.approx(2e-3)  # a rise is taken at once
+    faster = budget.observe(slower, n_jacobians=10, full=False, jacobian_s=0.01, block_s=0.011)
+    assert faster.per_jacobian_s == pytest.approx(0.7 * 2e-3 + 0.3 * 1e-3)  # a fall is averaged

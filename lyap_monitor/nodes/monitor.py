@@ -337,7 +337,7 @@ class Monitor(Node):
         self._blocks += 1
         now = time.perf_counter()
         if self._arrived is not None:
-            self._interval_s = budget.average(self._interval_s, now - self._arrived)
+            self._interval_s = budget.smoothed(self._interval_s, now - self._arrived)
         self._arrived = now
         self._queue.put((block, self.theta, now))
 
