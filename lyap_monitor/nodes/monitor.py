@@ -442,7 +442,8 @@ class Monitor(Node):
     def _diagnostics(self) -> DiagnosticStatus:
         est, result = self._estimate, self._result
         full = self._full_windows > 0 and result is not None and result.complete
-        latency = np.asarray(self._recent_latency) if self._recent_latency else np.array([np.nan])
+        latency = np.asarray(tuple(self._recent_latency) or (np.nan,))  # a copy: the worker appends meanwhile
+        spectra = tuple(self._recent_spectrum)
         values = {
             "robustness": f"{result.robustness:.6g}" if full else "nan",
             "robustness_stderr": f"{result.stderr:.6g}" if full else "nan",
@@ -455,7 +456,7 @@ class Monitor(Node):
             "windows_computed": str(self._windows),
             "windows_published": str(self._full_windows),
             "subsampled_blocks": str(self._subsampled_blocks),
-            "spectrum_duty_cycle": (f"{np.mean(self._recent_spectrum):.3g}" if self._recent_spectrum else "nan"),
+            "spectrum_duty_cycle": f"{np.mean(spectra):.3g}" if spectra else "nan",
             **{("samples_received" if k == "received" else k): str(n)
                for k, n in self.stream.counters().items()},
             "dropped_blocks_backlog": str(self._dropped_blocks),
