@@ -117,6 +117,17 @@ class Robot:
                 return f"/{self.ns}/{p.name} exited with {p.proc.returncode}:\n{p.log()[-2000:]}"
         return None
 
+    def sample(self, diagnostics: list, t: float) -> str:
+        """Record RSS and the latest /diagnostics of this life at ``t`` [s]; a one-line summary."""
+        life = self.lives[-1]
+        m = latest(diagnostics, f"/{self.ns}/lyap_monitor: {self.name}")
+        s = {"t": t, "age": time.monotonic() - life["started"], "rss_sim": rss_mib(self.sim.proc.pid),
+             "rss_mon": rss_mib(self.mon.proc.pid), "monitor": m,
+             "simulator": latest(diagnostics, f"/{self.ns}/simulator: {self.name}")}
+        life["samples"].append(s)
+        return (f"{self.ns}: RSS {s['rss_sim']:.0f}/{s['rss_mon']:.0f} MiB windows "
+                f"{m.get('windows_published', '?')} fraction {m.get('sampled_fraction', '?')}")
+
     def note_first_window(self) -> None:
         life = self.lives[-1]
         if math.isnan(life["first_window_s"]) and len(self.values) > life["values_before"]:
@@ -142,8 +153,8 @@ def run(args) -> dict:
         while time.monotonic() < end:
             now = time.monotonic()
             if hog_start <= now < hog_end and not spinners:
-                spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                            for _ in range(args.hog_spinners)]
+                spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+                            for _ in range(args.hog_spinners)]  # own sessions: the scheduler shares by session
                 hog[0] = now - start
             if now >= hog_end and spinners:
                 for p in spinners:
@@ -170,17 +181,8 @@ def run(args) -> dict:
                     exits.append(why)
                     raise RuntimeError(why)
             if now >= next_sample:
-                line = [f"t={now - start:6.0f} s"]
-                for r in robots:
-                    m = latest(diagnostics, f"/{r.ns}/lyap_monitor: {r.name}")
-                    r.lives[-1]["samples"].append({
-                        "t": now - start, "age": now - r.lives[-1]["started"], "rss_sim": rss_mib(r.sim.proc.pid),
-                        "rss_mon": rss_mib(r.mon.proc.pid), "monitor": m,
-                        "simulator": latest(diagnostics, f"/{r.ns}/simulator: {r.name}")})
-                    s = r.lives[-1]["samples"][-1]
-                    line.append(f"{r.ns}: RSS {s['rss_sim']:.0f}/{s['rss_mon']:.0f} MiB windows "
-                                f"{m.get('windows_published', '?')} fraction {m.get('sampled_fraction', '?')}")
-                print("  ".join(line), flush=True)
+                print(f"t={now - start:6.0f} s  " + "  ".join(r.sample(diagnostics, now - start) for r in robots),
+                      flush=True)
                 next_sample += args.sample_every
             time.sleep(0.2)
     finally:
