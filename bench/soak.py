@@ -211,7 +211,8 @@ def numbers(robot: Robot) -> dict:
     bad = int(np.sum(~np.isfinite(v)) + np.sum(~np.isfinite(se)))
     exact, sampled = v[se == 0], v[se > 0]
     rng = lambda a: (float(a.min()), float(a.max())) if a.size else (math.nan, math.nan)  # noqa: E731
-    return {"non_finite": bad, "windows": k, "exact": rng(exact), "sampled": rng(sampled), "n_sampled": int(sampled.size),
+    return {"non_finite": bad, "windows": k, "exact": rng(exact), "sampled": rng(sampled),
+            "n_sampled": int(sampled.size),
             "stderr_med": float(np.median(se[se > 0])) if (se > 0).any() else 0.0}
 
 

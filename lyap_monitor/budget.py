@@ -17,7 +17,7 @@ from typing import NamedTuple
 from lyap_monitor import samples
 
 UTILISATION = 0.85  # share of the interval between blocks the worker may spend on one block
-AIM = 0.5  # share of the latency budget a block's planned wait and work may take (the rest: the unforeseen)
+AIM = 0.75  # share of the latency budget a block's planned wait and work may take (the rest: the unforeseen)
 SMOOTHING = 0.3  # weight of the newest measurement in the averages (a rise of a cost is taken at once)
 
 

@@ -45,7 +45,8 @@ def test_cpu_hog_bounds_latency_warns_and_recovers():
     layout = message_fields.layout_for(system)
     states = jacobians.c_trajectory(system, system.params, 1000)
     monitor = NodeProcess("monitor", params=dict(model=str(MODEL), controller=str(SPEC), backend="fd",
-                                                 fd_differences="forward", param_source="own", window=WINDOW, hop=HOP, transient=0,
+                                                 fd_differences="forward", param_source="own",
+                                                 window=WINDOW, hop=HOP, transient=0,
                                                  max_latency_s=BUDGET_S))
     probe = Probe()
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics", 1000)

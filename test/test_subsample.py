@@ -132,16 +132,17 @@ def test_standard_error_covers_the_full_value(robot, window, hop, fraction):
     """~95 % of recorded windows within 2 published standard errors of the full-window value (contacts too)."""
     z = _coverage(systems.get(robot), window, hop, 12, fraction, 25)
     inside = float(np.mean(np.abs(z) <= 2.0))
-    print(f"\n{robot} at {fraction:.0%}: {inside:.1%} of {z.size} within 2 SE; mean z {z.mean():+.2f}, sd {z.std():.2f}")
+    print(f"\n{robot} at {fraction:.0%}: {inside:.1%} of {z.size} within 2 SE; "
+          f"mean z {z.mean():+.2f}, sd {z.std():.2f}")
     assert 0.90 <= inside <= 0.995, (inside, z.mean(), z.std())
     assert abs(z.mean()) < 0.25  # unbiased: errors centred on the full value
 
 
 def test_budget_computes_everything_when_it_fits_and_fewer_when_behind():
     costs = budget.Costs(per_jacobian_s=1e-3, full_block_s=2e-3, sampled_block_s=1e-3)
-    kw = dict(age_s=0.0, queued=0, interval_s=0.2, max_latency_s=0.4)  # plans for half of it: 0.2 s
+    kw = dict(age_s=0.0, queued=0, interval_s=0.2, max_latency_s=0.2 / budget.AIM)  # plans for 0.2 s
     assert budget.states_to_compute(costs, 100, **kw) == 100  # 0.102 s of work, 0.2 s between blocks
-    assert budget.states_to_compute(costs, 100, **{**kw, "max_latency_s": 0.2}) == 90  # 0.1 s
+    assert budget.states_to_compute(costs, 100, **{**kw, "max_latency_s": 0.1 / budget.AIM}) == 90
     assert budget.states_to_compute(costs, 100, **{**kw, "interval_s": 0.05}) == 40  # 85 % of 50 ms
     assert budget.states_to_compute(costs, 100, **{**kw, "age_s": 0.15}) == 40  # 50 ms left
     assert budget.states_to_compute(costs, 100, **{**kw, "queued": 20}) == 100  # 20 × 3 ms waiting still fit

@@ -87,7 +87,8 @@ class NodeSettings:
                                unit="blocks", lower=1, upper=100_000)
     max_latency_s: float = setting(0.0, "latency budget from a block's last state to its publication: "
                                    "the worker computes the Jacobians of as many of the block's states as "
-                                   "fit (0: two hops, 2 hop dt)", unit="s", lower=0.0, upper=3600.0)
+                                   "fit (0: two hops, 2 hop dt, or two measured block intervals if data "
+                                   "comes slower)", unit="s", lower=0.0, upper=3600.0)
     names_error_after: int = setting(10, "JointStates with foreign joint names, before any valid one, that "
                                      "raise the start-up ERROR", unit="messages", lower=1, upper=1_000_000)
     warn_robustness: float = setting(-1.0, "WARN when the window L_lambda exceeds this", unit="1/s",
@@ -102,9 +103,15 @@ class NodeSettings:
     def __post_init__(self):
         check(self)
 
-    def latency_budget_s(self, hop: int, dt: float) -> float:
-        """``max_latency_s``, or two hops of data when it is 0 [s]."""
-        return self.max_latency_s if self.max_latency_s > 0 else 2.0 * hop * dt
+    def latency_budget_s(self, hop: int, dt: float, interval_s: float = float("nan")) -> float:
+        """``max_latency_s``, or when it is 0 two hops: ``2 · max(hop · dt, interval_s)`` [s].
+
+        ``interval_s`` is the measured time between blocks: data slower than
+        real time (a simulator at a quarter of it) gets two of its own hops.
+        """
+        if self.max_latency_s > 0:
+            return self.max_latency_s
+        return 2.0 * max(hop * dt, interval_s if np.isfinite(interval_s) else 0.0)
 
     @property
     def thresholds(self) -> dict[str, float]:
@@ -190,7 +197,8 @@ class Monitor(Node):
         self.get_logger().info(
             f"ready: robot={self.system.name} d={self.system.tangent_dim} window={s.window} hop={s.hop} "
             f"backend={self._jacobians.fn.backend} method={s.method} latency budget "
-            f"{self.node_settings.latency_budget_s(s.hop, self.system.dt):g} s (compile {time.perf_counter() - start:.1f} s)")
+            f"{self.node_settings.latency_budget_s(s.hop, self.system.dt):g} s "
+            f"(compile {time.perf_counter() - start:.1f} s)")
         self._worker = threading.Thread(target=self._work, name="estimator", daemon=True)
         self._worker.start()
 
@@ -353,7 +361,7 @@ class Monitor(Node):
             start = time.perf_counter()
             m = budget.states_to_compute(
                 self._costs, s.hop, age_s=start - received, queued=self._queue.qsize(),
-                interval_s=self._interval_s, max_latency_s=self.node_settings.latency_budget_s(s.hop, self.system.dt),
+                interval_s=self._interval_s, max_latency_s=self._budget_s(),
                 max_fraction=s.sample_fraction)
             self._jacobians.seconds = 0.0
             est, result, non_finite = samples.feed(
@@ -373,6 +381,10 @@ class Monitor(Node):
             self._latency_ms = (time.perf_counter() - received) * 1e3
             if result.complete:
                 self._recent_latency.append(self._latency_ms)
+
+    def _budget_s(self) -> float:
+        """The latency budget now [s] (`NodeSettings.latency_budget_s` at the measured block interval)."""
+        return self.node_settings.latency_budget_s(self.settings.hop, self.system.dt, self._interval_s)
 
     def _model_residual(self, generation: int, states: np.ndarray, stamps: np.ndarray, theta) -> float:
         """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
@@ -466,7 +478,7 @@ class Monitor(Node):
             "publish_latency_ms": f"{self._latency_ms:.3f}",
             "publish_latency_p50_ms": f"{np.median(latency):.3f}",
             "publish_latency_p95_ms": f"{np.percentile(latency, 95):.3f}",
-            "latency_budget_ms": f"{1e3 * self.node_settings.latency_budget_s(self.settings.hop, self.system.dt):.3f}",
+            "latency_budget_ms": f"{1e3 * self._budget_s():.3f}",
             "jacobian_cost_ms": f"{1e3 * self._costs.per_jacobian_s:.4f}",
             "backlog_blocks": str(self._queue.qsize()),
             "backend": self._jacobians.fn.backend,
