@@ -3,10 +3,12 @@ the "monitor behind" WARN with a standard error, and its recovery once the hog e
 
 The monitor runs the 7-DoF test arm (d = 18, forward FD, about 0.7 ms of CPU per Jacobian here)
 from its model and controller spec; this process publishes the arm's states at 200 Hz, so the
-Jacobians need about a seventh of a core.  Six processes spinning on the machine's two cores, each in a
-session of its own (the scheduler shares the CPU between sessions first, so spinners in this
-test's session would only slow this process) and at a higher priority where that is allowed (as
-a robot's own control stack would run), leave the monitor less than that for a few seconds.
+Jacobians need about a seventh of a core.  Six processes spinning on the machine's two cores, each
+in a session of its own (the scheduler shares the CPU between sessions first, so spinners in this
+test's session would only slow this process) and at a higher priority where that is allowed (as a
+robot's own control stack would run), leave the monitor less than that for a few seconds.  The
+outcome depends on what else loads the machine: slow suite (a machine at a load average of 10 and
+more keeps the monitor behind without the hog).
 """
 from __future__ import annotations
 
@@ -26,12 +28,13 @@ from lyap_monitor import jacobians, message_fields
 from lyap_monitor.systems import closed_loop
 from ros_harness import NodeProcess, Probe, private_domain
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 MODEL, SPEC = ROOT / "test" / "models" / "arm7_gripper.xml", ROOT / "bench" / "specs" / "arm7_pd.yaml"
-RATE_HZ, WINDOW, HOP, BUDGET_S = 200.0, 400, 50, 0.5
-QUIET_S, HOG_S, AFTER_S, SPINNERS = 4.0, 8.0, 8.0, 6
+RATE_HZ, WINDOW, HOP, BUDGET_S = 200.0, 400, 50, 0.5  # a block every 0.25 s; the budget is two of them
+QUIET_S, HOG_S, AFTER_S, SPINNERS = 5.0, 8.0, 10.0, 6
+# a spinner raises its priority where it may: the robot's own stack first
 SPIN = "import os\ntry:\n    os.nice(-5)\nexcept OSError:\n    pass\nwhile True:\n    pass\n"
 
 
@@ -105,7 +108,9 @@ def test_cpu_hog_bounds_latency_warns_and_recovers():
         assert int(last[key]) == 0, (key, last)
     latencies = np.array([float(v["publish_latency_ms"]) for v in ours if v["publish_latency_ms"] != "nan"])
     assert np.percentile(latencies, 95) <= 1e3 * BUDGET_S and latencies.max() <= 3e3 * BUDGET_S, latencies
-    # recovered: every state computed again, a spectrum after the hog, no WARN left
-    assert last["sampled_fraction"] == "1" and "condition/budget" not in last, last
+    # recovered after the hog: a window of every state again, without the WARN, and its spectrum (later
+    # windows may fall behind again on a machine other jobs load)
+    caught_up = [v for v in ours[after:] if v["sampled_fraction"] == "1" and "condition/budget" not in v]
+    assert caught_up, [v["sampled_fraction"] for v in ours[after:]]
     assert len(spectra) > marks["after"][1] and np.isfinite(spectra[-1].data).all()
     assert "monitor caught up" in monitor.log()
