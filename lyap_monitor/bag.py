@@ -16,7 +16,7 @@ messages with the ROS 2 Jazzy typestore of ``rosbags`` (no rclpy).
 from __future__ import annotations
 
 import pathlib
-from typing import Iterable, NamedTuple
+from typing import Callable, Iterable, NamedTuple
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -109,8 +109,18 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
         raise BagError(f"{path}: cannot read recording ({type(exc).__name__}: {exc})") from None
 
 
+def message_count(path, topics: Iterable[str]) -> int | None:
+    """Messages on ``topics`` in the recording, from its metadata (None if it cannot be read: `messages` says why)."""
+    try:
+        with AnyReader([resolve(path)], default_typestore=TYPESTORE) as reader:
+            return sum(c.msgcount for c in reader.connections if c.topic in set(topics))
+    except Exception:  # noqa: BLE001  (rosbags raises many types for damaged files; reported by `messages`)
+        return None
+
+
 def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(),
-            joint_topic: str = "/joint_states", odom_topic: str = "/odom", max_cpu: float | None = None) -> Analysis:
+            joint_topic: str = "/joint_states", odom_topic: str = "/odom",
+            progress: Callable[[int], object] | None = None, max_cpu: float | None = None) -> Analysis:
     """Windowed Lyapunov spectrum of a recorded robot run (module docstring).
 
     Args:
@@ -123,9 +133,10 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
         terms come from the same stratified subsample the live monitor draws
         with that fraction and seed (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
       joint_topic, odom_topic: topic names (odometry only for a floating base).
+      progress: called with the number of messages read since its last call, after each window and at the end.
       max_cpu: instead of ``sample_fraction``: core-seconds of Jacobians per
         second of data; the fraction is chosen from the cost measured on the
-        first block (computed whole) and used for every later block.
+        first block and used for every block.
 
     Raises:
       BagError: missing topic, unreadable recording, joint names of another
@@ -139,9 +150,10 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
                                                               threads=s.fd_threads))
     est = samples.EMPTY_WINDOW
     tracker = residual.Residuals(system, theta, s.window)
-    rows, non_finite = [], 0
+    rows, non_finite, unreported = [], 0, 0
     fraction = s.sample_fraction if max_cpu is None else None
     for topic, msg in messages(resolve(path), topics, why):
+        unreported += 1
         block = (stream.add_joint_state_message(msg) if topic == joint_topic
                  else stream.add_odometry_message(msg))
         if block is None:
@@ -155,6 +167,11 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
         non_finite += bad
         rows.append((int(block.stamps[-1]), block.generation, *_row(result, system.tangent_dim),
                      tracker.update(block.generation, block.states, block.stamps)))
+        if progress is not None:
+            progress(unreported)
+            unreported = 0
+    if progress is not None:
+        progress(unreported)
     counters = stream.counters()
     if not rows:
         raise _no_data(stream, system, layout, joint_topic,

@@ -8,11 +8,14 @@ import subprocess
 import sys
 import time
 
+import mujoco
 import numpy as np
 import pytest
 
+import independent_fd as ref
+
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
-from lyap_monitor import bag, jacobians, lyapunov, message_fields, systems
+from lyap_monitor import bag, jacobians, message_fields, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.cli import main
 
@@ -54,13 +57,31 @@ def test_bag_spectrum_matches_batch_estimator(tmp_path, run_states, storage):
     csv = (out / "spectrum.csv").read_text().splitlines()
     assert len(csv) == n_windows + 1 and csv[0].startswith("stamp_s,generation,n_window,robustness_per_s")
     assert float(csv[-1].split(",")[0]) == pytest.approx((N - 1) * SYSTEM.dt, abs=1e-9)
-    # independent references: batch QR over all used states; log|det| identity for the last window
-    jac = jacobians.make_jacobian_fn(SYSTEM, "fd")(run_states[TRANSIENT:], SYSTEM.params).jacobians
-    batch = lyapunov.spectrum_from_jacobians(jac, SYSTEM.dt, method="qr")
-    np.testing.assert_allclose(result["final_cumulative"], np.sort(batch.exponents)[::-1], rtol=1e-9, atol=1e-9)
-    last_sum = lyapunov.log_det_sum(jac[-WINDOW:], SYSTEM.dt)[0]
-    assert result["final_robustness"] == pytest.approx(last_sum, rel=1e-9, abs=1e-9)
+    # independent references (test/independent_fd.py: mj_step, the arm's law rewritten, centred FD, numpy QR):
+    # the cumulative spectrum over all used states, and the last window's L_λ (log|det| identity)
+    model = mujoco.MjModel.from_xml_path(str(ref.MANIPULATOR_XML))
+    ctrl_fn = ref.manipulator_ctrl_fn(model)
+    jac = ref.jacobians(model, [(x[:2], x[2:], np.zeros(0)) for x in run_states[TRANSIENT:]], ctrl_fn, 1)
+    cumulative, _ = ref.qr_spectrum(jac, SYSTEM.dt)
+    np.testing.assert_allclose(result["final_cumulative"], cumulative, rtol=1e-6, atol=1e-6)
+    _, last_window = ref.qr_spectrum(jac[-WINDOW:], SYSTEM.dt)
+    assert result["final_robustness"] == pytest.approx(last_window, rel=1e-6)
     assert result["robustness"][-1] < 0  # the default PD-controlled arm is contracting
+
+
+def test_bag_reads_the_joint_states_topic_it_is_given_and_can_skip_the_figure(tmp_path, run_states, capsys):
+    """``--joint-states`` names the recording's topic (the default /joint_states is then a one-line error
+    naming the topics there); ``--no-figure`` writes the CSV and JSON only, with the same numbers."""
+    bag.write_bag(tmp_path / "run", records(run_states, topic="/arm/joint_states"))
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--out", str(tmp_path / "default")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no topic /joint_states (topics: ['/arm/joint_states'])" in err
+    out = tmp_path / "out"
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--joint-states", "/arm/joint_states", "--no-figure",
+                 "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["spectrum.csv", "spectrum.json"]
+    result = json.loads((out / "spectrum.json").read_text())
+    assert result["windows"] == (N - TRANSIENT) // HOP and result["counters"]["accepted"] == N - TRANSIENT
 
 
 def test_bag_counts_and_skips_bad_samples_like_the_monitor(tmp_path, run_states):
@@ -217,22 +238,36 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("storage", ["sqlite3"])
-def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage):
-    """simulator -> recorder process (raw CDR into rosbags' Writer) -> ``lyap bag``: no sample rejected."""
-    from ros_harness import NodeProcess, private_domain
+@pytest.mark.parametrize("storage, reliable", [("sqlite3", True), ("mcap", False)])
+def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage, reliable):
+    """simulator -> recorder process (raw CDR into rosbags' Writer) -> ``lyap bag``: no sample rejected;
+    the recorder subscribes with the reliability its ``reliable`` parameter asks for."""
+    from rclpy.qos import ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+
+    from ros_harness import NodeProcess, Probe, private_domain
     private_domain()
     out = tmp_path / "rec"
     recorder = NodeProcess("recorder", params=dict(path=str(out), storage=storage, topics=["/joint_states"],
-                                                   monitor_outputs=False))
+                                                   monitor_outputs=False, reliable=reliable))
+    probe = Probe()
     simulator = None
     try:
         recorder.wait_for_log("ready", 60.0)
+        def subscribers():
+            return [i for i in probe.node.get_subscriptions_info_by_topic("/joint_states") if i.node_name == "recorder"]
+        probe.wait_for(subscribers, 20.0, "the recorder's subscription discovered")
+        assert [i.qos_profile.reliability for i in subscribers()] == [
+            ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT], subscribers()
+        latest = []
+        probe.subscribe(JointState, "/joint_states", lambda m: latest.append(m.header.stamp.sec), qos_profile_sensor_data)
         simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
         simulator.wait_for_log("ready", 120.0)
-        time.sleep(5.0)  # ≥ 1000 steps even when a loaded machine runs the 1 kHz simulator at a third of real time
+        # ≥ 1000 steps, however slowly a loaded machine runs the 1 kHz simulator: wait for a stamp of 2 s
+        probe.wait_for(lambda: latest and latest[-1] >= 2, 120.0, "2 s of simulation time")
         assert simulator.stop() == 0
     finally:
+        probe.close()
         if simulator is not None:
             simulator.stop()
         assert recorder.stop() == 0, recorder.log()
@@ -384,3 +419,41 @@ def test_subsampled_live_estimates_equal_lyap_bag_bit_for_bit(tmp_path, run_stat
     np.testing.assert_array_equal([m.data for m in errors], offline.robustness_stderr[complete])
     print(f"\nlive vs offline at 30 %: {expected} windows equal bit for bit "
           f"(L_lambda {values[-1].data:.6g} ± {errors[-1].data:.3g} 1/s)")
+
+def test_bag_progress_counts_every_message_of_the_recording(tmp_path, run_states, capsys):
+    """`bag.analyze`'s progress callback sees each message once; the total comes from the recording's metadata."""
+    bag.write_bag(tmp_path / "run", records(run_states))
+    topics = ["/joint_states", "/odom"]
+    assert bag.message_count(tmp_path / "run", topics) == N
+    assert bag.message_count(tmp_path / "nothing-here", topics) is None  # `analyze` reports why
+    seen = []
+    result = bag.analyze(tmp_path / "run", SYSTEM, theta=SYSTEM.params, progress=seen.append,
+                         settings=MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd"))
+    assert sum(seen) == N == result.counters["received"] and len(seen) == len(result.stamps_ns) + 1
+    assert main(["bag", str(tmp_path / "run"), *ARGS, "--out", str(tmp_path / "out"), "--no-figure"]) == 0
+    assert f"lyap bag: reading {N}/{N} messages in " in capsys.readouterr().err
+
+
+def test_figure_draws_a_constant_series_flat():
+    """A window L_λ constant up to rounding gets an axis wider than its spread by the floor; real variation keeps autoscale."""
+    from lyap_monitor.cli import bag as cli_bag
+    n = 6
+    constant = -1444.41366638 + np.array([0.0, 4e-10, 1e-10, 3e-10, 0.0, 2e-10])  # the issue's tenth-digit "swing"
+    exponents = np.column_stack([np.full(n, -2.0), np.full(n, -3.0)])
+    result = bag.Analysis(stamps_ns=np.arange(n) * 100_000_000, generations=np.zeros(n, int), exponents=exponents,
+                          robustness=constant, cumulative=exponents, n_window=np.full(n, 1000), counters={},
+                          non_finite_jacobians=0, model_residual=np.zeros(n), robustness_stderr=np.zeros(n),
+                          sampled_fraction=np.ones(n), has_spectrum=np.ones(n, bool), block_fraction=1.0)
+    fig = cli_bag.draw(result, "constant")
+    try:
+        lo, hi = fig.axes[1].get_ylim()
+        floor = cli_bag.FLAT_RELATIVE * 1444.41366638
+        assert lo <= constant.min() - 0.99 * floor and hi >= constant.max() + 0.99 * floor, (lo, hi)
+        assert hi - lo >= 2 * 0.99 * floor > 1e6 * np.ptp(constant)
+    finally:
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+    assert cli_bag.flat_limits(np.zeros(3)) == (-cli_bag.FLAT_ABSOLUTE, cli_bag.FLAT_ABSOLUTE)
+    varying = np.array([-17.25, -34.69, -0.17])
+    assert cli_bag.flat_limits(varying) is None  # a real change keeps matplotlib's range
+    assert cli_bag.flat_limits([np.nan, np.inf]) is None

@@ -1,7 +1,8 @@
 """Tangent-space Jacobians: MJX autodiff vs MuJoCo C finite differences (issue 3).
 
-Compile-heavy checks (MJX Jacobians of the contact models, the resting
-spider included) are marked slow.
+The MJX Jacobians of the contact models (the resting spider, the walking
+quadruped: the path ``auto`` takes on an accelerator) compile about a minute each
+on 2 cores; they run in the default suite on one or three states.
 """
 import pathlib
 
@@ -11,6 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import independent_fd as ref
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, lyapunov, systems
 from lyap_monitor.systems import closed_loop
@@ -74,7 +76,6 @@ def test_arm_new_params_do_not_retrace(arm, arm_states, arm_mjx):
     assert fd.n_traces == 1
 
 
-@pytest.mark.slow
 def test_vmap_and_map_batches_agree(arm, arm_states, arm_mjx):
     assert arm_mjx.batch == "vmap"  # contact-free: vmap even on the CPU
     b = jacobians.make_jacobian_fn(arm, "mjx", batch="map")(arm_states, arm.params)
@@ -92,12 +93,14 @@ def test_non_finite_jacobians_are_flagged(arm, arm_states, arm_mjx):
 
 
 def test_arm_nominal_robustness_sum_is_negative(arm):
-    """FD Jacobians along the 2 s nominal rollout: L_λ = -21.24 1/s, the fused MJX QR value."""
+    """FD Jacobians along the 2 s nominal rollout: L_λ = -21.24 1/s, as the independent reference
+    (test/independent_fd.py: mj_step, the control law rewritten with MuJoCo's site Jacobian, centred FD)."""
     states = jacobians.c_trajectory(arm, arm.params, arm.default_steps)
     res = jacobians.make_jacobian_fn(arm, "fd")(states, arm.params)
     total, dropped = lyapunov.log_det_sum(res.jacobians, arm.dt)
     assert dropped == 0
-    assert total == pytest.approx(-21.2413, abs=2e-3)
+    assert total == pytest.approx(ref.manipulator_robustness(), rel=1e-6)  # both -21.2413
+    assert total < -20.0
 
 
 def test_guarded_quaternion_integration_derivative_at_rest():
@@ -156,7 +159,6 @@ def test_contact_model_fd_jacobian_is_square(name, nv):
     assert np.isfinite(logdet)  # no spurious zero singular value from the quaternion
 
 
-@pytest.mark.slow  # 57 s of MJX compile on 2 cores (quiet); the monitor's CPU default is fd
 def test_resting_spider_mjx_equals_fd():
     """At |ω| = 0 exactly MJX's own quaternion autodiff is wrong; our step guards it
     (docs/design.md#free-joint-at-rest)."""
@@ -201,7 +203,6 @@ def test_fd_threads_give_the_same_jacobians():
         jacobians.make_jacobian_fn(quad, "fd", threads=0)
 
 
-@pytest.mark.slow
 def test_quadruped_mjx_equals_fd_while_walking():
     """Measured 2.4e-7 (worst of 3 states, 1.0–1.5 s into the trot)."""
     quad = systems.get("quadruped")
