@@ -3,9 +3,8 @@
 The worker measures what a Jacobian and a block's other work cost (`Costs`,
 wall seconds, exponential averages) and, for each block it takes, picks the
 largest of `lyap_monitor.samples.sample_sizes` whose work ends within `AIM`
-of the latency budget (counting the blocks still waiting; the rest is left for
-what the averages did not foresee) and within `UTILISATION` of the interval
-between blocks, so that no backlog builds up
+of the latency budget, counting the blocks still waiting (the rest is left for
+what the averages did not foresee), so that no backlog builds up
 (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
 """
 from __future__ import annotations
@@ -16,17 +15,33 @@ from typing import NamedTuple
 
 from lyap_monitor import samples
 
-UTILISATION = 0.85  # share of the interval between blocks the worker may spend on one block
 AIM = 0.75  # share of the latency budget a block's planned wait and work may take (the rest: the unforeseen)
-SMOOTHING = 0.3  # weight of the newest measurement in the averages (a rise of a cost is taken at once)
+SMOOTHING = 0.3  # weight of the newest measurement in the averages (a one-off spike adds 30 %)
 
 
 class Costs(NamedTuple):
-    """Measured wall seconds: per Jacobian, and per block beside its Jacobians (full / subsampled)."""
+    """Measured wall seconds: per Jacobian, per block beside its Jacobians (full / subsampled), and per
+    call of the Jacobian function beside its states (`calibrate`)."""
 
     per_jacobian_s: float
     full_block_s: float
     sampled_block_s: float
+    per_call_s: float = 0.0
+
+
+UNKNOWN = Costs(math.nan, math.nan, math.nan)
+
+
+def calibrate(small: tuple[int, float], large: tuple[int, float]) -> tuple[float, float]:
+    """``(per call, per Jacobian)`` seconds from two timed calls ``(states, seconds)`` of different sizes."""
+    (n1, t1), (n2, t2) = small, large
+    per = max((t2 - t1) / (n2 - n1), 0.0) if n2 != n1 else t2 / n2
+    return max(t1 - n1 * per, 0.0), per if per > 0 else t2 / n2
+
+
+def calls(m: int, hop: int) -> int:
+    """Jacobian calls a block of ``m`` computed states takes (`samples.feed`'s batch sizes)."""
+    return 1 if m == hop or m <= samples.sample_sizes(hop)[0] else -(-m // samples.chunk_size(hop))
 
 
 def smoothed(old: float, new: float) -> float:
@@ -34,30 +49,31 @@ def smoothed(old: float, new: float) -> float:
     return new if not math.isfinite(old) else (1 - SMOOTHING) * old + SMOOTHING * new
 
 
-def average(old: float, new: float) -> float:
-    """Exponential average of a cost as it falls; a rise (and the first measurement) is taken at once."""
-    return new if not math.isfinite(old) or new > old else smoothed(old, new)
-
-
-def observe(costs: Costs, *, n_jacobians: int, full: bool, jacobian_s: float, block_s: float) -> Costs:
-    """``costs`` updated by one block: ``n_jacobians`` took ``jacobian_s``, the whole block ``block_s``."""
-    per = average(costs.per_jacobian_s, jacobian_s / max(n_jacobians, 1))
+def observe(costs: Costs, *, n_jacobians: int, n_calls: int, full: bool, jacobian_s: float,
+            block_s: float) -> Costs:
+    """``costs`` updated by one block: ``n_jacobians`` in ``n_calls`` calls took ``jacobian_s``, the block ``block_s``."""
+    per = smoothed(costs.per_jacobian_s, max(jacobian_s - n_calls * costs.per_call_s, 0.0) / max(n_jacobians, 1))
     rest = max(0.0, block_s - jacobian_s)
     if full:
-        return Costs(per, average(costs.full_block_s, rest), costs.sampled_block_s)
-    return Costs(per, costs.full_block_s, average(costs.sampled_block_s, rest))
+        return costs._replace(per_jacobian_s=per, full_block_s=smoothed(costs.full_block_s, rest))
+    # A subsampled block also pulls the full block's cost towards its own: a one-off spike (a first
+    # block's set-up) must not keep the worker from ever trying a full block again.
+    return costs._replace(per_jacobian_s=per, sampled_block_s=smoothed(costs.sampled_block_s, rest),
+                          full_block_s=(smoothed(costs.full_block_s, rest) if math.isfinite(costs.full_block_s)
+                                        else math.nan))
 
 
-def states_to_compute(costs: Costs, hop: int, *, age_s: float, queued: int, interval_s: float,
+def states_to_compute(costs: Costs, hop: int, *, queued: int,
                       max_latency_s: float, max_fraction: float = 1.0) -> int:
     """The states of the next block whose Jacobians fit the budget (one of `samples.sample_sizes`).
+
+    The block's own wait so far is not counted: computing fewer of its states
+    would not make it on time, and the blocks behind it are (``queued``).
 
     Args:
       costs: measured `Costs`.
       hop: states per block.
-      age_s: seconds since the block's last state arrived.
       queued: blocks waiting behind it (each needs at least the smallest size).
-      interval_s: measured seconds between blocks (NaN: unknown).
       max_latency_s: the budget from a block's last state to its publication.
       max_fraction: the largest share of the block's states to compute.
     """
@@ -72,21 +88,24 @@ def states_to_compute(costs: Costs, hop: int, *, age_s: float, queued: int, inte
     waiting = queued * (known(costs.sampled_block_s) + sizes[0] * c)
 
     def fits(m: int) -> bool:
-        work = known(costs.full_block_s if m == hop else costs.sampled_block_s) + m * c
-        on_time = age_s + work + waiting <= AIM * max_latency_s
-        return on_time and (not math.isfinite(interval_s) or work <= UTILISATION * interval_s)
+        work = known(costs.full_block_s if m == hop else costs.sampled_block_s) + m * c \
+            + calls(m, hop) * costs.per_call_s
+        on_time = work + waiting <= AIM * max_latency_s
+        return on_time
     allowed = [m for m in sizes if m <= max_fraction * hop + 1e-9] or sizes[:1]
     fitting = [m for m in allowed if fits(m)]
     return fitting[-1] if fitting else sizes[0]
 
 
 class TimedJacobians:
-    """A `lyap_monitor.jacobians.JacobianFn` that adds the wall seconds of its calls to ``seconds``."""
+    """A `lyap_monitor.jacobians.JacobianFn` that adds the wall seconds of its calls to ``seconds``
+    and counts them in ``calls``."""
 
     def __init__(self, fn):
-        self.fn, self.system, self.seconds = fn, fn.system, 0.0
+        self.fn, self.system, self.seconds, self.calls = fn, fn.system, 0.0, 0
 
     def __call__(self, states, params):
+        self.calls += 1
         start = time.perf_counter()
         try:
             return self.fn(states, params)

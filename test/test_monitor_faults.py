@@ -29,7 +29,8 @@ STARTUP_TIMEOUT = 300.0
 MANIPULATOR = systems.get("manipulator")
 JOINTS = list(MANIPULATOR.robot.joint_names)
 MONITOR = dict(robot="manipulator", backend="fd", param_source="own", window=200, hop=50, transient=50,
-               names_error_after=5, max_gap_periods=1.5)
+               names_error_after=5, max_gap_periods=1.5,
+               max_latency_s=2.0)  # input faults, not latency: a loaded machine must not subsample them
 REJECT_KEYS = [f"rejected_{r}" for r in samples.JOINT_REJECT_REASONS]
 
 
@@ -343,8 +344,10 @@ def test_wrong_names_beside_good_data_warn_with_both_joint_lists(rig):
 def test_floating_base_without_matching_odometry_never_fills_the_window():
     private_domain()
     quad = systems.get("quadruped")
+    # a quadruped Jacobian (centred, every substep) costs more than 10 ms of a 10 ms period here: the budget
+    # would subsample (no spectrum); this test is about odometry matching, so it lets the monitor lag
     r = Rig("quadruped", dict(robot="quadruped", backend="fd", param_source="own", window=60, hop=20,
-                              transient=10))
+                              transient=10, max_latency_s=600.0))
     x0 = np.asarray(quad.x0, np.float64)
     try:
         r.proc.wait_for_log("ready", STARTUP_TIMEOUT)

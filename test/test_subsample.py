@@ -140,20 +140,27 @@ def test_standard_error_covers_the_full_value(robot, window, hop, fraction):
 
 def test_budget_computes_everything_when_it_fits_and_fewer_when_behind():
     costs = budget.Costs(per_jacobian_s=1e-3, full_block_s=2e-3, sampled_block_s=1e-3)
-    kw = dict(age_s=0.0, queued=0, interval_s=0.2, max_latency_s=0.2 / budget.AIM)  # plans for 0.2 s
-    assert budget.states_to_compute(costs, 100, **kw) == 100  # 0.102 s of work, 0.2 s between blocks
+    kw = dict(queued=0, max_latency_s=0.2 / budget.AIM)  # plans for 0.2 s
+    assert budget.states_to_compute(costs, 100, **kw) == 100  # 0.102 s of work
     assert budget.states_to_compute(costs, 100, **{**kw, "max_latency_s": 0.1 / budget.AIM}) == 90
-    assert budget.states_to_compute(costs, 100, **{**kw, "interval_s": 0.05}) == 40  # 85 % of 50 ms
-    assert budget.states_to_compute(costs, 100, **{**kw, "age_s": 0.15}) == 40  # 50 ms left
     assert budget.states_to_compute(costs, 100, **{**kw, "queued": 20}) == 100  # 20 × 3 ms waiting still fit
     assert budget.states_to_compute(costs, 100, **{**kw, "queued": 40}) == 70  # 40 × 3 ms: 79 would fit
-    assert budget.states_to_compute(costs, 100, **{**kw, "age_s": 1.0}) == 2  # hopeless: the fewest
+    assert budget.states_to_compute(costs, 100, **{**kw, "queued": 100}) == 2  # hopeless: the fewest
     assert budget.states_to_compute(costs, 100, **{**kw, "max_fraction": 0.5}) == 50
-    unknown = budget.Costs(math.nan, math.nan, math.nan)
+    unknown = budget.UNKNOWN
     assert budget.states_to_compute(unknown, 100, **kw) == 100
-    seen = budget.observe(unknown, n_jacobians=100, full=True, jacobian_s=0.1, block_s=0.12)
+    seen = budget.observe(unknown, n_jacobians=100, n_calls=1, full=True, jacobian_s=0.1, block_s=0.12)
     assert seen.per_jacobian_s == pytest.approx(1e-3) and seen.full_block_s == pytest.approx(0.02)
-    slower = budget.observe(seen, n_jacobians=10, full=False, jacobian_s=0.02, block_s=0.021)
-    assert slower.per_jacobian_s == pytest.approx(2e-3)  # a rise is taken at once
-    faster = budget.observe(slower, n_jacobians=10, full=False, jacobian_s=0.01, block_s=0.011)
-    assert faster.per_jacobian_s == pytest.approx(0.7 * 2e-3 + 0.3 * 1e-3)  # a fall is averaged
+    slower = budget.observe(seen, n_jacobians=10, n_calls=2, full=False, jacobian_s=0.02, block_s=0.021)
+    assert slower.per_jacobian_s == pytest.approx(0.7 * 1e-3 + 0.3 * 2e-3)  # averaged
+    spiked = budget.observe(seen, n_jacobians=100, n_calls=1, full=True, jacobian_s=0.1, block_s=1.1)  # a one-off 1 s
+    assert spiked.full_block_s == pytest.approx(0.7 * 0.02 + 0.3 * 1.0)
+    for _ in range(20):  # subsampled blocks of 1 ms beside their Jacobians bring a full block back in reach
+        spiked = budget.observe(spiked, n_jacobians=10, n_calls=2, full=False, jacobian_s=0.01, block_s=0.011)
+    assert spiked.full_block_s < 0.002 and budget.states_to_compute(spiked, 100, **kw) == 100
+    per_call, per_jacobian = budget.calibrate((2, 0.003), (100, 0.101))  # 1 ms a call, 1 ms a Jacobian
+    assert per_call == pytest.approx(1e-3) and per_jacobian == pytest.approx(1e-3)
+    called = budget.observe(seen._replace(per_call_s=1e-3), n_jacobians=10, n_calls=5, full=False,
+                            jacobian_s=0.015, block_s=0.016)
+    assert called.per_jacobian_s == pytest.approx(1e-3)  # (15 ms − 5 calls × 1 ms) / 10
+    assert budget.calls(100, 100) == 1 and budget.calls(2, 100) == 1 and budget.calls(30, 100) == 3

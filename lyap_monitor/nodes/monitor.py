@@ -39,6 +39,7 @@ DEFAULT_ROBOT = "manipulator"
 PARAM_SOURCES = ("simulator", "own")
 DRAIN_MAX = 256  # messages per topic handled per executor wake-up (see Monitor._drain)
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
+ARRIVALS = 11  # blocks over whose arrival times the interval between blocks is measured
 RECENT = 200  # windows over which the latency quantiles and the spectrum's duty cycle are reported
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
@@ -157,9 +158,9 @@ class Monitor(Node):
         self._jacobians = budget.TimedJacobians(jacobians.make_jacobian_fn(
             self.system, s.backend, centred=s.fd_differences == "centred", threads=s.fd_threads))
         self._queue: queue.Queue = queue.Queue()
-        self._costs = budget.Costs(float("nan"), float("nan"), float("nan"))
-        self._arrived: float | None = None  # when the last block was queued (executor thread)
-        self._interval_s = float("nan")  # averaged seconds between blocks (executor thread)
+        self._costs = budget.UNKNOWN
+        self._arrivals: collections.deque = collections.deque(maxlen=ARRIVALS)  # when blocks were queued
+        self._interval_s = float("nan")  # mean seconds between those blocks (executor thread)
         self._block_fraction = 1.0  # share of the last block's states computed
         self._result: samples.Estimate | None = None
         self._recent_latency: collections.deque = collections.deque(maxlen=RECENT)
@@ -215,16 +216,20 @@ class Monitor(Node):
         """Compile the Jacobians (every batch size a subsample uses) and the estimator update once; time them."""
         s, x0 = self.settings, np.asarray(self.system.x0, dtype=np.float64)
         states = np.repeat(x0[None], s.hop, axis=0)
-        for m in sorted({samples.chunk_size(s.hop), min(s.hop, 2)}):
-            if m < s.hop:
-                self._jacobians(states[:m], self.theta)
+        timed = {}
+        for m in sorted({samples.chunk_size(s.hop), min(s.hop, 2), s.hop}):
+            for _ in range(2):  # the first call compiles, the second is timed
+                start = time.perf_counter()
+                self._jacobians.fn(states[:m], self.theta)
+            timed[m] = time.perf_counter() - start
+        per_call, _ = budget.calibrate((min(timed), timed[min(timed)]), (s.hop, timed[s.hop]))
         for _ in range(2):  # the second call measures the costs the budget starts from
-            self._jacobians.seconds = 0.0
+            self._jacobians.seconds, self._jacobians.calls = 0.0, 0
             start = time.perf_counter()
             samples.feed(samples.EMPTY_WINDOW, 0, states, self._jacobians, self.theta, method=s.method,
                          window=s.window, dt=self.system.dt)
-            self._costs = budget.observe(budget.Costs(float("nan"), float("nan"), float("nan")),
-                                         n_jacobians=s.hop, full=True, jacobian_s=self._jacobians.seconds,
+            self._costs = budget.observe(budget.UNKNOWN._replace(per_call_s=per_call), n_jacobians=s.hop,
+                                         n_calls=1, full=True, jacobian_s=self._jacobians.seconds,
                                          block_s=time.perf_counter() - start)
         self._model_residual(-1, states, np.zeros(len(states), dtype=np.int64), self.theta)
 
@@ -353,9 +358,10 @@ class Monitor(Node):
             return
         self._blocks += 1
         now = time.perf_counter()
-        if self._arrived is not None:
-            self._interval_s = budget.smoothed(self._interval_s, now - self._arrived)
-        self._arrived = now
+        arrivals = self._arrivals
+        arrivals.append(now)
+        if len(arrivals) >= 2:  # over the last blocks: the executor hands them over in bunches
+            self._interval_s = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
         self._queue.put((block, self.theta, now))
 
     # --- estimating (worker thread) --------------------------------------------
@@ -369,17 +375,17 @@ class Monitor(Node):
                 continue
             start = time.perf_counter()
             m = budget.states_to_compute(
-                self._costs, s.hop, age_s=start - received, queued=self._queue.qsize(),
-                interval_s=self._interval_s, max_latency_s=self._budget_s(),
+                self._costs, s.hop, queued=self._queue.qsize(),
+                max_latency_s=self._budget_s(),
                 max_fraction=s.sample_fraction)
-            self._jacobians.seconds = 0.0
+            self._jacobians.seconds, self._jacobians.calls = 0.0, 0
             est, result, non_finite = samples.feed(
                 est, block.generation, block.states, self._jacobians, theta, method=s.method, window=s.window,
                 dt=self.system.dt, sample=samples.subsample(block, m, s.seed) if m < s.hop else None)
             self._residual = self._model_residual(block.generation, block.states, block.stamps, theta)
             done = time.perf_counter()
-            self._costs = budget.observe(self._costs, n_jacobians=m, full=m == s.hop,
-                                         jacobian_s=self._jacobians.seconds, block_s=done - start)
+            self._costs = budget.observe(self._costs, n_jacobians=m, n_calls=self._jacobians.calls,
+                                         full=m == s.hop, jacobian_s=self._jacobians.seconds, block_s=done - start)
             self._block_fraction = m / s.hop
             self._subsampled_blocks += m < s.hop
             self._dropped += result.spectrum.n_dropped_update if result.spectrum is not None else 0
