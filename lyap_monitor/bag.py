@@ -2,13 +2,13 @@
 
 `analyze` reads ``sensor_msgs/JointState`` (and, for a floating base,
 ``nav_msgs/Odometry``) from a recording with the ``rosbags`` library, in the
-order they were logged, feeds their fields into the same
-`lyap_monitor.samples.SampleStream` the live monitor uses (same rejections,
-restarts and counters), and advances every completed block through the same
-estimator step (`lyap_monitor.samples.feed`: the robot's Jacobian
-backend and `lyap_monitor.lyapunov.stream_update`; with a sample fraction
-below 1, the monitor's stratified subsample).  The result is one row per
-window, as the monitor publishes it.  All exponents are per second.
+order they were logged, feeds their serialized payloads into the same
+`lyap_monitor.samples.SampleStream` CDR input the live monitor's raw
+subscriptions use (same decoding, rejections, restarts and counters), and
+advances every completed block through the same estimator step
+(`lyap_monitor.samples.feed`: the robot's Jacobian backend and
+`lyap_monitor.lyapunov.stream_update`; with a sample fraction below 1, the
+monitor's stratified subsample).  The result is one row per window, as the monitor publishes it.  All exponents are per second.
 
 `write_bag` is the inverse for tests and the ``recorder`` node: it serialises
 messages with the ROS 2 Jazzy typestore of ``rosbags`` (no rclpy).
@@ -85,9 +85,9 @@ def resolve(path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
-def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | None = None
-             ) -> Iterable[tuple[str, object]]:
-    """``(topic, message)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`.
+def payloads(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | None = None
+             ) -> Iterable[tuple[str, bytes]]:
+    """``(topic, serialized CDR payload)`` for the wanted ``{topic: msgtype}``, in log order; raises `BagError`.
 
     ``why`` adds, per topic, the reason it is needed to the missing-topic error.
     """
@@ -102,7 +102,7 @@ def messages(path: pathlib.Path, topics: dict[str, str], why: dict[str, str] | N
                     raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {msgtype}")
             connections = [c for c in reader.connections if c.topic in topics]
             for con, _, raw in reader.messages(connections=connections):
-                yield con.topic, reader.deserialize(raw, con.msgtype)
+                yield con.topic, raw
     except BagError:
         raise
     except Exception as exc:  # rosbags raises many types for damaged files
@@ -128,7 +128,7 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
       system: the robot `System` whose joints the recording carries.
       theta: parameter values for the Jacobians.
       settings: window, hop, transient [steps], max_gap_periods [periods],
-        backend, fd_differences, fd_threads, method, sample_fraction, seed: the
+        backend, fd_differences, max_threads, method, sample_fraction, seed: the
         monitor's settings.  With ``sample_fraction`` below 1 every block's L_λ
         terms come from the same stratified subsample the live monitor draws
         with that fraction and seed (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
@@ -147,15 +147,15 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
     stream = samples.SampleStream(layout, dt=system.dt, hop=s.hop, transient=s.transient,
                                   max_gap_periods=s.max_gap_periods)
     jac_fn = budget.TimedJacobians(jacobians.make_jacobian_fn(system, s.backend, centred=s.fd_differences == "centred",
-                                                              threads=s.fd_threads))
+                                                              threads=s.max_threads))
     est = samples.EMPTY_WINDOW
     tracker = residual.Residuals(system, theta, s.window)
     rows, non_finite, unreported = [], 0, 0
     fraction = s.sample_fraction if max_cpu is None else None
-    for topic, msg in messages(resolve(path), topics, why):
+    for topic, payload in payloads(resolve(path), topics, why):
         unreported += 1
-        block = (stream.add_joint_state_message(msg) if topic == joint_topic
-                 else stream.add_odometry_message(msg))
+        block = (stream.add_joint_state_cdr(payload) if topic == joint_topic
+                 else stream.add_odometry_cdr(payload))
         if block is None:
             continue
         if fraction is None:
@@ -223,9 +223,9 @@ def model_residual(path, system, *, theta, joint_topic: str = "/joint_states", o
     layout, topics, why = _topics(system, joint_topic, odom_topic)
     stream = samples.SampleStream(layout, dt=system.dt, hop=1, transient=0, max_gap_periods=max_gap_periods)
     tracker = residual.Residuals(system, theta, window=None)
-    for topic, msg in messages(resolve(path), topics, why):
-        block = (stream.add_joint_state_message(msg) if topic == joint_topic
-                 else stream.add_odometry_message(msg))
+    for topic, payload in payloads(resolve(path), topics, why):
+        block = (stream.add_joint_state_cdr(payload) if topic == joint_topic
+                 else stream.add_odometry_cdr(payload))
         if block is not None:
             tracker.update(block.generation, block.states, block.stamps)
     if not tracker.count:

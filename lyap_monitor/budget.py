@@ -111,3 +111,7 @@ class TimedJacobians:
             return self.fn(states, params)
         finally:
             self.seconds += time.perf_counter() - start
+
+    def close(self) -> None:
+        """Close the wrapped function (its threads)."""
+        self.fn.close()
