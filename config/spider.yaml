@@ -24,12 +24,11 @@
     warn_lambda1: 0.5
     error_lambda1: 5.0
 /**/optimizer:
-  # the spider has no optimisation task (lyap_monitor.systems.spider): ~/optimize answers "failed",
-  # naming the robots that have one
   ros__parameters:
-    iterations: 10
-    horizon_s: 0.5
-    learning_rate: 0.05
+    iterations: 5         # cost and L_lambda both better at every iteration; a call well within 60 s
+    horizon_s: 0.8        # fall (0.4 s), landing and settling
+    learning_rate: 0.2
+    gradient_differences: forward  # K + 1 = 3 rollouts per gradient (docs/design.md#forward-difference-gradients)
     simulator_node: simulator
     timeout_s: 10.0
     warm_up_robot: ""     # compile on the first call instead

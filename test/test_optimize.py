@@ -228,7 +228,7 @@ def test_should_stop_ends_early(osc):
 
 
 def test_tasks_live_with_their_systems(osc):
-    assert systems.task_names() == ["manipulator", "oscillator", "quadruped", "vanderpol"]
+    assert systems.task_names() == ["manipulator", "oscillator", "quadruped", "spider", "vanderpol"]
     for name in systems.task_names():
         system = systems.get(name)
         assert system.task.start_spread.shape == (system.tangent_dim,)
@@ -242,7 +242,7 @@ def test_bad_arguments(osc):
     with pytest.raises(systems.ParameterError, match="keys"):
         opt.optimize(osc, iterations=1, learning_rate=0.1, keys=["nope"], horizon_steps=10)
     with pytest.raises(opt.NoTaskError, match="no optimisation task for system 'lorenz'; systems with one: "
-                                            "manipulator, oscillator, quadruped, vanderpol"):
+                                            "manipulator, oscillator, quadruped, spider, vanderpol"):
         opt.evaluate(systems.get("lorenz"))
 
 
@@ -335,3 +335,33 @@ def test_quadruped_tiny_fd_descent():
     for h in result.history:
         assert _within_bounds(quad, h["params"])
     assert result.nominal.metrics["min_height"] > 0.2
+
+
+# --------------------------------------------------------------------------- spider
+
+def test_spider_node_defaults_improve_robustness_at_no_task_cost():
+    """``~/optimize``'s call on the spider without ROS: config/spider.yaml's optimizer settings, gains only.
+
+    The iterate the node's guard applies (`constrained_best`) has L_λ below and
+    the task cost not above the nominal's, both from the same rollouts (x0,
+    ``horizon_s``); measured 0.4743 → 0.1049 and −1627 → −2533 1/s.
+    """
+    import pathlib
+
+    import yaml
+
+    from lyap_monitor.nodes.optimizer import constrained_best, gain_keys
+    config = pathlib.Path(__file__).resolve().parents[1] / "config" / "spider.yaml"
+    settings = yaml.safe_load(config.read_text())["/**/optimizer"]["ros__parameters"]
+    spider = systems.get("spider")
+    result = opt.optimize(spider, iterations=settings["iterations"], learning_rate=settings["learning_rate"],
+                          horizon_steps=round(settings["horizon_s"] / spider.dt), keys=gain_keys(spider),
+                          robustness_weight=opt.gains_weight(spider), backend="mujoco",
+                          gradient_differences=settings["gradient_differences"])
+    nominal, best = result.history[0], constrained_best(result.history, False)
+    assert best is not None and best["accepted"]
+    assert best["robustness"] < nominal["robustness"] - 50.0  # 1/s, well beyond FD noise
+    assert best["cost"] < nominal["cost"]
+    assert result.nominal.metrics["min_height"] > 0.2  # it landed on its feet: the cost is the posture's
+    for h in result.history:
+        assert _within_bounds(spider, h["params"])
