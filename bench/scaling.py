@@ -97,7 +97,7 @@ def loop_fn(system, centred: bool, threads: int):
             out[i] = jacobians.closed_loop_fd(model, data, robot.substeps, 1e-6, centred, dctrl[i], a, b)
 
     def call(states, params):
-        ctrls, dctrl = ctrl_fn.controller_terms(states, params)
+        ctrls, dctrl, _ = ctrl_fn.controller_terms(states, params)  # no controller state in these robots
         out = np.empty((len(states), d, d))
         chunks = [c for c in np.array_split(np.arange(len(states)), threads) if c.size]
         if pool is None:
