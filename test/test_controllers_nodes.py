@@ -43,7 +43,7 @@ def test_monitor_follows_ros2_control_gains_of_a_controller_node(tmp_path):
                                 "gains": {j: {"p": 1.0, "i": 0.5, "d": 0.1} for j in ("pan", "lift", "elbow")}}))
     private_domain()
     controller = Probe("pid_controller")  # stands in for a ros2_control controller: gains.<joint>.p/i/d
-    for joint, (p, i, d) in {"pan": (40.0, 30.0, 3.0), "lift": (60, 80.0, 4.0), "elbow": (30.0, 40.0, 2.0)}.items():
+    for joint, (p, i, d) in {"pan": (40.0, 30.0, 3.0), "lift": (60.0, 80.0, 4.0), "elbow": (30.0, 40.0, 2.0)}.items():
         for key, value in zip("pid", (p, i, d)):
             controller.node.declare_parameter(f"gains.{joint}.{key}", value)
     monitor = NodeProcess("monitor", params=dict(model=str(MODEL), controller=str(spec),
@@ -51,7 +51,7 @@ def test_monitor_follows_ros2_control_gains_of_a_controller_node(tmp_path):
     try:
         monitor.wait_for_log("following simulator parameters: Kp=[40.0, 60.0, 30.0], Ki=[30.0, 80.0, 40.0], "
                              "Kd=[3.0, 4.0, 2.0]", STARTUP_TIMEOUT)
-        controller.node.set_parameters([Parameter("gains.lift.p", value=75.0)])
+        assert all(r.successful for r in controller.node.set_parameters([Parameter("gains.lift.p", value=75.0)]))
         monitor.wait_for_log("following simulator parameters: Kp=[40.0, 75.0, 30.0]", 30.0)
     finally:
         code = monitor.stop()
