@@ -59,14 +59,20 @@ def jacobian(model, data, state, ctrl_fn, i, substeps, eps=1e-6):
         ac = act + delta[2 * nv:]
         return period(model, data, qp, qv, ac, ctrl_fn(qp, qv, i), substeps)
 
+    return centred_columns(model, phi, d, eps)
+
+
+def centred_columns(model, phi, d, eps):
+    """``(d, d)`` centred differences of ``phi(delta) -> (qpos, *euclidean parts)`` in tangent coordinates:
+    qpos by ``mj_differentiatePos``, every other part by subtraction, concatenated in order."""
     jac = np.empty((d, d))
     for k in range(d):
         e = np.zeros(d)
         e[k] = eps
         plus, minus = phi(e), phi(-e)
-        dq = np.empty(nv)
+        dq = np.empty(model.nv)
         mujoco.mj_differentiatePos(model, dq, 1.0, minus[0], plus[0])
-        jac[:, k] = np.concatenate([dq, plus[1] - minus[1], plus[2] - minus[2]]) / (2 * eps)
+        jac[:, k] = np.concatenate([dq, *(p - m for p, m in zip(plus[1:], minus[1:]))]) / (2 * eps)
     return jac
 
 
@@ -121,15 +127,7 @@ def augmented_jacobians(model, states, law, substeps, eps=1e-6):
             ctrl, c_next = law(qp, qv, cc)
             return (*period(model, data, qp, qv, ac, ctrl, substeps), np.asarray(c_next, float))
 
-        jac = np.empty((d, d))
-        for k in range(d):
-            e = np.zeros(d)
-            e[k] = eps
-            plus, minus = phi(e), phi(-e)
-            dq = np.empty(nv)
-            mujoco.mj_differentiatePos(model, dq, 1.0, minus[0], plus[0])
-            jac[:, k] = np.concatenate([dq, plus[1] - minus[1], plus[2] - minus[2], plus[3] - minus[3]]) / (2 * eps)
-        out.append(jac)
+        out.append(centred_columns(model, phi, d, eps))
     return np.stack(out)
 
 
