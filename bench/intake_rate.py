@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import pathlib
-import signal
 import subprocess
 import sys
 import tempfile
@@ -32,7 +31,8 @@ import time
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians
 from lyap_monitor.nodes import domain
-from monitor_rate import MODEL_WINDOW_HOP, WINDOW_HOP, Listener, Publisher, build_messages, robot_under_test
+from monitor_rate import (MODEL_WINDOW_HOP, WINDOW_HOP, Listener, Publisher, build_messages, robot_under_test,
+                          stop_group)
 
 # Runs the monitor and writes {thread name: native id} to argv[1] every 0.5 s.
 WRAPPER = """
@@ -134,12 +134,7 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
     finally:
         listener.close()
         publisher.close()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
+        stop_group(proc)
     return rows
 
 
