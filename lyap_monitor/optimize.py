@@ -20,7 +20,10 @@ gradient mode are the system's `lyap_monitor.systems.base.Task`, defined with
 the system (``System.task``; ``None``: the system cannot be optimised).
 
 Adam (`lyap_monitor.descent.descend`) works on unconstrained variables mapped
-into the parameter bounds (`lyap_monitor.box_map`).
+into the parameter bounds (`lyap_monitor.box_map`).  One pass: a call
+resolves its choices (backend, gradient rule, step, horizon, weight, keys)
+once into a `Plan` (`plan`), builds one objective for the plan's backend
+(`OBJECTIVES`), then runs `descend` over it (docs/design.md#one-pass-through-the-optimiser).
 
 Backends: ``"mjx"``, the differentiable JAX rollout below, or ``"mujoco"``,
 the same loss on MuJoCo C rollouts with finite-difference Jacobians and a
@@ -60,14 +63,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
-from lyap_monitor import logdet_rollout, mujoco_loss, parallel, systems
+from lyap_monitor import jacobians, logdet_rollout, mujoco_loss, parallel, systems
 from lyap_monitor.box_map import from_unconstrained, to_unconstrained
 from lyap_monitor.descent import descend
 from lyap_monitor.errors import UserError
@@ -291,6 +294,154 @@ def _evaluation(system, params, loss, aux) -> Evaluation:
         n_unresolved=int(aux.get("n_unresolved", 0)))
 
 
+# ---------------------------------------------------------------------------
+# The plan: every choice of a call, resolved once
+# ---------------------------------------------------------------------------
+
+class Plan(NamedTuple):
+    """What `optimize` and `evaluate` resolve from their arguments, once, before any work (`plan`).
+
+    Attributes:
+      system, task: the system and its `Task`.
+      keys: the optimised parameters (sorted for `evaluate`: all of them).
+      backend: ``"mjx"`` or ``"mujoco"``.
+      gradient: ``"reverse"``, ``"forward"`` or ``"fd"`` (the mujoco backend's is ``"fd"``).
+      differences: ``"central"`` or ``"forward"`` differences of a finite-difference gradient
+        (``"central"`` for autodiff, which has none).
+      fd_step: the step h in ``u`` of a finite-difference gradient; ``None`` for autodiff.
+      horizon: rollout length N [steps].
+      weight: w [s] in ``loss = cost + w · L_λ``.
+      threads, centred: the mujoco backend's rollouts at once and dΦ differences (``None`` on MJX).
+    """
+
+    system: System
+    task: Task
+    keys: tuple[str, ...]
+    backend: str
+    gradient: str
+    differences: str
+    fd_step: float | None
+    horizon: int
+    weight: float
+    threads: int | None
+    centred: bool | None
+
+
+def _backend_of(system: System, backend: str, gradient: str | None) -> str:
+    """``"mjx"`` or ``"mujoco"``: `mujoco_loss.resolve_backend`, where an autodiff ``gradient`` makes ``"auto"`` MJX."""
+    if gradient in ("reverse", "forward") and backend == "auto":
+        backend = "mjx"  # an autodiff gradient asked for: the MJX path
+    return mujoco_loss.resolve_backend(system, backend)
+
+
+def _fd_step(task: Task, backend: str, gradient: str | None, fd_step: float | None) -> float | None:
+    """The finite-difference gradient's step on the resolved ``backend`` (`gradient_fd_step`)."""
+    if backend == "mujoco":
+        return mujoco_loss.fd_step(task, fd_step)
+    if (gradient or task.gradient) == "fd":
+        return task.fd_step if fd_step is None else mujoco_loss.fd_step(task, fd_step)
+    return None
+
+
+def _keys(system: System, keys: Sequence[str] | None) -> tuple[str, ...]:
+    keys = tuple(sorted(system.params) if keys is None else keys)
+    unknown = [k for k in keys if k not in system.param_specs]
+    if unknown or not keys:
+        raise ParameterError(f"keys must be a non-empty subset of {sorted(system.param_specs)}; got {list(keys)}")
+    return keys
+
+
+def _gradient_rule(system: System, task: Task, backend: str, gradient: str | None) -> str:
+    """The gradient on the resolved ``backend``: finite differences on MuJoCo C, else ``gradient`` or the task's."""
+    if backend == "mujoco":
+        if gradient not in (None, "fd"):
+            raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
+        return "fd"
+    gradient = gradient or task.gradient
+    if gradient not in GRADIENT_MODES:
+        raise ValueError(f"gradient must be one of {GRADIENT_MODES}; got {gradient!r}")
+    return gradient
+
+
+def plan(system: System, *, backend: str = "auto", gradient: str | None = None,
+         gradient_differences: str | None = None, fd_step: float | None = None,
+         horizon_steps: int | None = None, robustness_weight: float | None = None,
+         keys: Sequence[str] | None = None, threads: int | None = None, centred: bool | None = None) -> Plan:
+    """Resolve and check `optimize`'s choices (its arguments of the same names) into a `Plan`.
+
+    Raises:
+      NoTaskError, ParameterError, ValueError, MjxUnsupportedError: one line, before any work.
+    """
+    task = task_of(system)
+    keys = _keys(system, keys)
+    horizon = _horizon(system, task, horizon_steps)
+    weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
+    differences = mujoco_loss.check_gradient_differences(gradient_differences or task.gradient_differences)
+    resolved = _backend_of(system, backend, gradient)
+    step = _fd_step(task, resolved, gradient, fd_step)
+    for name, asked in (("fd_step", fd_step is not None), ("gradient_differences", differences != "central")):
+        if asked and step is None:
+            raise ParameterError(f"{name} needs a finite-difference gradient (backend mujoco, or a task with "
+                                 f"gradient 'fd'); {system.name}'s MJX gradient is {gradient or task.gradient!r}")
+    rule = _gradient_rule(system, task, resolved, gradient)
+    if resolved == "mujoco":
+        threads = mujoco_loss.default_threads() if threads is None else threads
+        if int(threads) != threads or threads < 1:
+            raise ParameterError(f"threads must be a positive integer; got {threads!r}")
+        centred = (not jacobians.has_contacts(system)) if centred is None else bool(centred)
+    else:
+        threads = centred = None
+    return Plan(system, task, keys, resolved, rule, differences, step, horizon, weight,
+                None if threads is None else int(threads), centred)
+
+
+def gradient_fd_step(system: System, backend: str = "auto", fd_step: float | None = None,
+                     gradient: str | None = None) -> float | None:
+    """The step ``h`` in ``u`` of `optimize`'s finite-difference gradient for these arguments; ``None`` for autodiff.
+
+    ``fd_step`` (checked: a positive number, else a `ParameterError`), or by
+    default: on the mujoco backend `mujoco_loss.fd_step` (the task's smoothing
+    step, or `mujoco_loss.EXACT_FD_STEP` for tasks with an autodiff gradient),
+    on the MJX path with an ``"fd"`` gradient ``Task.fd_step``.
+    """
+    task = task_of(system)
+    return _fd_step(task, _backend_of(system, backend, gradient), gradient, fd_step)
+
+
+# ---------------------------------------------------------------------------
+# One objective per backend
+# ---------------------------------------------------------------------------
+
+def _mjx_objective(p: Plan, params: dict, x0s):
+    """``(objective(u) -> (loss, aux, grad), None)`` by the jitted MJX program (`_compiled`); that
+    program serves the last proposal too (no second compile), so there is no separate value."""
+    fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in p.keys}
+    _, value_and_grad = _compiled(p.system, p.horizon, p.keys, p.gradient, p.differences, p.fd_step)
+
+    def objective(u):
+        # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into
+        # Adam's state and proposals, and each new input sharding traces and compiles again.
+        loss, aux, grad = value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, p.weight)
+        return loss, aux, jax.tree_util.tree_map(np.asarray, grad)
+    return objective, None
+
+
+def _mujoco_loss(p: Plan, x0s) -> mujoco_loss.MujocoLoss:
+    return mujoco_loss.MujocoLoss(p.system, p.horizon, x0s, p.weight, threads=p.threads, centred=p.centred,
+                                  min_log_modulus=MIN_LOG_MODULUS)
+
+
+def _mujoco_objective(p: Plan, params: dict, x0s):
+    """``(objective(u) -> (loss, aux, grad), value(u) -> (loss, aux))`` on MuJoCo C rollouts (`mujoco_loss`)."""
+    c_loss = _mujoco_loss(p, x0s)
+    to_theta = functools.partial(from_unconstrained, p.system)
+    return (mujoco_loss.make_objective(c_loss, params, to_theta, p.fd_step, p.differences),
+            mujoco_loss.make_value(c_loss, params, to_theta))
+
+
+OBJECTIVES = {"mjx": _mjx_objective, "mujoco": _mujoco_objective}  # Plan.backend -> objective builder
+
+
 def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x0s=None,
              robustness_weight: float | None = None, backend: str = "auto",
              threads: int | None = None, centred: bool | None = None) -> Evaluation:
@@ -306,48 +457,21 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
       centred: the mujoco backend's dΦ by centred (True) or forward (False)
         differences (default: forward for contact robots, centred otherwise).
     """
-    task = task_of(system)
+    p = plan(system, backend=backend, horizon_steps=horizon_steps, robustness_weight=robustness_weight,
+             threads=threads, centred=centred)
     params = validate_params(system, params or {})
     x0s = np.asarray(system.x0, dtype=np.float64)[None] if x0s is None else np.atleast_2d(x0s)
-    weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
-    horizon = _horizon(system, task, horizon_steps)
-    if mujoco_loss.resolve_backend(system, backend) == "mujoco":
-        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
-                                        min_log_modulus=MIN_LOG_MODULUS)
-        (loss, aux), = c_loss([params])
-        return _evaluation(system, params, loss, aux)
-    value, _ = _compiled(system, horizon, tuple(sorted(params)), task.gradient)
-    loss, aux = value(params, jnp.asarray(x0s), weight)
+    if p.backend == "mujoco":
+        (loss, aux), = _mujoco_loss(p, x0s)([params])
+    else:
+        value, _ = _compiled(system, p.horizon, p.keys, p.gradient, p.differences, p.fd_step)
+        loss, aux = value(params, jnp.asarray(x0s), p.weight)
     return _evaluation(system, params, loss, aux)
 
 
 # ---------------------------------------------------------------------------
 # Optimisation
 # ---------------------------------------------------------------------------
-
-def _backend_of(system: System, backend: str, gradient: str | None) -> str:
-    """``"mjx"`` or ``"mujoco"``: `mujoco_loss.resolve_backend`, where an autodiff ``gradient`` makes ``"auto"`` MJX."""
-    if gradient in ("reverse", "forward") and backend == "auto":
-        backend = "mjx"  # an autodiff gradient asked for: the MJX path
-    return mujoco_loss.resolve_backend(system, backend)
-
-
-def gradient_fd_step(system: System, backend: str = "auto", fd_step: float | None = None,
-                     gradient: str | None = None) -> float | None:
-    """The step ``h`` in ``u`` of `optimize`'s finite-difference gradient for these arguments; ``None`` for autodiff.
-
-    ``fd_step`` (checked: a positive number, else a `ParameterError`), or by
-    default: on the mujoco backend `mujoco_loss.fd_step` (the task's smoothing
-    step, or `mujoco_loss.EXACT_FD_STEP` for tasks with an autodiff gradient),
-    on the MJX path with an ``"fd"`` gradient ``Task.fd_step``.
-    """
-    task = task_of(system)
-    if _backend_of(system, backend, gradient) == "mujoco":
-        return mujoco_loss.fd_step(task, fd_step)
-    if (gradient or task.gradient) == "fd":
-        return task.fd_step if fd_step is None else mujoco_loss.fd_step(task, fd_step)
-    return None
-
 
 def optimize(system: System, params0=None, *, iterations: int, learning_rate: float,
              horizon_steps: int | None = None, keys: Sequence[str] | None = None, seed: int = 0,
@@ -358,6 +482,9 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              threads: int | None = None, centred: bool | None = None,
              gradient_differences: str | None = None, fd_step: float | None = None) -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
+
+    One pass: the choices are resolved into a `Plan` (`plan`), one objective is
+    built for its backend (`OBJECTIVES`), then `descend` runs over it.
 
     Args:
       system: a system with a task (``System.task``).
@@ -395,45 +522,24 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     Returns:
       An `OptimizationResult`; ``optimized`` is the best accepted point.
     """
-    task = task_of(system)
+    task_of(system)
     params = validate_params(system, params0 or {})
-    keys = tuple(sorted(system.params) if keys is None else keys)
-    unknown = [k for k in keys if k not in system.param_specs]
-    if unknown or not keys:
-        raise ParameterError(f"keys must be a non-empty subset of {sorted(system.param_specs)}; got {list(keys)}")
     if iterations < 0 or not (learning_rate > 0):
         raise ValueError(f"need iterations >= 0 and learning_rate > 0; got {iterations}, {learning_rate}")
-    horizon = _horizon(system, task, horizon_steps)
-    weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
+    p = plan(system, backend=backend, gradient=gradient, gradient_differences=gradient_differences,
+             fd_step=fd_step, horizon_steps=horizon_steps, robustness_weight=robustness_weight, keys=keys,
+             threads=threads, centred=centred)
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
-    gradient_differences = mujoco_loss.check_gradient_differences(gradient_differences or task.gradient_differences)
-    c_path = _backend_of(system, backend, gradient) == "mujoco"
-    step = gradient_fd_step(system, backend, fd_step, gradient)
-    for name, asked in (("fd_step", fd_step is not None), ("gradient_differences", gradient_differences != "central")):
-        if asked and step is None:
-            raise ParameterError(f"{name} needs a finite-difference gradient (backend mujoco, or a task with "
-                                 f"gradient 'fd'); {system.name}'s MJX gradient is {gradient or task.gradient!r}")
-    if c_path:
-        if gradient not in (None, "fd"):
-            raise ParameterError(f"the mujoco backend's gradient is finite differences; got gradient={gradient!r}")
-        c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, weight, threads=threads, centred=centred,
-                                        min_log_modulus=MIN_LOG_MODULUS)
-        to_theta = functools.partial(from_unconstrained, system)
-        objective = mujoco_loss.make_objective(c_loss, params, to_theta, step, gradient_differences)
-        value = mujoco_loss.make_value(c_loss, params, to_theta)
-    else:
-        fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
-        _, value_and_grad = _compiled(system, horizon, keys, gradient or task.gradient, gradient_differences,
-                                      step)
-
-        def objective(u):
-            # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into
-            # Adam's state and proposals, and each new input sharding traces and compiles again.
-            loss, aux, grad = value_and_grad({k: np.asarray(v) for k, v in u.items()}, fixed, x0s, weight)
-            return loss, aux, jax.tree_util.tree_map(np.asarray, grad)
-        value = None  # the value-and-gradient program serves the last proposal too: no second compile
+    objective, value = OBJECTIVES[p.backend](p, params, x0s)
     if wrap_objective is not None:
         objective, value = wrap_objective(objective), None
+    return _descend(p, params, objective, value, iterations=iterations, learning_rate=learning_rate,
+                    callback=callback, should_stop=should_stop)
+
+
+def _descend(p: Plan, params: dict, objective, value, **adam) -> OptimizationResult:
+    """`descend` from ``params`` over ``objective`` (and ``value``), summed up as an `OptimizationResult`."""
+    system = p.system
 
     def full_params(u):
         theta = from_unconstrained(system, {k: jnp.asarray(v) for k, v in u.items()})
@@ -441,12 +547,10 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
 
     def describe(u, loss, aux):
         return {"robustness_per_step": float(aux["robustness"]) * system.dt,
-                "params": {k: np.asarray(v).tolist() for k, v in full_params(u).items() if k in keys}}
+                "params": {k: np.asarray(v).tolist() for k, v in full_params(u).items() if k in p.keys}}
 
-    u0 = {k: jnp.asarray(v) for k, v in to_unconstrained(system, params, keys).items()}
-    outcome = descend(
-        objective, u0, iterations=iterations, learning_rate=learning_rate,
-        callback=callback, should_stop=should_stop, describe=describe, value=value)
+    u0 = {k: jnp.asarray(v) for k, v in to_unconstrained(system, params, p.keys).items()}
+    outcome = descend(objective, u0, describe=describe, value=value, **adam)
     nominal = _evaluation(system, params, outcome.start_loss, outcome.start_aux)
     if outcome.failure:
         return OptimizationResult(nominal, nominal, outcome.history, f"failed: {outcome.failure}")
