@@ -147,19 +147,38 @@ def test_policy_closed_loop_matches_independent_fd(policy, capsys):
     np.testing.assert_allclose(out["exponents"][:7], lam[:7], rtol=1e-4, atol=1e-6 * np.abs(lam).max())
 
 
+BAD_DECLARATIONS = {"size": {"observation": ["joint_pos", "joint_vel"]},
+                    "term": {"observation": ["joint_pos", "joint_vel", "base_angular_velocity"]},
+                    "tune": {"tune": ["action_scale", "gain"]},
+                    "tune_type": {"tune": "last_layer"},
+                    "bound": {"tune": ["last_layer"], "last_layer_bound": 1e-3},
+                    "bound_alone": {"last_layer_bound": 5.0},
+                    "no_layer": {"tune": ["last_layer"]}}
+
+
 @pytest.mark.parametrize("case, fragment", [
     ("unknown_op", "uses op 'Softsign'"),
     ("size", "observation size mismatch"),
     ("term", "unknown observation term 'base_angular_velocity'"),
+    ("tune", "policy 'tune' names unknown parameter 'gain' (tunable: action_scale, last_layer)"),
+    ("tune_type", "policy 'tune' must be a list of names"),
+    ("bound", "'last_layer_bound' must be a number above the last layer's largest |entry|"),
+    ("bound_alone", "'last_layer_bound' needs 'last_layer' in 'tune'"),
+    ("no_layer", "tune: last_layer needs a last affine layer with a constant weight and bias"),
 ])
 def test_bad_policy_is_one_line(case, fragment, policy, tmp_path, capsys):
-    declared = {"file": "policy.onnx", "action": "torque"}
+    declared = {"file": "policy.onnx", "action": "torque", **BAD_DECLARATIONS.get(case, {})}
     if case == "unknown_op":
         _export(tmp_path / "policy.onnx", policy["weights"], hidden_op="Softsign")
+    elif case == "no_layer":  # the output layer without its bias: MatMul alone
+        w = policy["weights"][0][0][:, :3]
+        graph = helper.make_graph([helper.make_node("MatMul", ["obs", "W"], ["actions"])], "nobias",
+                                  [helper.make_tensor_value_info("obs", TensorProto.DOUBLE, [1, 9])],
+                                  [helper.make_tensor_value_info("actions", TensorProto.DOUBLE, [1, 3])],
+                                  [numpy_helper.from_array(w, "W")])
+        onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(tmp_path / "policy.onnx"))
     else:
         (tmp_path / "policy.onnx").write_bytes(pathlib.Path(policy["path"]).read_bytes())
-        declared["observation"] = (["joint_pos", "joint_vel"] if case == "size"
-                                   else ["joint_pos", "joint_vel", "base_angular_velocity"])
     (tmp_path / "spec.yaml").write_text(json.dumps({"joints": JOINTS, "posture": POSTURE.tolist(), "policy": declared}))
     capsys.readouterr()
     assert main(["analyze", "--model", str(MODEL), "--controller", str(tmp_path / "spec.yaml"), "--steps", "5"]) == 2
@@ -167,15 +186,85 @@ def test_bad_policy_is_one_line(case, fragment, policy, tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "Traceback" not in err and fragment in err, err
 
 
+def _optimized(spec: str, out: pathlib.Path, *flags: str) -> dict:
+    """``lyap optimize`` of the policy arm on MuJoCo C (20 steps); the results.json it wrote."""
+    assert main(["optimize", "--model", str(MODEL), "--controller", spec, "--horizon-steps", "20",
+                 "--backend", "mujoco", "--threads", "1", "--no-figures", "--out", str(out), *flags]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    nominal, optimized = doc["nominal"], doc["optimized"]
+    # a real improvement (measured: 1 to 2 % of |loss|), and L_λ not worse (w·L_λ dominates this loss)
+    assert doc["status"] == "improved" and optimized["loss"] < nominal["loss"] - 0.005 * abs(nominal["loss"])
+    assert optimized["robustness"] <= nominal["robustness"]
+    return doc
+
+
 def test_optimize_tunes_the_policy_action_scale(policy, tmp_path, capsys):
-    capsys.readouterr()
-    assert main(["optimize", "--model", str(MODEL), "--controller", policy["spec"], "--iterations", "2",
-                 "--keys", "action_scale", "--horizon-steps", "20", "--backend", "mujoco", "--threads", "1",
-                 "--no-figures", "--out", str(tmp_path / "out")]) == 0
-    doc = json.loads((tmp_path / "out" / "results.json").read_text())
-    assert doc["optimized"]["loss"] <= doc["nominal"]["loss"]
-    assert np.isfinite([doc["nominal"]["robustness"], doc["optimized"]["robustness"]]).all()
+    doc = _optimized(policy["spec"], tmp_path / "out", "--iterations", "2", "--keys", "action_scale")
     assert len(doc["optimized"]["params"]["action_scale"]) == 3
+
+
+@pytest.fixture(scope="module")
+def tuned_spec(policy):
+    """The policy's spec with ``tune: [action_scale, last_layer]``."""
+    spec = policy["folder"] / "tuned.yaml"
+    spec.write_text(json.dumps({"joints": JOINTS, "posture": POSTURE.tolist(), "policy": {
+        "file": "policy.onnx", "action": "torque", "action_scale": SCALE, "tune": ["action_scale", "last_layer"]}}))
+    return str(spec)
+
+
+def test_last_layer_parameters_and_their_derivative(policy, tuned_spec):
+    """``tune: last_layer`` declares the output layer's weight and bias (the exported values, bounds ±2 × the
+    largest |entry|); JAX's derivative of ctrl in them and in action_scale equals central differences of
+    the same law evaluated by onnxruntime on graphs exported with the perturbed entries (affine in them:
+    1e-7 relative)."""
+    from lyap_monitor.systems import closed_loop
+    system = closed_loop.load(MODEL, tuned_spec)
+    (w, b) = policy["weights"][-1]
+    np.testing.assert_array_equal(system.params["last_layer_weight"], w)
+    np.testing.assert_array_equal(system.params["last_layer_bias"], b)
+    bound = 2 * max(np.abs(w).max(), np.abs(b).max())
+    for key, shape in (("last_layer_weight", (16, 3)), ("last_layer_bias", (3,)), ("action_scale", (3,))):
+        spec = system.param_specs[key]
+        assert spec.shape == shape and (spec.lower, spec.upper) == ((-bound, bound) if key != "action_scale"
+                                                                    else (0.0, np.inf))
+    x = np.array(system.x0)
+    x[3:6], x[system.robot.layout.c_slice] = [0.4, -0.3, 0.2], [0.1, -0.2, 0.05]
+    params = {k: jnp.asarray(v) for k, v in system.params.items()}
+    jac = jax.jacfwd(lambda p: system.robot.controller(jnp.asarray(x), p))(params)
+    gear = mujoco.MjModel.from_xml_path(str(MODEL)).actuator_gear[:, 0]
+    obs = np.concatenate([x[:3] - POSTURE, x[3:6], x[system.robot.layout.c_slice]])[None]
+
+    def ctrl(weights, scale):
+        path = _export(policy["folder"] / "perturbed.onnx", weights)
+        a = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(None, {"obs": obs})[0][0]
+        return scale * a / gear
+
+    h = 1e-3
+    for key, index in (("last_layer_weight", 0), ("last_layer_bias", 1)):
+        for entry in np.ndindex(policy["weights"][-1][index].shape):
+            shifted = []
+            for sign in (1, -1):
+                layer = [v.copy() for v in policy["weights"][-1]]
+                layer[index][entry] += sign * h
+                shifted.append(ctrl(policy["weights"][:-1] + [tuple(layer)], SCALE))
+            np.testing.assert_allclose(np.asarray(jac[key])[(slice(None),) + entry], (shifted[0] - shifted[1]) / (2 * h),
+                                       rtol=1e-7, atol=1e-9)
+    for j in range(3):
+        step = h * np.eye(3)[j]
+        expected = (ctrl(policy["weights"], SCALE + step) - ctrl(policy["weights"], SCALE - step)) / (2 * h)
+        np.testing.assert_allclose(np.asarray(jac["action_scale"])[:, j], expected, rtol=1e-7, atol=1e-9)
+
+
+def test_optimize_tunes_the_policy_last_layer(policy, tuned_spec, tmp_path, capsys):
+    """``lyap optimize`` over action_scale and the last layer (54 numbers; the FD gradient's 109 rollouts a
+    step); a tuned layer takes a smaller step than the task's default (measured: 0.1 overshoots)."""
+    doc = _optimized(tuned_spec, tmp_path / "out", "--iterations", "2", "--learning-rate", "0.01")
+    tuned = doc["optimized"]["params"]
+    assert set(tuned) == {"action_scale", "last_layer_weight", "last_layer_bias"}
+    w, b = policy["weights"][-1]
+    bound = 2 * max(np.abs(w).max(), np.abs(b).max())
+    assert np.shape(tuned["last_layer_weight"]) == (16, 3) and np.abs(tuned["last_layer_weight"]).max() < bound
+    assert np.abs(np.asarray(tuned["last_layer_weight"]) - w).max() > 1e-3  # the layer itself moved
 
 
 def test_position_actions_drive_the_servo_setpoints(tmp_path):

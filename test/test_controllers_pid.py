@@ -109,7 +109,8 @@ def test_bad_pid_gains_are_one_line_errors(gains, fragment, tmp_path, capsys):
 
 def test_optimize_pid_gains(reference, tmp_path, capsys):
     """``lyap optimize --model … --controller pid.yaml`` tunes Kp, Ki, Kd; its nominal L_λ and cost are the
-    reference's (first HORIZON periods), and the result is never worse than the start."""
+    reference's (first HORIZON periods), and it improves: the loss by more than 10 % (measured: 78 %),
+    L_λ not worse (measured: −132.7 → −165.4 1/s)."""
     horizon = 30
     capsys.readouterr()
     assert main(["optimize", "--model", str(MODELS / "arm3_pid.xml"), "--controller", _spec(tmp_path / "pid.yaml"),
@@ -123,4 +124,6 @@ def test_optimize_pid_gains(reference, tmp_path, capsys):
     cost = np.mean([np.sum((q - POSTURE) ** 2) for q, _, _, _ in reference["states"][1:horizon + 1]])
     assert nominal["robustness"] == pytest.approx(robustness, rel=1e-6)
     assert nominal["cost"] == pytest.approx(cost, rel=1e-9)
-    assert optimized["loss"] <= nominal["loss"] and set(doc["optimized"]["params"]) == {"Kp", "Ki", "Kd"}
+    assert set(doc["optimized"]["params"]) == {"Kp", "Ki", "Kd"}
+    assert doc["status"] == "improved" and optimized["loss"] < nominal["loss"] - 0.1 * abs(nominal["loss"])
+    assert optimized["robustness"] <= nominal["robustness"]

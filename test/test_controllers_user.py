@@ -66,3 +66,19 @@ def test_bad_user_controller_is_one_line(ref_, fragment, tmp_path, capsys):
     assert main(["analyze", "--model", str(MODEL), "--controller", _spec(tmp_path, ref_), "--steps", "5"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err and fragment in err, err
+
+
+def test_optimize_tunes_the_user_controllers_parameters(tmp_path, capsys):
+    """``lyap optimize`` tunes the callable's declared ``kp``, ``kd`` (its ParamSpecs' bounds): the loss
+    improves by more than 2 % (measured: 5.6 %), L_λ not worse, every gain stays inside [0, ∞)."""
+    capsys.readouterr()
+    assert main(["optimize", "--model", str(MODEL), "--controller", _spec(tmp_path), "--iterations", "3",
+                 "--horizon-steps", "30", "--backend", "mujoco", "--threads", "1", "--no-figures",
+                 "--out", str(tmp_path / "out")]) == 0
+    doc = json.loads((tmp_path / "out" / "results.json").read_text())
+    nominal, optimized = doc["nominal"], doc["optimized"]
+    assert set(optimized["params"]) == {"kp", "kd"} and nominal["params"]["kp"] == OPTIONS["kp"]
+    assert doc["status"] == "improved" and optimized["loss"] < nominal["loss"] - 0.02 * abs(nominal["loss"])
+    assert optimized["robustness"] <= nominal["robustness"]
+    assert all(v > 0 for key in ("kp", "kd") for v in optimized["params"][key])
+    assert optimized["params"]["kd"] != OPTIONS["kd"]

@@ -109,7 +109,8 @@ def table(system, n: opt.Evaluation, o: opt.Evaluation) -> str:
     rows = [f"| Parameter | Nominal | Optimized |", "|---|---|---|"]
     for key in system.params:
         spec = system.param_specs[key]
-        fmt = lambda v: "(" + ", ".join(f"{x:.3g}" for x in np.atleast_1d(v)) + ")"  # noqa: E731
+        fmt = lambda v: ("(" + ", ".join(f"{x:.3g}" for x in np.ravel(v)) + ")" if np.size(v) <= 6  # noqa: E731
+                         else f"{'×'.join(map(str, np.shape(v)))}, norm {np.linalg.norm(v):.4g}")
         rows.append(f"| {key} [{spec.unit}] | {fmt(n.params[key])} | {fmt(o.params[key])} |")
     rows.append(f"| **Cost** | {n.cost:.4g} | {o.cost:.4g} |")
     rows.append(f"| **L_λ [1/s]** | {n.robustness:.4g} | {o.robustness:.4g} |")

@@ -105,9 +105,37 @@ def load(path: str | pathlib.Path, label: str) -> Graph:
                  output_shape=_shape(graph.output[0]))
 
 
-def evaluate(graph: Graph, x: jax.Array) -> jax.Array:
-    """The graph's output for the input ``x`` (its declared shape, batch dimensions included), float64."""
-    values = dict(graph.constants)
+def last_layer(graph: Graph, label: str) -> tuple[str, str]:
+    """The names of the constants of the graph's last affine layer, ``(weight, bias)``.
+
+    The last layer is the last ``Gemm`` (weight ``B``, bias ``C``) or ``MatMul`` (weight its second
+    input, bias the constant of the ``Add`` on its output); ops after it (an activation, Clip,
+    Identity) stay as they are.  A `SpecError` (one line) if it has no constant weight and bias.
+    """
+    for k in range(len(graph.nodes) - 1, -1, -1):
+        node = graph.nodes[k]
+        if node.op_type not in ("Gemm", "MatMul"):
+            continue
+        weight = node.input[1] if len(node.input) > 1 else ""
+        if node.op_type == "Gemm":
+            bias = node.input[2] if len(node.input) > 2 else ""
+        else:
+            adds = [n for n in graph.nodes[k + 1:] if n.op_type == "Add" and node.output[0] in n.input]
+            bias = next((i for n in adds[:1] for i in n.input if i != node.output[0]), "")
+        if weight in graph.constants and bias in graph.constants:
+            return weight, bias
+        break
+    raise SpecError(f"controller spec {label}: tune: last_layer needs a last affine layer with a constant weight "
+                    "and bias (Gemm with B and C, or MatMul then Add) in the ONNX policy")
+
+
+def evaluate(graph: Graph, x: jax.Array, constants=None) -> jax.Array:
+    """The graph's output for the input ``x`` (its declared shape, batch dimensions included), float64.
+
+    ``constants``: optional ``{name: array}`` replacing initializers of the same name (traced: a
+    tuned last layer, `last_layer`).
+    """
+    values = {**graph.constants, **(constants or {})}
     values[graph.input_name] = x
     for node in graph.nodes:
         args = [values[name] if name else None for name in node.input]

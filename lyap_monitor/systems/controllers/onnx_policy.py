@@ -9,13 +9,17 @@ Spec (``policy`` mapping, with the spec's ``joints`` and ``posture`` = the defau
       action: torque               # or position (setpoints of servo actuators)
       action_scale: 0.5            # scalar or one per joint (tunable: action_scale)
       action_offset: [...]         # default: posture for position actions, 0 for torques
+      tune: [action_scale, last_layer]   # tunable parameters (default [action_scale])
+      last_layer_bound: 4.0        # |entry| bound of the tuned last layer (default 2 × its largest)
 
 Terms: ``joint_pos`` (q − posture), ``joint_vel`` (q̇), ``previous_action`` (the
 raw policy output of the previous period: the controller state, 0 at the
 start), and for a floating base ``base_angular_velocity`` (body frame) and
 ``projected_gravity`` (the unit gravity direction in the base frame).  Action
 ``a`` (n,): torque ``ctrl = (scale·a + offset) / gear``, position
-``ctrl = offset + scale·a``.  The graph runs in JAX (`onnx_jax`).
+``ctrl = offset + scale·a``.  ``tune: last_layer`` makes the last affine layer's weight
+and bias (`onnx_jax.last_layer`, as stored in the graph) parameters ``last_layer_weight``,
+``last_layer_bias`` within ``±last_layer_bound``.  The graph runs in JAX (`onnx_jax`).
 """
 from __future__ import annotations
 
@@ -31,7 +35,8 @@ from lyap_monitor.systems.controllers import onnx_jax
 from lyap_monitor.systems.controllers.law import Law, Plant, SpecError
 
 TERMS = ("joint_pos", "joint_vel", "previous_action", "base_angular_velocity", "projected_gravity")
-KEYS = ("file", "observation", "scales", "action", "action_scale", "action_offset")
+KEYS = ("file", "observation", "scales", "action", "action_scale", "action_offset", "tune", "last_layer_bound")
+TUNABLE = ("action_scale", "last_layer")
 
 
 def _base(model) -> tuple[int, int] | None:
@@ -96,14 +101,52 @@ def make(plant: Plant, posture, policy) -> Law:
             parts["projected_gravity"] = _gravity_in_base(x[base[0] + 3:base[0] + 7])
         return jnp.concatenate([parts[t] * scale_j[t] for t in terms])
 
-    def step(x, c, params):
-        a = onnx_jax.evaluate(graph, observe(x, c).reshape(in_shape)).reshape(n)
-        u = params["action_scale"] * a + offset_j
+    scale0 = _numbers(policy.get("action_scale", 1.0), n, "action_scale", label)
+    params, specs, layer = _tunable(policy, graph, scale0, action, label)
+
+    def step(x, c, params_):
+        tuned = {name: params_[key] for key, name in layer.items()}
+        a = onnx_jax.evaluate(graph, observe(x, c).reshape(in_shape), tuned).reshape(n)
+        u = params_.get("action_scale", scale0) * a + offset_j
         return plant.hold(x).at[act_j].set(u / gear_j if action == "torque" else u), a
 
-    scale0 = _numbers(policy.get("action_scale", 1.0), n, "action_scale", label)
-    unit = "N·m per unit action" if action == "torque" else "rad per unit action"
     return Law(description=f"ONNX policy {path.name} ({n_obs} observations, {action} actions on {n} joints)",
                step=step, c0=np.zeros(n), state_labels=tuple(f"dc:prev_action:{name}" for name in j.names),
-               params={"action_scale": scale0},
-               param_specs={"action_scale": ParamSpec((n,), 0.0, math.inf, unit, "policy action scale per joint")})
+               params=params, param_specs=specs)
+
+
+def _tunable(policy, graph, scale0: np.ndarray, action: str, label: str):
+    """``(params, param_specs, layer)`` of the policy's ``tune`` list (module docstring);
+    ``layer`` maps ``last_layer_weight``/``last_layer_bias`` to the graph's constant names (empty unless tuned)."""
+    tune = policy.get("tune", ["action_scale"])
+    if not isinstance(tune, list) or not all(isinstance(t, str) for t in tune):
+        raise SpecError(f"controller spec {label}: policy 'tune' must be a list of names (tunable: {', '.join(TUNABLE)})")
+    unknown = [t for t in tune if t not in TUNABLE]
+    if unknown:
+        raise SpecError(f"controller spec {label}: policy 'tune' names unknown parameter {unknown[0]!r} "
+                        f"(tunable: {', '.join(TUNABLE)})")
+    if "last_layer_bound" in policy and "last_layer" not in tune:
+        raise SpecError(f"controller spec {label}: policy 'last_layer_bound' needs 'last_layer' in 'tune'")
+    params, specs, layer = {}, {}, {}
+    if "action_scale" in tune:
+        unit = "N·m per unit action" if action == "torque" else "rad per unit action"
+        params["action_scale"] = scale0
+        specs["action_scale"] = ParamSpec(scale0.shape, 0.0, math.inf, unit, "policy action scale per joint")
+    if "last_layer" in tune:
+        names = onnx_jax.last_layer(graph, label)
+        values = [np.asarray(graph.constants[name], dtype=np.float64) for name in names]
+        bound = _layer_bound(policy, values, label)
+        for key, name, value, what in zip(("last_layer_weight", "last_layer_bias"), names, values, ("weight", "bias")):
+            layer[key], params[key] = name, value
+            specs[key] = ParamSpec(value.shape, -bound, bound, "1", f"policy last layer {what} ({name!r} in the graph)")
+    return params, specs, layer
+
+
+def _layer_bound(policy, values, label: str) -> float:
+    """``last_layer_bound`` (checked: above every entry of the layer), default twice the largest |entry| (1 if 0)."""
+    largest = max(float(np.max(np.abs(v), initial=0.0)) for v in values)
+    bound = policy.get("last_layer_bound", 2.0 * largest or 1.0)
+    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not (math.isfinite(bound) and bound > largest):
+        raise SpecError(f"controller spec {label}: policy 'last_layer_bound' must be a number above the last "
+                        f"layer's largest |entry| {largest:.4g}; got {bound!r}")
+    return float(bound)
