@@ -70,9 +70,14 @@ def test_monitor_with_robot_description_topic_stops_cleanly_at_random_moments(tm
         time.sleep(0.5)
         outcomes.append((time.monotonic() - first.started, "receiving", first.stop(), first.log()))
         for i in range(1, STOPS):
-            proc = NodeProcess("monitor", params=params)
+            # Every fourth start waits for a description nobody publishes: a stop certainly in start-up,
+            # however fast a warm compile cache makes the rest of it.
+            silent = dict(params, robot_description_topic="/robot_description_unpublished") if i % 4 == 1 else params
+            proc = NodeProcess("monitor", params=silent)
             waiting = proc.wait_for_log(WAITING, STARTUP_TIMEOUT)
-            if i % 2:  # during start-up: loading the URDF, compiling (the log line is seen late: 0.6 of the span)
+            if i % 4 == 1:  # while waiting for the description
+                time.sleep(rng.uniform(0.0, 1.0))
+            elif i % 2:  # during start-up: loading the URDF, compiling (the log line is seen late: 0.6 of the span)
                 time.sleep(rng.uniform(0.0, 0.6 * span))
             else:  # while receiving joint states
                 span = proc.wait_for_log("ready", STARTUP_TIMEOUT) - waiting
@@ -90,4 +95,4 @@ def test_monitor_with_robot_description_topic_stops_cleanly_at_random_moments(tm
         assert code == 0 and not any(bad in log for bad in BAD_OUTPUT), \
             f"SIGINT {moment:.2f} s after the start ({phase}): exit {code}\n{log}"
     phases = [phase for _, phase, _, _ in outcomes]
-    assert phases.count("receiving") >= STOPS // 2 and phases.count("start-up") >= 1, phases
+    assert phases.count("receiving") >= STOPS // 2 and phases.count("start-up") >= STOPS // 4, phases
