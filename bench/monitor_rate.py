@@ -265,7 +265,7 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
         n -= n % hop
         xs = jacobians.c_trajectory(system, system.params, n)
         messages = build_messages(system, xs)
-        full = full_window_values(system, xs, backend, window, hop)
+        full = full_window_values(system, received_states(system, messages, hop), backend, window, hop)
         time.sleep(2.0)  # discovery
         for rate in rates:
             count = int(rate * seconds) - int(rate * seconds) % hop
@@ -296,7 +296,8 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
                              + delta["restart_backlog"], windows=delta["windows_computed"],
                              expected=count // hop, growth=growth, lat_med=float(np.median(latency)),
                              lat_p95=float(np.percentile(latency, 95)),
-                             internal=float((bench.status or {}).get("publish_latency_ms", "nan")),
+                             internal=float((bench.status or {}).get("publish_latency_p50_ms", "nan")),
+                             internal_p95=float((bench.status or {}).get("publish_latency_p95_ms", "nan")),
                              fraction_min=min(fractions, default=float("nan")),
                              fraction_mean=float(np.mean(fractions)) if fractions else float("nan"),
                              subsampled=delta["subsampled_blocks"], cpu=cpu, **quality,
@@ -325,8 +326,23 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def received_states(system, messages, hop: int) -> np.ndarray:
+    """``(n, state_dim)`` the states the monitor rebuilds from the replayed ``messages`` (its own
+    `samples.SampleStream`): fields a JointState does not carry are not the simulator's."""
+    from lyap_monitor import samples
+    stream = samples.SampleStream(message_fields.layout_for(system), dt=system.dt, hop=hop)
+    blocks = []
+    for js, odom in messages:
+        if odom is not None:
+            stream.add_odometry_message(odom)
+        block = stream.add_joint_state_message(js)
+        if block is not None:
+            blocks.append(block.states)
+    return np.concatenate(blocks)
+
+
 def full_window_values(system, xs: np.ndarray, backend: str, window: int, hop: int) -> np.ndarray:
-    """Offline L_λ [1/s] of every full window of the replayed states ``xs``, from all their Jacobians.
+    """Offline L_λ [1/s] of every full window of the states ``xs`` (as received), from all their Jacobians.
 
     The k-th is the window ending at state ``window − 1 + k·hop``, the one the
     monitor publishes k-th after a replay starts (same backend and differences).
@@ -353,14 +369,14 @@ def compare(values: list[float], stderrs: list[float], full: np.ndarray) -> dict
 
 def table(rows: list[dict]) -> str:
     lines = ["| robot | backend | target Hz | achieved Hz | received / sent | window restarts | "
-             "windows / expected | latency median / p95 [ms] | latency growth [ms] | monitor recv→pub [ms] | "
+             "windows / expected | latency median / p95 [ms] | latency growth [ms] | monitor recv→pub median / p95 [ms] | "
              "sampled fraction min / mean | subsampled blocks | L_λ stderr median [1/s] | "
              "within 2 SE of offline full / exact windows max diff [1/s] | monitor CPU [cores] | sustained |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['robot']} | {r['backend']} | {r['rate']} | {r['achieved']:.0f} | "
                      f"{r['received']} / {r['sent']} | {r['gaps']} | {r['windows']} / {r['expected']} | "
-                     f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['growth']:.0f} | {r['internal']:.1f} | "
+                     f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['growth']:.0f} | {r['internal']:.1f} / {r['internal_p95']:.1f} | "
                      f"{r['fraction_min']:.2f} / {r['fraction_mean']:.2f} | {r['subsampled']} | "
                      f"{r['stderr_med']:.3g} | {r['within_2se']:.0%} / {r['exact_diff']:.1e} ({r['compared']}) | "
                      f"{r['cpu']:.2f} | {'yes' if r['sustained'] else 'no'} |")

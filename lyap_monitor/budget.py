@@ -3,8 +3,9 @@
 The worker measures what a Jacobian and a block's other work cost (`Costs`,
 wall seconds, exponential averages) and, for each block it takes, picks the
 largest of `lyap_monitor.samples.sample_sizes` whose work ends within `AIM`
-of the latency budget, counting the blocks still waiting (the rest is left for
-what the averages did not foresee), so that no backlog builds up
+of the block's deadline (its own wait and the blocks still waiting counted) and
+within `AIM` of the interval between blocks (the rest is left for what the
+averages did not foresee), so that no backlog builds up
 (docs/monitor.md#a-latency-budget-instead-of-a-backlog).
 """
 from __future__ import annotations
@@ -39,9 +40,10 @@ def calibrate(small: tuple[int, float], large: tuple[int, float]) -> tuple[float
     return max(t1 - n1 * per, 0.0), per if per > 0 else t2 / n2
 
 
-def calls(m: int, hop: int) -> int:
-    """Jacobian calls a block of ``m`` computed states takes (`samples.feed`'s batch sizes)."""
-    return 1 if m == hop or m <= samples.sample_sizes(hop)[0] else -(-m // samples.chunk_size(hop))
+def calls(m: int, hop: int, any_batch: bool = False) -> int:
+    """Jacobian calls a block of ``m`` computed states takes (`samples.feed`'s batch sizes; one with
+    ``any_batch``, a Jacobian function that takes any batch size)."""
+    return 1 if any_batch or m == hop or m <= samples.sample_sizes(hop)[0] else -(-m // samples.chunk_size(hop))
 
 
 def smoothed(old: float, new: float) -> float:
@@ -63,19 +65,25 @@ def observe(costs: Costs, *, n_jacobians: int, n_calls: int, full: bool, jacobia
                                         else math.nan))
 
 
-def states_to_compute(costs: Costs, hop: int, *, queued: int,
-                      max_latency_s: float, max_fraction: float = 1.0) -> int:
+def states_to_compute(costs: Costs, hop: int, *, queued: int, max_latency_s: float,
+                      waited_s: float = 0.0, interval_s: float = math.inf, max_fraction: float = 1.0,
+                      any_batch: bool = False) -> int:
     """The states of the next block whose Jacobians fit the budget (one of `samples.sample_sizes`).
 
-    The block's own wait so far is not counted: computing fewer of its states
-    would not make it on time, and the blocks behind it are (``queued``).
+    Two bounds: the deadline (its work and the least work of each of the
+    ``queued`` blocks behind it end within `AIM` of what its wait so far,
+    ``waited_s``, left of ``max_latency_s``) and the rate (its work ends within
+    `AIM` of ``interval_s``, when the next block arrives, so no queue forms).
 
     Args:
       costs: measured `Costs`.
       hop: states per block.
       queued: blocks waiting behind it (each needs at least the smallest size).
-      max_latency_s: the budget from a block's last state to its publication.
+      max_latency_s: the budget from a block's last state to its publication [s].
+      waited_s: how long the block has waited for the worker already [s].
+      interval_s: measured seconds between blocks (inf: unknown).
       max_fraction: the largest share of the block's states to compute.
+      any_batch: the Jacobian function computes any batch in one call (`calls`).
     """
     sizes = samples.sample_sizes(hop)
     c = costs.per_jacobian_s
@@ -86,14 +94,13 @@ def states_to_compute(costs: Costs, hop: int, *, queued: int,
         return seconds if math.isfinite(seconds) else 0.0
 
     waiting = queued * (known(costs.sampled_block_s) + sizes[0] * c)
+    left = min(AIM * (max_latency_s - waited_s) - waiting, AIM * interval_s if math.isfinite(interval_s) else math.inf)
 
-    def fits(m: int) -> bool:
-        work = known(costs.full_block_s if m == hop else costs.sampled_block_s) + m * c \
-            + calls(m, hop) * costs.per_call_s
-        on_time = work + waiting <= AIM * max_latency_s
-        return on_time
+    def work(m: int) -> float:
+        return known(costs.full_block_s if m == hop else costs.sampled_block_s) + m * c \
+            + calls(m, hop, any_batch) * costs.per_call_s
     allowed = [m for m in sizes if m <= max_fraction * hop + 1e-9] or sizes[:1]
-    fitting = [m for m in allowed if fits(m)]
+    fitting = [m for m in allowed if work(m) <= left]
     return fitting[-1] if fitting else sizes[0]
 
 
@@ -103,6 +110,7 @@ class TimedJacobians:
 
     def __init__(self, fn):
         self.fn, self.system, self.seconds, self.calls = fn, fn.system, 0.0, 0
+        self.any_batch = fn.any_batch
 
     def __call__(self, states, params):
         self.calls += 1

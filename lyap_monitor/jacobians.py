@@ -125,6 +125,8 @@ class JacobianFn:
 
     Attributes:
       system, backend and batch (both resolved), centred, eps, threads.
+      any_batch: every batch size runs without a new compile and gives each state the same values
+        (``fd``), so a subsample is computed in one call.
       n_traces: how many times the JAX part was traced (compiled); stays
         constant when only parameter values change.
     """
@@ -140,6 +142,7 @@ class JacobianFn:
         batch = parallel.resolve_batch(batch, contacts=has_contacts(system))
         self.system, self.backend, self.batch = system, backend, batch
         self.centred, self.eps, self.threads = bool(centred), float(eps), int(threads)
+        self.any_batch = backend == "fd"  # padded controller chunks, per-state rollouts: no compile per size
         self.n_traces = 0
         self._mjx_batched = jax.jit(self._mjx_batch)
         self._ctrl_terms = jax.jit(self._controller_terms, compiler_options=lyapunov.SMALL_PROGRAM_OPTIONS)

@@ -377,9 +377,10 @@ def subsample(block: Block, m: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _jacobian_calls(jacobian_fn, states: np.ndarray, theta, hop: int):
-    """Jacobians of ``states (m, state_dim)`` in calls of ``hop``, 2 or `chunk_size` states."""
+    """Jacobians of ``states (m, state_dim)`` in calls of ``hop``, 2 or `chunk_size` states (one call
+    where ``jacobian_fn.any_batch``: every batch size runs without a compile, with the same values)."""
     m = states.shape[0]
-    if m == hop or m <= lyapunov.PER_STRATUM:
+    if m == hop or m <= lyapunov.PER_STRATUM or getattr(jacobian_fn, "any_batch", False):
         return jacobian_fn(states, theta)
     c = chunk_size(hop)
     parts = [jacobian_fn(states[i:i + c], theta) for i in range(0, m, c)]

@@ -147,6 +147,11 @@ def test_budget_computes_everything_when_it_fits_and_fewer_when_behind():
     assert budget.states_to_compute(costs, 100, **{**kw, "queued": 40}) == 70  # 40 × 3 ms: 79 would fit
     assert budget.states_to_compute(costs, 100, **{**kw, "queued": 100}) == 2  # hopeless: the fewest
     assert budget.states_to_compute(costs, 100, **{**kw, "max_fraction": 0.5}) == 50
+    # The block's own wait counts against its deadline: 0.1 s of the 0.2 s gone leave 0.1 s, as above.
+    assert budget.states_to_compute(costs, 100, **{**kw, "waited_s": 0.1 / budget.AIM}) == 90
+    # The next block arrives in 0.05 / AIM s: 1 ms + 40 Jacobians fit before it, so no queue forms.
+    assert budget.states_to_compute(costs, 100, **{**kw, "interval_s": 0.05 / budget.AIM}) == 40
+    assert budget.states_to_compute(costs, 100, **{**kw, "interval_s": float("nan")}) == 100  # not measured yet
     unknown = budget.UNKNOWN
     assert budget.states_to_compute(unknown, 100, **kw) == 100
     seen = budget.observe(unknown, n_jacobians=100, n_calls=1, full=True, jacobian_s=0.1, block_s=0.12)
@@ -164,3 +169,4 @@ def test_budget_computes_everything_when_it_fits_and_fewer_when_behind():
                             jacobian_s=0.015, block_s=0.016)
     assert called.per_jacobian_s == pytest.approx(1e-3)  # (15 ms − 5 calls × 1 ms) / 10
     assert budget.calls(100, 100) == 1 and budget.calls(2, 100) == 1 and budget.calls(30, 100) == 3
+    assert budget.calls(30, 100, any_batch=True) == 1

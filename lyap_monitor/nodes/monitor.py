@@ -346,9 +346,9 @@ class Monitor(Node):
                 continue
             start = time.perf_counter()
             m = budget.states_to_compute(
-                self._costs, s.hop, queued=self._queue.qsize(),
-                max_latency_s=self._budget_s(),
-                max_fraction=s.sample_fraction)
+                self._costs, s.hop, queued=self._queue.qsize(), max_latency_s=self._budget_s(),
+                waited_s=start - received, interval_s=self._interval_s, max_fraction=s.sample_fraction,
+                any_batch=self._jacobians.any_batch)
             self._jacobians.seconds, self._jacobians.calls = 0.0, 0
             est, result, non_finite = samples.feed(
                 est, block.generation, block.states, self._jacobians, theta, method=s.method, window=s.window,
