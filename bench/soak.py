@@ -9,7 +9,7 @@ simulator and a monitor for each of ``--robots`` in the namespaces ``/robot0``,
 * every ``--restart-every`` minutes kills (SIGKILL) every monitor and
   simulator and starts them again, timing the first full window of the new
   monitor (first ``~/robustness``) against its bound: start-up (``ready`` in its
-  log) + ``window`` steps at the simulator's rate + the transient + 2 hops;
+  log and the simulator's) + `DISCOVERY_S` for the fresh processes to find each other + ``window`` steps at the simulator's rate + the transient + 2 hops;
 * from minute ``--hog-at`` runs ``--hog-spinners`` processes spinning on the
   cores for ``--hog-minutes``;
 * samples every ``--sample-every`` s the RSS of each node process (VmRSS,
@@ -53,6 +53,7 @@ from lyap_monitor import systems  # noqa: E402
 from ros_harness import NodeProcess, Probe, private_domain  # noqa: E402
 
 WINDOW, HOP, TRANSIENT = 500, 100, 100
+DISCOVERY_S = 1.0  # [s] fresh DDS participants discovering each other (measured 0.2–0.6 s on an idle machine)
 
 
 def rss_mib(pid: int) -> float:
@@ -103,7 +104,7 @@ class Robot:
         ready = max(self.sim.wait_for_log("ready", timeout), self.mon.wait_for_log("ready", timeout))
         rate = 1.0 / self.system.dt  # the simulator's default rate is real time
         life["ready_s"] = ready
-        life["bound_s"] = ready + (WINDOW + TRANSIENT + 2 * HOP) / rate
+        life["bound_s"] = ready + DISCOVERY_S + (WINDOW + TRANSIENT + 2 * HOP) / rate
 
     def kill(self) -> None:
         for p in (self.sim, self.mon):
