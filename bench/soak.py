@@ -53,7 +53,7 @@ from lyap_monitor import systems  # noqa: E402
 from ros_harness import NodeProcess, Probe, private_domain  # noqa: E402
 
 WINDOW, HOP, TRANSIENT = 500, 100, 100
-DISCOVERY_S = 1.0  # [s] fresh DDS participants discovering each other (measured 0.2–0.6 s on an idle machine)
+DISCOVERY_S = 1.0  # [s] allowance for fresh DDS participants to discover each other (a choice, not a measurement)
 
 
 def rss_mib(pid: int) -> float:
