@@ -331,7 +331,7 @@ class Monitor(Node):
         now = time.perf_counter()
         arrivals = self._arrivals
         arrivals.append(now)
-        if len(arrivals) >= 2:  # over the last blocks: the executor hands them over in bunches
+        if len(arrivals) == ARRIVALS:  # over the last blocks: the executor hands them over in bunches
             self._interval_s = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
         self._queue.put((block, self.theta, now))
 
