@@ -288,3 +288,27 @@ def test_position_actions_drive_the_servo_setpoints(tmp_path):
     np.testing.assert_allclose(ctrl[:3], np.asarray(posture) + np.array([0.2, 0.3, 0.4]) * a, rtol=1e-12)
     model = robot.mj_model
     np.testing.assert_array_equal(ctrl[3:], model.key_ctrl[0][3:])  # the other servos hold the keyframe
+
+
+@pytest.mark.slow  # 2 min on the 2-core machine: the MJX forward-mode program of the policy loop compiles
+def test_mjx_loss_gradient_in_the_last_layer_equals_the_c_gradient(policy, tuned_spec):
+    """The optimiser's JAX derivative of the whole loss (MJX, forward mode) in the tuned last layer's bias
+    equals the MuJoCo C loss's central differences (an independent path: C rollouts, FD Jacobians), at the
+    exported layer and a moved one: loss 1e-9, gradient 1e-3 relative."""
+    from lyap_monitor import mujoco_loss, optimize as opt
+    from lyap_monitor.systems import closed_loop
+    system = closed_loop.load(MODEL, tuned_spec)
+    keys, horizon, x0s = ("last_layer_bias",), 10, opt.initial_states(system, 1)
+    _, value_and_grad = opt._compiled(system, horizon, keys, "forward")
+    c_loss = mujoco_loss.MujocoLoss(system, horizon, x0s, opt.default_weight(system), threads=1, centred=True,
+                                    min_log_modulus=opt.MIN_LOG_MODULUS)
+    params = {k: np.asarray(v) for k, v in system.params.items()}
+    fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
+    to_theta = lambda v: opt.from_unconstrained(system, v)  # noqa: E731
+    objective = mujoco_loss.make_objective(c_loss, params, to_theta, mujoco_loss.fd_step(system.task))
+    for shift in (0.0, 0.3):
+        u = {k: jnp.asarray(v) + shift for k, v in opt.to_unconstrained(system, params, keys).items()}
+        loss, _, grad = value_and_grad(u, fixed, jnp.asarray(x0s), opt.default_weight(system))
+        c_value, _, c_grad = objective(u)
+        assert c_value == pytest.approx(float(loss), rel=1e-9)
+        np.testing.assert_allclose(c_grad["last_layer_bias"], np.asarray(grad["last_layer_bias"]), rtol=1e-3)
