@@ -21,7 +21,7 @@ the system (``System.task``; ``None``: the system cannot be optimised).
 
 Adam (`lyap_monitor.descent.descend`) works on unconstrained variables mapped
 into the parameter bounds (`lyap_monitor.box_map`).  One pass: a call
-resolves its choices (backend, gradient rule, step, horizon, weight, keys)
+resolves its choices (backend, gradient rule, step, horizon, weight)
 once into a `Plan` (`plan`), builds one objective for the plan's backend
 (`OBJECTIVES`), then runs `descend` over it (docs/design.md#one-pass-through-the-optimiser).
 
@@ -303,7 +303,6 @@ class Plan(NamedTuple):
 
     Attributes:
       system, task: the system and its `Task`.
-      keys: the optimised parameters (sorted for `evaluate`: all of them).
       backend: ``"mjx"`` or ``"mujoco"``.
       gradient: ``"reverse"``, ``"forward"`` or ``"fd"`` (the mujoco backend's is ``"fd"``).
       differences: ``"central"`` or ``"forward"`` differences of a finite-difference gradient
@@ -316,7 +315,6 @@ class Plan(NamedTuple):
 
     system: System
     task: Task
-    keys: tuple[str, ...]
     backend: str
     gradient: str
     differences: str
@@ -351,7 +349,7 @@ def _keys(system: System, keys: Sequence[str] | None) -> tuple[str, ...]:
     return keys
 
 
-def _gradient_rule(system: System, task: Task, backend: str, gradient: str | None) -> str:
+def _gradient_rule(task: Task, backend: str, gradient: str | None) -> str:
     """The gradient on the resolved ``backend``: finite differences on MuJoCo C, else ``gradient`` or the task's."""
     if backend == "mujoco":
         if gradient not in (None, "fd"):
@@ -366,14 +364,13 @@ def _gradient_rule(system: System, task: Task, backend: str, gradient: str | Non
 def plan(system: System, *, backend: str = "auto", gradient: str | None = None,
          gradient_differences: str | None = None, fd_step: float | None = None,
          horizon_steps: int | None = None, robustness_weight: float | None = None,
-         keys: Sequence[str] | None = None, threads: int | None = None, centred: bool | None = None) -> Plan:
+         threads: int | None = None, centred: bool | None = None) -> Plan:
     """Resolve and check `optimize`'s choices (its arguments of the same names) into a `Plan`.
 
     Raises:
       NoTaskError, ParameterError, ValueError, MjxUnsupportedError: one line, before any work.
     """
     task = task_of(system)
-    keys = _keys(system, keys)
     horizon = _horizon(system, task, horizon_steps)
     weight = task.robustness_weight if robustness_weight is None else float(robustness_weight)
     differences = mujoco_loss.check_gradient_differences(gradient_differences or task.gradient_differences)
@@ -383,7 +380,7 @@ def plan(system: System, *, backend: str = "auto", gradient: str | None = None,
         if asked and step is None:
             raise ParameterError(f"{name} needs a finite-difference gradient (backend mujoco, or a task with "
                                  f"gradient 'fd'); {system.name}'s MJX gradient is {gradient or task.gradient!r}")
-    rule = _gradient_rule(system, task, resolved, gradient)
+    rule = _gradient_rule(task, resolved, gradient)
     if resolved == "mujoco":
         threads = mujoco_loss.default_threads() if threads is None else threads
         if int(threads) != threads or threads < 1:
@@ -391,7 +388,7 @@ def plan(system: System, *, backend: str = "auto", gradient: str | None = None,
         centred = (not jacobians.has_contacts(system)) if centred is None else bool(centred)
     else:
         threads = centred = None
-    return Plan(system, task, keys, resolved, rule, differences, step, horizon, weight,
+    return Plan(system, task, resolved, rule, differences, step, horizon, weight,
                 None if threads is None else int(threads), centred)
 
 
@@ -412,11 +409,11 @@ def gradient_fd_step(system: System, backend: str = "auto", fd_step: float | Non
 # One objective per backend
 # ---------------------------------------------------------------------------
 
-def _mjx_objective(p: Plan, params: dict, x0s):
+def _mjx_objective(p: Plan, params: dict, keys: tuple[str, ...], x0s):
     """``(objective(u) -> (loss, aux, grad), None)`` by the jitted MJX program (`_compiled`); that
     program serves the last proposal too (no second compile), so there is no separate value."""
-    fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in p.keys}
-    _, value_and_grad = _compiled(p.system, p.horizon, p.keys, p.gradient, p.differences, p.fd_step)
+    fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in keys}
+    _, value_and_grad = _compiled(p.system, p.horizon, keys, p.gradient, p.differences, p.fd_step)
 
     def objective(u):
         # Host arrays in and out: the gradient's sharding ({Auto: ('batch',)}) would ride into
@@ -431,8 +428,9 @@ def _mujoco_loss(p: Plan, x0s) -> mujoco_loss.MujocoLoss:
                                   min_log_modulus=MIN_LOG_MODULUS)
 
 
-def _mujoco_objective(p: Plan, params: dict, x0s):
-    """``(objective(u) -> (loss, aux, grad), value(u) -> (loss, aux))`` on MuJoCo C rollouts (`mujoco_loss`)."""
+def _mujoco_objective(p: Plan, params: dict, keys: tuple[str, ...], x0s):
+    """``(objective(u) -> (loss, aux, grad), value(u) -> (loss, aux))`` on MuJoCo C rollouts (`mujoco_loss`);
+    ``u`` holds the ``keys``."""
     c_loss = _mujoco_loss(p, x0s)
     to_theta = functools.partial(from_unconstrained, p.system)
     return (mujoco_loss.make_objective(c_loss, params, to_theta, p.fd_step, p.differences),
@@ -464,7 +462,7 @@ def evaluate(system: System, params=None, *, horizon_steps: int | None = None, x
     if p.backend == "mujoco":
         (loss, aux), = _mujoco_loss(p, x0s)([params])
     else:
-        value, _ = _compiled(system, p.horizon, p.keys, p.gradient, p.differences, p.fd_step)
+        value, _ = _compiled(system, p.horizon, tuple(sorted(params)), p.gradient, p.differences, p.fd_step)
         loss, aux = value(params, jnp.asarray(x0s), p.weight)
     return _evaluation(system, params, loss, aux)
 
@@ -483,8 +481,9 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
              gradient_differences: str | None = None, fd_step: float | None = None) -> OptimizationResult:
     """Minimise ``cost + w · L_λ`` over ``keys`` of θ with Adam (see the module docstring).
 
-    One pass: the choices are resolved into a `Plan` (`plan`), one objective is
-    built for its backend (`OBJECTIVES`), then `descend` runs over it.
+    One pass: the keys are checked and the choices resolved into a `Plan`
+    (`plan`), one objective is built for its backend (`OBJECTIVES`), then
+    `descend` runs over it.
 
     Args:
       system: a system with a task (``System.task``).
@@ -524,21 +523,22 @@ def optimize(system: System, params0=None, *, iterations: int, learning_rate: fl
     """
     task_of(system)
     params = validate_params(system, params0 or {})
+    keys = _keys(system, keys)
     if iterations < 0 or not (learning_rate > 0):
         raise ValueError(f"need iterations >= 0 and learning_rate > 0; got {iterations}, {learning_rate}")
     p = plan(system, backend=backend, gradient=gradient, gradient_differences=gradient_differences,
-             fd_step=fd_step, horizon_steps=horizon_steps, robustness_weight=robustness_weight, keys=keys,
+             fd_step=fd_step, horizon_steps=horizon_steps, robustness_weight=robustness_weight,
              threads=threads, centred=centred)
     x0s = jnp.asarray(initial_states(system, n_starts, seed))
-    objective, value = OBJECTIVES[p.backend](p, params, x0s)
+    objective, value = OBJECTIVES[p.backend](p, params, keys, x0s)
     if wrap_objective is not None:
         objective, value = wrap_objective(objective), None
-    return _descend(p, params, objective, value, iterations=iterations, learning_rate=learning_rate,
+    return _descend(p, params, keys, objective, value, iterations=iterations, learning_rate=learning_rate,
                     callback=callback, should_stop=should_stop)
 
 
-def _descend(p: Plan, params: dict, objective, value, **adam) -> OptimizationResult:
-    """`descend` from ``params`` over ``objective`` (and ``value``), summed up as an `OptimizationResult`."""
+def _descend(p: Plan, params: dict, keys: tuple[str, ...], objective, value, **adam) -> OptimizationResult:
+    """`descend` over ``objective`` (and ``value``) from ``params``, moving ``keys``; as an `OptimizationResult`."""
     system = p.system
 
     def full_params(u):
@@ -547,9 +547,9 @@ def _descend(p: Plan, params: dict, objective, value, **adam) -> OptimizationRes
 
     def describe(u, loss, aux):
         return {"robustness_per_step": float(aux["robustness"]) * system.dt,
-                "params": {k: np.asarray(v).tolist() for k, v in full_params(u).items() if k in p.keys}}
+                "params": {k: np.asarray(v).tolist() for k, v in full_params(u).items() if k in keys}}
 
-    u0 = {k: jnp.asarray(v) for k, v in to_unconstrained(system, params, p.keys).items()}
+    u0 = {k: jnp.asarray(v) for k, v in to_unconstrained(system, params, keys).items()}
     outcome = descend(objective, u0, describe=describe, value=value, **adam)
     nominal = _evaluation(system, params, outcome.start_loss, outcome.start_aux)
     if outcome.failure:
