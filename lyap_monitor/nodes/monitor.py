@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import queue
 import sys
 import threading
@@ -97,7 +98,8 @@ class NodeSettings:
     max_latency_s: float = setting(0.0, "latency budget from a block's last state to its publication: "
                                    "the worker computes the Jacobians of as many of the block's states as "
                                    "fit (0: two hops, 2 hop dt, or two measured block intervals if data "
-                                   "comes slower)", unit="s", lower=0.0, upper=3600.0)
+                                   "comes slower, and each block's work within the interval between "
+                                   "blocks)", unit="s", lower=0.0, upper=3600.0)
     names_error_after: int = setting(10, "JointStates with foreign joint names, before any valid one, that "
                                      "raise the start-up ERROR", unit="messages", lower=1, upper=1_000_000)
     warn_robustness: float = setting(-1.0, "WARN when the window L_lambda exceeds this", unit="1/s",
@@ -347,7 +349,7 @@ class Monitor(Node):
             start = time.perf_counter()
             m = budget.states_to_compute(
                 self._costs, s.hop, queued=self._queue.qsize(), max_latency_s=self._budget_s(),
-                waited_s=start - received, interval_s=self._interval_s, max_fraction=s.sample_fraction,
+                waited_s=start - received, interval_s=self._rate_bound_s(), max_fraction=s.sample_fraction,
                 any_batch=self._jacobians.any_batch)
             self._jacobians.seconds, self._jacobians.calls = 0.0, 0
             est, result, non_finite = samples.feed(
@@ -367,6 +369,11 @@ class Monitor(Node):
             self._latency_ms = (time.perf_counter() - received) * 1e3
             if result.complete:
                 self._recent_latency.append(self._latency_ms)
+
+    def _rate_bound_s(self) -> float:
+        """The interval between blocks that bounds a block's work with the default budget [s]; inf with an
+        explicit ``max_latency_s``, whose deadline alone then rules (docs/monitor.md)."""
+        return self._interval_s if self.node_settings.max_latency_s <= 0 else math.inf
 
     def _budget_s(self) -> float:
         """The latency budget now [s] (`NodeSettings.latency_budget_s` at the measured block interval)."""
