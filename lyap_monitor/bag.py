@@ -4,7 +4,9 @@
 ``nav_msgs/Odometry``) from a recording with the ``rosbags`` library, in the
 order they were logged, feeds their serialized payloads into the same
 `lyap_monitor.samples.SampleStream` CDR input the live monitor's raw
-subscriptions use (same decoding, rejections, restarts and counters), and
+subscriptions use (same decoding, rejections, restarts and counters), fills
+in the controller's state along the states as the monitor does
+(`lyap_monitor.controller_observer`), and
 advances every completed block through the same estimator step
 (`lyap_monitor.samples.feed`: the robot's Jacobian backend and
 `lyap_monitor.lyapunov.stream_update`; with a sample fraction below 1, the
@@ -23,7 +25,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from lyap_monitor import budget, jacobians, message_fields, residual, samples
+from lyap_monitor import budget, controller_observer, jacobians, message_fields, residual, samples
 from lyap_monitor.errors import UserError
 from lyap_monitor.monitor_settings import MonitorSettings
 
@@ -149,6 +151,7 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
     jac_fn = budget.TimedJacobians(jacobians.make_jacobian_fn(system, s.backend, centred=s.fd_differences == "centred",
                                                               threads=s.max_threads))
     est = samples.EMPTY_WINDOW
+    observer, observed = controller_observer.make(system), controller_observer.START
     tracker = residual.Residuals(system, theta, s.window)
     rows, non_finite, unreported = [], 0, 0
     fraction = s.sample_fraction if max_cpu is None else None
@@ -158,15 +161,16 @@ def analyze(path, system, *, theta, settings: MonitorSettings = MonitorSettings(
                  else stream.add_odometry_cdr(payload))
         if block is None:
             continue
+        observed, states = controller_observer.observe(observer, observed, block, theta)
         if fraction is None:
-            fraction = _fraction_for(max_cpu, jac_fn, block.states, theta, system.dt)
+            fraction = _fraction_for(max_cpu, jac_fn, states, theta, system.dt)
         m = samples.sample_size(s.hop, fraction)
-        est, result, bad = samples.feed(est, block.generation, block.states, jac_fn, theta, method=s.method,
+        est, result, bad = samples.feed(est, block.generation, states, jac_fn, theta, method=s.method,
                                         window=s.window, dt=system.dt,
                                         sample=samples.subsample(block, m, s.seed) if m < s.hop else None)
         non_finite += bad
         rows.append((int(block.stamps[-1]), block.generation, *_row(result, system.tangent_dim),
-                     tracker.update(block.generation, block.states, block.stamps)))
+                     tracker.update(block.generation, states, block.stamps)))
         if progress is not None:
             progress(unreported)
             unreported = 0
@@ -223,11 +227,13 @@ def model_residual(path, system, *, theta, joint_topic: str = "/joint_states", o
     layout, topics, why = _topics(system, joint_topic, odom_topic)
     stream = samples.SampleStream(layout, dt=system.dt, hop=1, transient=0, max_gap_periods=max_gap_periods)
     tracker = residual.Residuals(system, theta, window=None)
+    observer, observed = controller_observer.make(system), controller_observer.START
     for topic, payload in payloads(resolve(path), topics, why):
         block = (stream.add_joint_state_cdr(payload) if topic == joint_topic
                  else stream.add_odometry_cdr(payload))
         if block is not None:
-            tracker.update(block.generation, block.states, block.stamps)
+            observed, states = controller_observer.observe(observer, observed, block, theta)
+            tracker.update(block.generation, states, block.stamps)
     if not tracker.count:
         counters = stream.counters()
         raise _no_data(stream, system, layout, joint_topic,

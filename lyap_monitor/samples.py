@@ -38,8 +38,9 @@ Rules (each rejection / restart is counted by reason, see `counters`):
 * `restart` may also be called by the consumer (``backlog``).
 
 The per-sample path allocates nothing but the handed-out block (one
-``(hop, state_dim)`` array per hop) and caches the name permutation of every
-distinct name order.
+``(hop, state_dim)`` array per hop, and once per run the transient states it
+carries as ``Block.lead`` for the controller-state observer) and caches the
+name permutation of every distinct name order.
 
 `feed` is the estimator step both consumers apply to each block: the robot's
 Jacobians (`lyap_monitor.jacobians`) of all its states into
@@ -71,12 +72,16 @@ class Block(NamedTuple):
       stamps: ``(hop,)`` stamps in integer nanoseconds.
       first_ns: stamp of the generation's first state (before its transient) [ns];
         an offline replay starting there reproduces the run's estimates exactly.
+      lead: ``(k, state_dim)`` the generation's transient states before this block, oldest first
+        (only in its first block, else ``k = 0``): the controller-state observer steps over
+        them (`lyap_monitor.controller_observer`).
     """
 
     generation: int
     states: np.ndarray
     stamps: np.ndarray
     first_ns: int
+    lead: np.ndarray = np.empty((0, 0))
 
 
 class SampleStream:
@@ -109,6 +114,8 @@ class SampleStream:
         self._scratch = (np.zeros(layout.state_dim) if layout.template is None
                          else np.array(layout.template, dtype=np.float64))
         self._block = np.empty((self.hop, layout.state_dim))
+        self._lead = np.empty((self.transient, layout.state_dim))  # the transient states (controller observer)
+        self._lead_fill = 0
         self._stamps = np.empty(self.hop, dtype=np.int64)
         self._fill = 0
         self._skip = self.transient
@@ -212,6 +219,7 @@ class SampleStream:
         self._discarded += self._fill
         self._first_ns = None
         self._fill = 0
+        self._lead_fill = 0
         self._skip = self.transient
 
     # --- outputs ------------------------------------------------------------
@@ -267,6 +275,11 @@ class SampleStream:
             return None
         return self._accept(x, stamp)
 
+    def _keep(self, rows: np.ndarray, i: int, x: np.ndarray, stamp: int) -> None:
+        rows[i] = x
+        if self.layout.has_clock:
+            rows[i, -1] = message_fields.ns_to_seconds(stamp)
+
     def _accept(self, x: np.ndarray, stamp: int) -> Block | None:
         if self._last_ns is not None:
             step = stamp - self._last_ns
@@ -284,16 +297,18 @@ class SampleStream:
         if self._skip > 0:
             self._skip -= 1
             self._skipped += 1
+            self._keep(self._lead, self._lead_fill, x, stamp)
+            self._lead_fill += 1
             return None
-        self._block[self._fill] = x
-        if self.layout.has_clock:
-            self._block[self._fill, -1] = message_fields.ns_to_seconds(stamp)
+        self._keep(self._block, self._fill, x, stamp)
         self._stamps[self._fill] = stamp
         self._fill += 1
         self._accepted += 1
         if self._fill < self.hop:
             return None
-        block = Block(self._generation, self._block, self._stamps, self._first_ns)
+        block = Block(self._generation, self._block, self._stamps, self._first_ns, self._lead[:self._lead_fill])
+        if self._lead_fill:
+            self._lead, self._lead_fill = np.empty_like(self._lead), 0
         self._block = np.empty_like(self._block)
         self._stamps = np.empty_like(self._stamps)
         self._fill = 0

@@ -28,7 +28,7 @@ from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header, MultiArrayDimension
 
-from lyap_monitor import budget, jacobians, message_fields, residual, samples, systems
+from lyap_monitor import budget, controller_observer, jacobians, message_fields, residual, samples, systems
 from lyap_monitor.monitor_settings import MonitorSettings
 from lyap_monitor.nodes import params, robot_source, shutdown, status
 from lyap_monitor.nodes.follow import SimulatorTheta
@@ -157,6 +157,8 @@ class Monitor(Node):
         self._jacobians = budget.TimedJacobians(jacobians.make_jacobian_fn(
             self.system, s.backend, centred=s.fd_differences == "centred", threads=s.max_threads))
         self._queue: queue.Queue = queue.Queue()
+        # Controller state (issue 26): stepped along every block's states before the Jacobians.
+        self._observer = controller_observer.make(self.system)
         self._costs = budget.UNKNOWN
         self._arrivals: collections.deque = collections.deque(maxlen=ARRIVALS)  # when blocks were queued
         self._interval_s = float("nan")  # mean seconds between those blocks (executor thread)
@@ -229,6 +231,7 @@ class Monitor(Node):
                                          n_calls=1, full=True, jacobian_s=self._jacobians.seconds,
                                          block_s=time.perf_counter() - start)
         self._model_residual(-1, states, np.zeros(len(states), dtype=np.int64), self.theta)
+        controller_observer.warm_up(self._observer, x0, (s.hop, s.transient), self.theta)  # issue 26
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
@@ -337,7 +340,7 @@ class Monitor(Node):
 
     # --- estimating (worker thread) --------------------------------------------
     def _work(self) -> None:
-        est = samples.EMPTY_WINDOW
+        est, observed = samples.EMPTY_WINDOW, controller_observer.START
         s = self.settings
         while not self._stop.is_set():
             try:
@@ -345,15 +348,16 @@ class Monitor(Node):
             except queue.Empty:
                 continue
             start = time.perf_counter()
+            observed, states = controller_observer.observe(self._observer, observed, block, theta)  # issue 26
             m = budget.states_to_compute(
                 self._costs, s.hop, queued=self._queue.qsize(),
                 max_latency_s=self._budget_s(),
                 max_fraction=s.sample_fraction)
             self._jacobians.seconds, self._jacobians.calls = 0.0, 0
             est, result, non_finite = samples.feed(
-                est, block.generation, block.states, self._jacobians, theta, method=s.method, window=s.window,
+                est, block.generation, states, self._jacobians, theta, method=s.method, window=s.window,
                 dt=self.system.dt, sample=samples.subsample(block, m, s.seed) if m < s.hop else None)
-            self._residual = self._model_residual(block.generation, block.states, block.stamps, theta)
+            self._residual = self._model_residual(block.generation, states, block.stamps, theta)
             done = time.perf_counter()
             self._costs = budget.observe(self._costs, n_jacobians=m, n_calls=self._jacobians.calls,
                                          full=m == s.hop, jacobian_s=self._jacobians.seconds, block_s=done - start)
