@@ -137,14 +137,14 @@ def test_observer_follows_a_gain_change_and_restarts_with_the_stream(pid):
     np.testing.assert_allclose(c[:2 * HOP], true[TRANSIENT:m, cs], rtol=0, atol=1e-12)
 
 
-def _exact_windows(system, true, theta):
+def _exact_windows(system, true, theta, n=N, transient=TRANSIENT, hop=HOP, window=WINDOW):
     """Window L_λ [1/s] ending at each block: the mean log|det J| of the valid steps, J at the true states."""
     jac_fn = jacobians.make_jacobian_fn(system, "fd")
-    jacs, finite = jac_fn(true[TRANSIENT:], theta)
+    jacs, finite = jac_fn(true[transient:], theta)
     log_det, valid = samples.log_abs_det(np.asarray(jacs), np.asarray(finite))
     out = []
-    for end in range(HOP, N - TRANSIENT + 1, HOP):
-        lo = max(0, end - WINDOW)
+    for end in range(hop, n - transient + 1, hop):
+        lo = max(0, end - window)
         used = log_det[lo:end][valid[lo:end]]
         out.append(np.mean(used) / system.dt if used.size else np.nan)  # NaN: every step clamped
     return np.asarray(out), valid

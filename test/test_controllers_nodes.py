@@ -57,3 +57,82 @@ def test_monitor_follows_ros2_control_gains_of_a_controller_node(tmp_path):
         code = monitor.stop()
         controller.close()
     assert code == 0 and "Traceback" not in monitor.log(), monitor.log()
+
+
+def test_monitor_observes_the_pid_integral_as_offline(tmp_path, monkeypatch):
+    """The simulator runs the PID arm with its pan integral clamped; the monitor fills the integral in
+    along the JointStates it receives (`controller_observer`).  After a simulator reset (the run from
+    x0, integral 0) every live window's L_λ equals ``lyap bag``'s on the same recorded states and the
+    exact closed loop's (the package's MuJoCo C twin stepping the integral), to 1e-9; the answer with
+    the integral held at 0 differs by 10^4 times that tolerance and more."""
+    import numpy as np
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, Header
+    from std_srvs.srv import Trigger
+
+    from lyap_monitor import bag, controller_observer, jacobians
+    from lyap_monitor.monitor_settings import MonitorSettings
+    from test_controller_observer import GAINS, JOINTS, POSTURE, _exact_windows, pid_system
+    spec = tmp_path / "pid.yaml"
+    spec.write_text(json.dumps({"joints": JOINTS, "posture": POSTURE, "gains": GAINS, "substeps": 2}))
+    window, hop, transient = 100, 25, 10
+    private_domain()
+    probe = Probe()
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    joint_states = probe.collect(JointState, "/joint_states", reliable)
+    spectra = probe.collect(Float64MultiArray, "/monitor/spectrum", reliable)
+    stamps = probe.collect(Header, "/monitor/window_stamp", reliable)
+    monitor = NodeProcess("monitor", params=dict(model=str(MODEL), controller=str(spec), backend="fd", window=window,
+                                                 hop=hop, transient=transient))
+    simulator = None
+    try:
+        monitor.wait_for_log("ready", STARTUP_TIMEOUT)
+        # half of real time (the stamps are simulation time): no message lost in this process's recorder
+        simulator = NodeProcess("simulator", params=dict(model=str(MODEL), controller=str(spec), backend="mujoco",
+                                                         rate_hz=125.0))
+        probe.wait_for(lambda: len(stamps) >= 2, STARTUP_TIMEOUT, "live windows")
+        assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
+        probe.wait_for(lambda: sum(h.frame_id == stamps[-1].frame_id for h in list(stamps)) >= 8
+                       and stamps[-1].frame_id != stamps[0].frame_id, 60.0, "8 live windows after the reset")
+        assert simulator.stop() == 0
+    finally:
+        probe.close()
+        if simulator is not None:
+            simulator.stop()
+        assert monitor.stop() == 0, monitor.log()
+    label = stamps[-1].frame_id
+    first_ns = int(label.split("first_stamp_ns=")[1])
+    live = {h.stamp.sec * 10**9 + h.stamp.nanosec: float(np.sum(s.data))
+            for h, s in zip(list(stamps), list(spectra)) if h.frame_id == label}
+    js_ns = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in joint_states]
+    reset_at = max(i for i in range(1, len(js_ns)) if js_ns[i] < js_ns[i - 1])
+    assert first_ns == js_ns[reset_at] == 0  # the monitor's run starts at the reset, integral 0
+    recs = [("/joint_states", bag.JOINT_STATE, ns, bag.joint_state_message(ns, m.name, list(m.position),
+                                                                           list(m.velocity), list(m.effort)))
+            for m, ns in zip(joint_states[reset_at:], js_ns[reset_at:])]
+    bag.write_bag(tmp_path / "run", recs)
+    system = pid_system(tmp_path)
+    settings = MonitorSettings(window=window, hop=hop, transient=transient, backend="fd")
+    offline = bag.analyze(tmp_path / "run", system, theta=system.params, settings=settings)
+    with monkeypatch.context() as m:  # the answer before the observer: the integral held at 0
+        m.setattr(controller_observer, "make", lambda system: None)
+        held = bag.analyze(tmp_path / "run", system, theta=system.params, settings=settings)
+    n = len(recs)
+    exact = dict(zip(range(transient + hop - 1, n, hop), _exact_windows(system, jacobians.c_trajectory(
+        system, system.params, n), system.params, n=n, transient=transient, hop=hop, window=window)[0]))
+    dt_ns = round(system.dt * 1e9)
+    compared, moved = 0, 0
+    for stamp, value, c0_value, gen in zip(offline.stamps_ns, offline.robustness, held.robustness,
+                                           offline.generations):
+        if gen != 0 or stamp not in live:  # a message the monitor lost restarts its run: windows moved
+            moved += stamp in live or gen != 0
+            continue
+        assert live[stamp] == pytest.approx(value, rel=1e-9) and value == pytest.approx(exact[stamp // dt_ns],
+                                                                                          rel=1e-9)
+        compared += 1
+    differs = [abs(c - v) for s, v, c in zip(offline.stamps_ns, offline.robustness, held.robustness) if s in live]
+    print(f"\nlive vs offline vs exact: {compared} windows agree to 1e-9 ({moved} moved); with the integral held "
+          f"at 0 the live windows differ by up to {max(differs):.3g} 1/s")
+    # (held at 0, the torque is wrong by the integral's value, and the plant's Jacobian depends on the torque)
+    assert compared >= 5 and max(differs) > 1e-5 * abs(offline.robustness[-1])
