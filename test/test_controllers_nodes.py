@@ -3,6 +3,9 @@
 * A node given a spec it cannot use ends with one clear ERROR line and status 2.
 * The monitor follows a ros2_control-style controller node: it reads that node's
   ``gains.<joint>.p/i/d`` parameters at start-up and adopts a later change.
+* The monitor observes the PID's integral along the simulator's JointStates: its L_λ is the
+  recording's offline one and the exact closed loop's.
+* ``~/optimize`` tunes the PID gains of the running simulator, never to a higher L_λ or task cost.
 """
 from __future__ import annotations
 
@@ -136,3 +139,63 @@ def test_monitor_observes_the_pid_integral_as_offline(tmp_path, monkeypatch):
           f"at 0 the live windows differ by up to {max(differs):.3g} 1/s")
     # (held at 0, the torque is wrong by the integral's value, and the plant's Jacobian depends on the torque)
     assert compared >= 5 and max(differs) > 1e-5 * abs(offline.robustness[-1])
+
+
+def test_optimize_tunes_the_pid_gains_of_the_running_simulator(tmp_path):
+    """``~/optimize`` with a PID spec: one call tunes Kp, Ki and Kd, the simulator runs the gains the answer
+    names, and the answer's L_λ and task cost before and after are those of an independent computation
+    (test/independent_fd.py: control_toolbox's PID in numpy, mj_step, centred FD) of the start's and of
+    the applied gains; neither is higher after."""
+    import numpy as np
+    from std_srvs.srv import Trigger
+
+    import independent_fd as ref
+    import mujoco
+    from test_controllers_pid import GAINS, JOINTS, POSTURE, SUBSTEPS, _pid_law
+    spec = tmp_path / "pid.yaml"
+    spec.write_text(json.dumps({"joints": JOINTS, "posture": POSTURE, "gains": GAINS, "substeps": SUBSTEPS}))
+    model_params = dict(model=str(MODEL), controller=str(spec))
+    horizon_s, iterations = 0.1, 3
+    private_domain()
+    probe = Probe()
+    procs = [NodeProcess("simulator", params=dict(**model_params, backend="mujoco")),
+             NodeProcess("optimizer", params=dict(**model_params, horizon_s=horizon_s, iterations=iterations))]
+    try:
+        for p in procs:
+            p.wait_for_log("ready", STARTUP_TIMEOUT)
+        before = probe.get_parameters("simulator", ["Kp", "Ki", "Kd"])
+        response = probe.call(Trigger, "/optimizer/optimize", Trigger.Request(), timeout=120.0)
+        report = json.loads(response.message)
+        print(f"\noptimize: {report['reason']}")
+        after = probe.get_parameters("simulator", ["Kp", "Ki", "Kd"])
+    finally:
+        probe.close()
+        codes = [p.stop() for p in procs]
+    assert codes == [0, 0], [p.log() for p in procs]
+    assert response.success and report["status"] == "applied", report
+    assert set(report["changes"]) == {"Kp", "Ki", "Kd"} and "changed Kp, Ki, Kd" in report["reason"]
+    for key in ("Kp", "Ki", "Kd"):
+        assert report["changes"][key]["before"] == list(before[key])
+        assert list(after[key]) == report["params"][key] == report["changes"][key]["after"]
+    model = mujoco.MjModel.from_xml_path(str(MODEL))
+    horizon = report["horizon_steps"]
+    assert horizon == round(horizon_s / (model.opt.timestep * SUBSTEPS))
+
+    def independent(gains: dict) -> tuple[float, float]:
+        """``(L_λ [1/s], mean squared posture error [rad²])`` of ``horizon`` periods from home."""
+        law = _pid_law(model, gains)
+        states = ref.augmented_rollout(model, model.key_qpos[0], law, np.zeros(3), SUBSTEPS, horizon + 1)
+        jacs = ref.augmented_jacobians(model, states[:horizon], law, SUBSTEPS)
+        robustness = np.mean([np.linalg.slogdet(j)[1] for j in jacs]) / (model.opt.timestep * SUBSTEPS)
+        return robustness, np.mean([np.sum((q - POSTURE) ** 2) for q, _, _, _ in states[1:horizon + 1]])
+
+    applied = {j: {**GAINS[j], **{k: report["params"][key][n] for k, key in zip("pid", ("Kp", "Ki", "Kd"))}}
+               for n, j in enumerate(JOINTS)}
+    for gains, side in ((GAINS, "before"), (applied, "after")):
+        robustness, cost = independent(gains)
+        print(f"{side}: L_lambda {report[side]['robustness']:.8g} (independent {robustness:.8g}) 1/s, "
+              f"cost {report[side]['cost']:.6g} (independent {cost:.6g}) rad^2")
+        assert report[side]["robustness"] == pytest.approx(robustness, rel=1e-6)
+        assert report[side]["cost"] == pytest.approx(cost, rel=1e-9)
+    assert report["after"]["robustness"] < report["before"]["robustness"]
+    assert report["after"]["cost"] < report["before"]["cost"]

@@ -42,7 +42,9 @@ user's own model, given exactly as to the simulator and the monitor
 (`lyap_monitor.nodes.robot_source.ModelSettings`: ``model``, ``controller``,
 ``robot_description``, ``robot_description_topic``); the simulator must then
 run the same model (its ``robot`` = the model's name), and the gains are the
-spec's ``Kp``/``Kd``, the simulator's parameters of those names.
+controller law's tunable parameters (``Kp``/``Kd`` of a PD, ``Kp``/``Ki``/``Kd``
+of a PID, a policy's ``action_scale``, a user law's own; docs/controllers.md),
+the simulator's parameters of those names.
 
 Start-up: the services come up at once; the warm-up runs in a background
 thread two iterations of exactly what a call with the current settings runs
