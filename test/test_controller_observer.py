@@ -181,3 +181,23 @@ def test_recording_gives_the_exact_closed_loop_l_lambda(law, request, tmp_path, 
     assert np.nanmax(np.abs(old.robustness - windows)) > 1e-3 * np.nanmax(np.abs(windows))
     if law == "pid":
         assert exact["n_dropped"] > 20  # the clamped periods (singular in the integral's direction)
+
+
+def test_subsampled_recording_observes_every_state(pid, tmp_path):
+    """With half of each block's Jacobians (the monitor behind its budget), the drawn states still carry
+    the integral stepped over all states: ``lyap bag``'s stratified L_λ equals the estimator's on the true
+    states with the same draws."""
+    system, true = pid
+    settings = MonitorSettings(window=WINDOW, hop=HOP, transient=TRANSIENT, backend="fd", sample_fraction=0.5)
+    bag.write_bag(tmp_path / "run", records(system, true))
+    result = bag.analyze(tmp_path / "run", system, theta=system.params, settings=settings)
+    jac_fn = jacobians.make_jacobian_fn(system, "fd")
+    m = samples.sample_size(HOP, 0.5)
+    est, expected = samples.EMPTY_WINDOW, []
+    for j, block in enumerate(blocks_of(system, true)):
+        exact = true[TRANSIENT + j * HOP:TRANSIENT + (j + 1) * HOP]
+        est, out, _ = samples.feed(est, block.generation, exact, jac_fn, system.params, method="qr", window=WINDOW,
+                                   dt=system.dt, sample=samples.subsample(block, m, settings.seed))
+        expected.append(out.sampled.value)
+    assert m < HOP and np.all(result.sampled_fraction < 1)
+    np.testing.assert_allclose(result.robustness, expected, rtol=1e-9)
