@@ -159,7 +159,7 @@ class Monitor(Node):
         self._jacobians = budget.TimedJacobians(jacobians.make_jacobian_fn(
             self.system, s.backend, centred=s.fd_differences == "centred", threads=s.max_threads))
         self._queue: queue.Queue = queue.Queue()
-        # Controller state (issue 26): stepped along every block's states before the Jacobians.
+        # Controller state: stepped along every block's states before the Jacobians.
         self._observer = controller_observer.make(self.system)
         self._costs = budget.UNKNOWN
         self._arrivals: collections.deque = collections.deque(maxlen=ARRIVALS)  # when blocks were queued
@@ -233,7 +233,7 @@ class Monitor(Node):
                                          n_calls=1, full=True, jacobian_s=self._jacobians.seconds,
                                          block_s=time.perf_counter() - start)
         self._model_residual(-1, states, np.zeros(len(states), dtype=np.int64), self.theta)
-        controller_observer.warm_up(self._observer, x0, (s.hop, s.transient), self.theta)  # issue 26
+        controller_observer.warm_up(self._observer, x0, (s.hop, s.transient), self.theta)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         try:
@@ -350,7 +350,7 @@ class Monitor(Node):
             except queue.Empty:
                 continue
             start = time.perf_counter()
-            observed, states = controller_observer.observe(self._observer, observed, block, theta)  # issue 26
+            observed, states = controller_observer.observe(self._observer, observed, block, theta)
             m = budget.states_to_compute(
                 self._costs, s.hop, queued=self._queue.qsize(), max_latency_s=self._budget_s(),
                 waited_s=start - received, interval_s=self._rate_bound_s(), max_fraction=s.sample_fraction,
