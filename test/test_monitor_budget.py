@@ -2,8 +2,8 @@
 the "monitor behind" WARN with a standard error, and its recovery once the hog ends.
 
 The monitor runs the 7-DoF test arm (d = 18, forward FD, about 0.7 ms of CPU per Jacobian here)
-from its model and controller spec; this process publishes the arm's states at 200 Hz, so the
-Jacobians need about a seventh of a core.  Six processes spinning on the machine's two cores, each
+from its model and controller spec; this process publishes the arm's states at 400 Hz, so the
+Jacobians need about a third of a core (at 200 Hz the hog left the monitor enough on a quiet machine).  Six processes spinning on the machine's two cores, each
 in a session of its own (the scheduler shares the CPU between sessions first, so spinners in this
 test's session would only slow this process) and at a higher priority where that is allowed (as a
 robot's own control stack would run), leave the monitor less than that for a few seconds.  The
@@ -32,7 +32,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 MODEL, SPEC = ROOT / "test" / "models" / "arm7_gripper.xml", ROOT / "bench" / "specs" / "arm7_pd.yaml"
-RATE_HZ, WINDOW, HOP, BUDGET_S = 200.0, 400, 50, 0.5  # a block every 0.25 s; the budget is two of them
+RATE_HZ, WINDOW, HOP, BUDGET_S = 400.0, 400, 50, 0.5  # a block every 0.125 s; the budget is four of them
 QUIET_S, HOG_S, AFTER_S, SPINNERS = 5.0, 8.0, 10.0, 6
 # a spinner raises its priority where it may: the robot's own stack first
 SPIN = "import os\ntry:\n    os.nice(-5)\nexcept OSError:\n    pass\nwhile True:\n    pass\n"
