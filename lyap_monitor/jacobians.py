@@ -147,6 +147,7 @@ class JacobianFn:
         self._mjx_batched = jax.jit(self._mjx_batch)
         self._ctrl_terms = jax.jit(self._controller_terms, compiler_options=lyapunov.SMALL_PROGRAM_OPTIONS)
         self._fd_models: dict[bytes, mujoco.MjModel] = {}
+        self._jax_params_cache: tuple = (None, None)
         # the MuJoCo C thread pool and scratch data, kept across calls (a thread start costs ms)
         robot = system.robot
         self._plant = (fd_rollout.PeriodFD(robot.layout, robot.nu, robot.substeps, threads=self.threads,
@@ -169,6 +170,14 @@ class JacobianFn:
         self.n_traces += 1
         return jax.vmap(lambda x: closed_loop_jacobian.controller_terms(self.system, x, params))(states)
 
+    def _jax_params(self, params) -> dict:
+        """`_as_jax_params` of ``params``, kept for the next call with the same values (a put costs
+        about 0.2 ms an array, several times the controller's derivative of a small batch)."""
+        key = tuple((k, np.asarray(v, np.float64).tobytes()) for k, v in params.items())
+        if key != self._jax_params_cache[0]:
+            self._jax_params_cache = (key, _as_jax_params(params))
+        return self._jax_params_cache[1]
+
     def _fd_model(self, params) -> mujoco.MjModel:
         robot = self.system.robot
         key = b"".join(np.asarray(params[k], np.float64).tobytes() for k in robot.hardware_keys)
@@ -188,7 +197,7 @@ class JacobianFn:
         """
         n, c = len(states), CONTROLLER_CHUNK
         padded = np.concatenate([states, np.repeat(states[-1:], -n % c, axis=0)])
-        jparams = _as_jax_params(params)
+        jparams = self._jax_params(params)
         parts = [self._ctrl_terms(jax.device_put(padded[i:i + c]), jparams) for i in range(0, n, c)]
         return tuple(np.concatenate([np.asarray(p[j]) for p in parts])[:n] for j in (0, 1, 3))
 

@@ -71,9 +71,14 @@ def test_arm_new_params_do_not_retrace(arm, arm_states, arm_mjx):
     assert arm_mjx.n_traces == n == 1
     assert not np.allclose(first.jacobians, other.jacobians)
     fd = jacobians.make_jacobian_fn(arm, "fd")
-    fd(arm_states[:2], arm.params)
-    fd(arm_states[:2], {**arm.params, "Kp": np.array([3.0, 4.0])})
+    nominal = fd(arm_states[:2], arm.params).jacobians
+    stiff = {**arm.params, "Kp": np.array([3.0, 4.0])}
+    changed = fd(arm_states[:2], stiff).jacobians
     assert fd.n_traces == 1
+    # the fd backend keeps the last parameters' JAX copies: a change of values is still a change
+    assert not np.allclose(changed, nominal)
+    np.testing.assert_array_equal(fd(arm_states[:2], arm.params).jacobians, nominal)
+    np.testing.assert_array_equal(changed, jacobians.make_jacobian_fn(arm, "fd")(arm_states[:2], stiff).jacobians)
 
 
 def test_vmap_and_map_batches_agree(arm, arm_states, arm_mjx):
