@@ -9,6 +9,7 @@ monitor keeps running, reports the fault by reason, and that the accounting iden
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time
 
@@ -42,21 +43,26 @@ def values(status) -> dict:
 class Rig:
     """The monitor process, a JointState publisher with a running stamp, and the collected topics."""
 
-    def __init__(self, robot: str, params: dict):
+    def __init__(self, robot: str, params: dict, node: str = "monitor"):
         self.system = systems.get(robot)
         self.layout = message_fields.layout_for(self.system)
-        self.proc = NodeProcess("monitor", params=params)
+        self.node = node
+        self.proc = NodeProcess("monitor", "-r", f"__node:={node}", params=params)
         self.probe = Probe()
         self.diagnostics = self.probe.collect(DiagnosticArray, "/diagnostics")
-        self.spectra = self.probe.collect(Float64MultiArray, "/monitor/spectrum")
+        self.spectra = self.probe.collect(Float64MultiArray, f"/{node}/spectrum")
         self.pub = self.probe.publisher(JointState, "/joint_states", 1000)
         self.odom = self.probe.publisher(Odometry, "/odom", 1000)
         self.k = 0  # next stamp, in steps
         self.dt_ns = int(round(self.system.dt * 1e9))
 
+    def reports(self) -> list:
+        """This monitor's diagnostics statuses so far, in order of arrival."""
+        return [s for m in list(self.diagnostics) for s in m.status
+                if s.name == f"lyap_monitor: {self.system.name}" and s.hardware_id == f"/{self.node}"]
+
     def status(self) -> DiagnosticStatus | None:
-        found = [s for m in list(self.diagnostics) for s in m.status
-                 if s.name == f"lyap_monitor: {self.system.name}"]
+        found = self.reports()
         return found[-1] if found else None
 
     def counters(self) -> dict:
@@ -90,32 +96,38 @@ class Rig:
             self.probe.wait_for(ok, timeout, what)
         except TimeoutError:
             pytest.fail(f"{what}: counters {self.counters() if self.status() else None}\n{self.proc.log()[-3000:]}")
-        time.sleep(1.2)  # one more 1 Hz diagnostics period
+        n = len(self.reports())
+        self.probe.wait_for(lambda: len(self.reports()) > n, 10.0, "the next diagnostics report")  # the settled counters
         return self.counters()
 
     def quiet(self, timeout: float, what: str) -> dict:
-        """Counters once the monitor has taken in all that will arrive: ``samples_received`` unchanged over
-        two 1 Hz diagnostics and the worker's queue empty (best effort may lose a message: a test counts
-        what the monitor says it received, never what it sent)."""
-        last, since = None, time.monotonic()
-
-        def ok():
-            nonlocal last, since
-            if self.status() is None:
-                return False
-            c = self.counters()
-            if c["samples_received"] != last:
-                last, since = c["samples_received"], time.monotonic()
-            return c["backlog_blocks"] == 0 and time.monotonic() - since > 2.2
-        try:
-            self.probe.wait_for(ok, timeout, what)
-        except TimeoutError:
-            pytest.fail(f"{what}: counters {self.counters() if self.status() else None}\n{self.proc.log()[-3000:]}")
-        return self.counters()
+        """`quiet` of this monitor alone."""
+        return quiet([self], timeout, what)[0]
 
     def close(self) -> int:
         self.probe.close()
         return self.proc.stop(signal.SIGINT)
+
+
+def quiet(rigs, timeout: float, what: str) -> list:
+    """Counters once each monitor has taken in all that will arrive: ``samples_received`` unchanged over
+    two 1 Hz diagnostics and the worker's queue empty (best effort may lose a message: a test counts
+    what the monitor says it received, never what it sent).  Several monitors wait together."""
+    last, since = [None] * len(rigs), [time.monotonic()] * len(rigs)
+
+    def ok(i, r):
+        if r.status() is None:
+            return False
+        c = r.counters()
+        if c["samples_received"] != last[i]:
+            last[i], since[i] = c["samples_received"], time.monotonic()
+        return c["backlog_blocks"] == 0 and time.monotonic() - since[i] > 2.2
+    try:
+        rigs[0].probe.wait_for(lambda: all([ok(i, r) for i, r in enumerate(rigs)]), timeout, what)
+    except TimeoutError:
+        pytest.fail(f"{what}: counters {[r.counters() if r.status() else None for r in rigs]}\n"
+                    + "\n".join(r.proc.log()[-3000:] for r in rigs))
+    return [r.counters() for r in rigs]
 
 
 def odometry(stamp_ns: int, x, layout) -> Odometry:
@@ -332,15 +344,56 @@ def test_backlog_beyond_max_backlog_drops_the_newest_block_and_restarts():
         assert r.close() == 0, r.proc.log()
 
 
+def test_queue_depth_is_what_a_stalled_monitor_keeps():
+    """``queue_depth`` is the depth of the JointState subscription: two monitors, ``queue_depth`` 1 and 1000, are
+    stopped (SIGSTOP) while 300 states arrive and then continued; the deep one takes in the 300 its DDS reader
+    kept, the shallow one only the last few (the rest overwritten in its one-message history), and both account
+    for what they took in.  (300 stay below the 512 messages a shared-memory port queues per reader.)"""
+    private_domain()
+    shallow = Rig("manipulator", dict(MONITOR, queue_depth=1), node="shallow")
+    deep = Rig("manipulator", dict(MONITOR, queue_depth=1000), node="deep")
+    rigs = (shallow, deep)
+    try:
+        for r in rigs:
+            r.proc.wait_for_log("ready", STARTUP_TIMEOUT)
+        shallow.probe.wait_for(lambda: shallow.pub.get_subscription_count() >= 2, 20.0, "both subscriptions")
+        states = jacobians.c_trajectory(MANIPULATOR, MANIPULATOR.params, 400)
+        # paced states until both monitors count some (the first after matching may be lost), then settled
+        deadline = time.monotonic() + 30.0
+        while not all(r.status() and r.counters()["samples_received"] > 0 for r in rigs):
+            assert time.monotonic() < deadline, [r.status() for r in rigs]
+            shallow.send(cycle(states, 50), rate_hz=1000.0)
+        before = quiet(rigs, 30.0, "the warm-up states")
+        for r in rigs:
+            os.killpg(r.proc.proc.pid, signal.SIGSTOP)
+        try:
+            for k, x in enumerate(cycle(states, 300, start=100)):
+                shallow.pub.publish(shallow.joint_state(shallow.k + k, x))
+        finally:
+            for r in rigs:
+                os.killpg(r.proc.proc.pid, signal.SIGCONT)
+        after = quiet(rigs, 30.0, "the states queued while stopped")
+        got = {r.node: a["samples_received"] - b["samples_received"] for r, b, a in zip(rigs, before, after)}
+        print(f"\nstates taken in after the stop: {got}")
+        assert got["deep"] >= 290 and got["shallow"] <= 30, got
+        assert all(accounted(c) and blocks_accounted(c, MONITOR["hop"]) for c in after), after
+        assert all(r.proc.proc.poll() is None for r in rigs)
+    finally:
+        codes = [r.close() for r in rigs]
+        assert codes == [0, 0], [r.proc.log()[-2000:] for r in rigs]
+
+
 def test_wrong_names_beside_good_data_warn_with_both_joint_lists(rig):
     """Foreign joint names while matching states flow (no start-up ERROR then): the throttled WARN names
     the expected and received joints and the spec keys that map them."""
-    time.sleep(2.5)  # past the rejection warning's 2 s throttle, so the next rejection is logged
     x = rig.states[7]
-    rig.pub.publish(rig.joint_state(rig.k, x, names=["panda_q1", "panda_q2"]))
-    rig.send(cycle(rig.states, 50, start=300), rate_hz=1000.0)
     expected = "rejected input: names: expected joints ['q1', 'q2'], received ['panda_q1', 'panda_q2']"
-    rig.probe.wait_for(lambda: expected in rig.proc.log(), 20.0, "the names warning")
+    deadline = time.monotonic() + 20.0
+    # the warning is throttled (one a 2 s) and best effort may lose a message: again until it is logged
+    while expected not in rig.proc.log():
+        assert time.monotonic() < deadline, f"no names warning\n{rig.proc.log()[-3000:]}"
+        rig.pub.publish(rig.joint_state(rig.k, x, names=["panda_q1", "panda_q2"]))
+        rig.send(cycle(rig.states, 50, start=300), rate_hz=1000.0)  # matching states: 50 ms
     line = next(line for line in rig.proc.log().splitlines() if expected in line)
     assert "joint_prefix" in line and "joint_map" in line, line
 
@@ -382,6 +435,8 @@ def test_floating_base_without_matching_odometry_never_fills_the_window():
     (dict(backend="fd", fd_differences="sideways"), "fd_differences 'sideways' is not one of"),
     (dict(backend="jax"), "backend 'jax' is not one of"),
     (dict(backend="fd", max_threads=0), "Parameter max_threads out of range. Min: 1, Max: 64"),
+    (dict(backend="fd", queue_depth=0), "Parameter queue_depth out of range. Min: 1, Max: 100000"),
+    (dict(backend="fd", max_backlog=0), "Parameter max_backlog out of range. Min: 1, Max: 100000"),
 ])
 def test_monitor_refuses_invalid_settings_at_start_up(params, fragment):
     """An invalid read-only setting ends the monitor with one error line and status 2."""

@@ -522,3 +522,49 @@ def test_optimize_on_the_default_launch_makes_the_arm_more_robust_at_no_task_cos
         assert ev.robustness == pytest.approx(report[side]["robustness"], rel=1e-9), side
         assert ev.cost == pytest.approx(report[side]["cost"], rel=1e-9), side
 
+
+
+def test_realtime_paces_the_simulator_and_false_steps_as_fast_as_it_can():
+    """``realtime`` (settable at run time): paced at ``rate_hz`` = 5 the simulator's step counter grows by at most
+    5 per second of its own diagnostics stamps; with ``realtime: false`` it outgrows that pace by far (any
+    machine steps the arm more than 50 times a second); paced again, it keeps the pace again (no catch-up burst).
+    One simulator, compared with its own clock: no twin, no rate a loaded machine must reach."""
+    rate = 5.0
+    private_domain()
+    sim = NodeProcess("simulator", "-r", "__node:=pacer", params=dict(backend="mujoco", rate_hz=rate))
+    probe = Probe()
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
+
+    def reports() -> list:
+        """(publication stamp [s], steps) of each diagnostics report of the pacer, in order."""
+        return [(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, int(values_of(s)["steps"]))
+                for m in list(diagnostics) for s in m.status if s.hardware_id == "/pacer"]
+
+    def steps_per_second(after: int):
+        """Steps per second between the first report after index ``after`` and the latest one, once ≥ 2 s apart."""
+        found = reports()[after:]
+        if len(found) < 2 or found[-1][0] - found[0][0] < 2.0:
+            return None
+        return (found[-1][1] - found[0][1]) / (found[-1][0] - found[0][0]), found[-1][0] - found[0][0]
+
+    def paced(what: str) -> None:
+        after = len(reports())
+        probe.wait_for(lambda: steps_per_second(after) is not None, 30.0, what)
+        measured, span = steps_per_second(after)
+        print(f"\n{what}: {measured:.2f} steps/s over {span:.1f} s")
+        assert measured * span <= rate * span + 2, (what, reports()[after:])  # ±1 step at each end
+
+    try:
+        sim.wait_for_log("ready", STARTUP_TIMEOUT)
+        paced("paced at 5 Hz")
+        assert probe.set_parameters("pacer", {"realtime": False})[0].successful
+        after = len(reports())
+        probe.wait_for(lambda: (r := steps_per_second(after)) is not None and r[0] > 10 * rate, 60.0,
+                       "the unpaced simulator past ten times its pace")
+        print(f"unpaced: {steps_per_second(after)[0]:.0f} steps/s")
+        assert probe.set_parameters("pacer", {"realtime": True})[0].successful
+        probe.wait_for(lambda: len(reports()) > after + 3, 10.0, "a report after the switch")  # (applied by then)
+        paced("paced again")
+    finally:
+        probe.close()
+        assert sim.stop() == 0, sim.log()
