@@ -60,7 +60,10 @@ class NodeProcess:
     """A node executable (``simulator``, ``monitor``, ``optimizer``) as a process group."""
 
     def __init__(self, executable: str, *ros_args: str, params: dict | None = None,
-                 params_file: str | None = None):
+                 params_file: str | None = None, domain: int | None = None):
+        """``domain``: the ROS domain to join (default: this process's ``ROS_DOMAIN_ID``, i.e. the latest
+        `private_domain`); a test that adds a node beside a module fixture's nodes passes the fixture
+        probe's ``domain_id``, since another test may have claimed a newer domain meanwhile."""
         args = [str(BIN / executable), "--ros-args"]
         if params_file:
             args += ["--params-file", params_file]
@@ -70,8 +73,9 @@ class NodeProcess:
         self.name = executable
         self._log = tempfile.NamedTemporaryFile("w+", prefix=f"{executable}-", suffix=".log", delete=False)
         self.started = time.monotonic()
+        env = dict(os.environ, **({} if domain is None else {"ROS_DOMAIN_ID": str(domain)}))
         self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True, env=dict(os.environ))
+                                     start_new_session=True, env=env)
 
     def log(self) -> str:
         return pathlib.Path(self._log.name).read_text()
@@ -120,7 +124,8 @@ class Probe:
 
     def __init__(self, name: str = "probe"):
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+        self.domain_id = int(os.environ["ROS_DOMAIN_ID"])  # the probe's domain, whatever is claimed later
+        rclpy.init(context=self.context, domain_id=self.domain_id)
         self.node = Node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -174,7 +179,8 @@ class Probe:
             else:
                 self.node.destroy_client(entity)
 
-    def _unsubscribe_last(self) -> None:
+    def unsubscribe_last(self) -> None:
+        """Destroy the newest of the probe's subscriptions (`collect`'s box then stops growing)."""
         with self._entities:
             self.node.destroy_subscription(self._subscriptions.pop())
 
@@ -184,14 +190,14 @@ class Probe:
         try:
             self.wait_for(lambda: len(box) >= count, timeout, f"{count} messages on {topic}")
         finally:
-            self._unsubscribe_last()
+            self.unsubscribe_last()
         return list(box)
 
     def listen(self, msg_type, topic: str, seconds: float, qos=10) -> list:
         """Messages on ``topic`` during the next ``seconds`` (subscribes, then unsubscribes)."""
         box = self.collect(msg_type, topic, qos)
         time.sleep(seconds)
-        self._unsubscribe_last()
+        self.unsubscribe_last()
         return list(box)
 
     @staticmethod

@@ -192,7 +192,12 @@ def test_offline_spectrum_equals_the_live_monitor_window_by_window(tmp_path):
                        and sum(h.frame_id == stamps[-1].frame_id for h in list(stamps)) >= 8, 60.0,
                        "8 live windows after the reset")
         assert simulator.stop() == 0
-        time.sleep(0.5)
+
+        def ns(h):
+            return h.stamp.sec * 10**9 + h.stamp.nanosec
+        # (reliable) the recording holds every state up to the last window the probe has, and each window both parts
+        probe.wait_for(lambda: len(spectra) == len(stamps) and ns(joint_states[-1].header) >= ns(stamps[-1]), 10.0,
+                       "the recording complete up to the last live window")
     finally:
         probe.close()
         if simulator is not None:
@@ -385,6 +390,7 @@ def test_sample_fraction_and_max_cpu_are_reproducible_offline(tmp_path, run_stat
 def test_subsampled_live_estimates_equal_lyap_bag_bit_for_bit(tmp_path, run_states):
     """A monitor told to compute 30 % of each block (seed 11) and ``lyap bag --sample-fraction 0.3 --seed 11``
     on the same states publish the same L_λ and standard errors, bit for bit."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
@@ -400,12 +406,24 @@ def test_subsampled_live_estimates_equal_lyap_bag_bit_for_bit(tmp_path, run_stat
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     values = probe.collect(Float64, "/monitor/robustness", reliable)
     errors = probe.collect(Float64, "/monitor/robustness_stderr", reliable)
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
     pub = probe.publisher(JointState, "/joint_states", reliable)
     expected = (N - TRANSIENT - WINDOW) // HOP + 1
+
+    def counters() -> dict:
+        found = [s for m in list(diagnostics) for s in m.status if s.name == "lyap_monitor: manipulator"]
+        return {kv.key: kv.value for kv in found[-1].values} if found else {}
     try:
         monitor.wait_for_log("ready", 300.0)
         probe.wait_for(lambda: pub.get_subscription_count() >= 1, 20.0, "monitor subscription")
-        time.sleep(1.0)
+        # the monitor's reader matched too (over best effort a state sent before would be lost): an empty
+        # JointState, which only counts a rejection, until the monitor reports one
+        deadline = time.monotonic() + 30.0
+        while counters().get("rejected_empty", "0") == "0":
+            assert time.monotonic() < deadline, f"the monitor counted no message\n{monitor.log()[-2000:]}"
+            pub.publish(JointState())
+            probe.wait_for(lambda: counters(), 5.0, "monitor diagnostics")
+            time.sleep(0.2)
         for k, x in enumerate(run_states):
             pos, vel = message_fields.joint_fields(x, LAYOUT)
             msg = JointState(name=list(LAYOUT.joint_names), position=list(pos), velocity=list(vel))
@@ -413,7 +431,12 @@ def test_subsampled_live_estimates_equal_lyap_bag_bit_for_bit(tmp_path, run_stat
             pub.publish(msg)
             time.sleep(1 / 250)
         probe.wait_for(lambda: len(values) >= expected and len(errors) >= expected, 60.0, "live windows")
-        time.sleep(0.5)
+        # every state taken in, the worker's queue empty, and the windows it says it published all here
+
+        def done(c) -> bool:
+            return (int(c["samples_received"]) - int(c["rejected_empty"]) == N and c["backlog_blocks"] == "0"
+                    and int(c["windows_published"]) == len(values) == len(errors))
+        probe.wait_for(lambda: done(counters()), 10.0, "the monitor done with the run")
     finally:
         probe.close()
         assert monitor.stop() == 0, monitor.log()

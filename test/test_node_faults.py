@@ -41,8 +41,13 @@ SIM_STATUS = "simulator: manipulator"
 MON_STATUS = "lyap_monitor: manipulator"
 
 
+def reports(box, name: str) -> list:
+    """The statuses named ``name`` on /diagnostics so far, in order of arrival."""
+    return [s for m in list(box["diagnostics"]) for s in m.status if s.name == name]
+
+
 def last_status(box, name: str) -> DiagnosticStatus | None:
-    found = [s for m in list(box["diagnostics"]) for s in m.status if s.name == name]
+    found = reports(box, name)
     return found[-1] if found else None
 
 
@@ -125,7 +130,8 @@ def test_invalid_simulator_parameters_rejected_logged_and_counted(ros):
     names = THETA + ("rate_hz", "perturb_scale", "robot")
     before = probe.get_parameters("simulator", names)
     probe.wait_for(lambda: last_status(box, SIM_STATUS) is not None, 10.0, "simulator diagnostics")
-    time.sleep(1.2)  # one 1 Hz period: the snapshot is current
+    n = len(reports(box, SIM_STATUS))
+    probe.wait_for(lambda: len(reports(box, SIM_STATUS)) > n, 10.0, "a report after get_parameters")  # current
     base = int(values_of(last_status(box, SIM_STATUS))["rejected_parameter_updates"])
     logged = procs["simulator"].log().count("rejected parameter update")
     for values, fragment in INVALID:
@@ -184,7 +190,7 @@ def test_optimize_while_compiling_is_busy_and_applies_nothing(ros):
     # few seconds) and no persistent cache, so the call below comes long before the compile ends; the
     # optimizer is stopped during its compile, so that compile costs the suite only seconds
     opt = NodeProcess("optimizer", "-r", "__node:=compiling", params=dict(horizon_s=0.3, compile_cache_dir="",
-                                                                          backend="mjx"))
+                                                                          backend="mjx"), domain=probe.domain_id)
     try:
         opt.wait_for_log("services up", 60.0)
         before = probe.get_parameters("simulator", GAINS)
@@ -208,7 +214,7 @@ def test_optimize_while_compiling_is_busy_and_applies_nothing(ros):
 
 def test_optimizer_rejects_invalid_settings(ros):
     probe, _, _ = ros
-    opt = NodeProcess("optimizer", "-r", "__node:=settings", params=dict(warm_up_robot=""))
+    opt = NodeProcess("optimizer", "-r", "__node:=settings", params=dict(warm_up_robot=""), domain=probe.domain_id)
     try:
         opt.wait_for_log("ready", 60.0)
         names = ["robustness_weight", "iterations", "learning_rate", "horizon_s", "simulator_node",
@@ -238,7 +244,7 @@ def test_monitor_restart_while_simulator_runs(ros):
     probe, procs, box = ros
     probe.wait_for(lambda: len(box["spectrum"]) >= 2, 60.0, "spectra before the restart")
     assert procs["monitor"].stop(signal.SIGINT) == 0
-    procs["monitor"] = NodeProcess("monitor", params=MONITOR)
+    procs["monitor"] = NodeProcess("monitor", params=MONITOR, domain=probe.domain_id)
     n = len(box["spectrum"])
     waited = probe.wait_for(lambda: len(box["spectrum"]) >= n + 3, STARTUP_TIMEOUT, "spectra after the restart")
     print(f"\nmonitor restart: spectra again after {waited:.1f} s (incl. its compile)")
@@ -255,7 +261,7 @@ def test_simulator_crash_and_restart_while_monitor_runs(ros):
     probe.wait_for(lambda: last_status(box, MON_STATUS) is not None
                    and last_status(box, MON_STATUS).level == DiagnosticStatus.OK, 60.0, "monitor OK")
     base = values_of(last_status(box, MON_STATUS))
-    opt = NodeProcess("optimizer", params=dict(warm_up_robot="", timeout_s=1.0))
+    opt = NodeProcess("optimizer", params=dict(warm_up_robot="", timeout_s=1.0), domain=probe.domain_id)
     try:
         opt.wait_for_log("ready", 60.0)
         procs["simulator"].stop(signal.SIGKILL)
@@ -266,7 +272,7 @@ def test_simulator_crash_and_restart_while_monitor_runs(ros):
             assert "/simulator/get_parameters" in report["reason"] and "1 s" in report["reason"], report
         assert "after" not in report and "params" not in report
         assert opt.proc.poll() is None and procs["monitor"].proc.poll() is None
-        procs["simulator"] = NodeProcess("simulator")
+        procs["simulator"] = NodeProcess("simulator", domain=probe.domain_id)
         procs["simulator"].wait_for_log("ready", STARTUP_TIMEOUT)
         # the new simulator's stamps start again at 0: the monitor restarts its window and resumes
         probe.wait_for(lambda: int(values_of(last_status(box, MON_STATUS))["restart_stamp_backwards"])

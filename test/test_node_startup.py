@@ -25,8 +25,8 @@ def test_sigint_while_waiting_for_the_robot_description_exits_cleanly(executable
     private_domain()
     proc = NodeProcess(executable, params=dict(robot_description_topic="/robot_description",
                                                robot_description_wait_s=600.0))
+    # logged once its subscription and executor exist, right before the loop that checks for a stop
     proc.wait_for_log("waiting up to 600 s for the robot description on /robot_description", STARTUP_TIMEOUT)
-    time.sleep(0.5)
     start = time.monotonic()
     code = proc.stop(signal.SIGINT, timeout=15.0)
     log = proc.log()

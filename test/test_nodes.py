@@ -107,8 +107,13 @@ def wait_all_ready(procs: dict, timeout: float) -> dict:
     return ready
 
 
+def monitor_reports(box) -> list:
+    """The monitor's diagnostics statuses so far, in order of arrival."""
+    return [s for m in list(box["diagnostics"]) for s in m.status if s.name == "lyap_monitor: manipulator"]
+
+
 def monitor_status(box) -> DiagnosticStatus | None:
-    statuses = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "lyap_monitor: manipulator"]
+    statuses = monitor_reports(box)
     return statuses[-1] if statuses else None
 
 
@@ -118,6 +123,9 @@ def values_of(status: DiagnosticStatus) -> dict:
 
 def test_spectrum_robustness_and_diagnostics(ros):
     probe, _, box = ros
+    # the counters are the monitor's since its start: other tests of the module inject faults
+    probe.wait_for(lambda: monitor_status(box) is not None, 30.0, "monitor diagnostics")
+    start = values_of(monitor_status(box))
     waited = probe.wait_for(lambda: len(box["spectrum"]) >= 3 and len(box["robustness"]) >= 3, 60.0,
                             "spectrum")
     print(f"first spectra after {waited:.1f} s")
@@ -146,7 +154,8 @@ def test_spectrum_robustness_and_diagnostics(ros):
     probe.wait_for(lambda: simulator_statuses(), 10.0, "simulator diagnostics")
     # its "auto" on a CPU: what the monitor differentiates
     assert values_of(simulator_statuses()[-1])["backend"] == "mujoco"
-    assert int(vals["rejected_non_finite"]) == 0 and int(vals["dropped_jacobians"]) == 0
+    assert vals["rejected_non_finite"] == start["rejected_non_finite"], (start, vals)
+    assert vals["dropped_jacobians"] == start["dropped_jacobians"], (start, vals)
 
 
 def test_joint_states_are_consecutive_steps(ros):
@@ -158,6 +167,16 @@ def test_joint_states_are_consecutive_steps(ros):
     assert np.median(steps) == pytest.approx(1e-3, abs=1e-9)
     assert tuple(msgs[-1].name) == JOINTS
     assert len(msgs[-1].effort) == 2 and np.all(np.isfinite(msgs[-1].effort))
+
+
+def settled_counters(probe, box, keys) -> dict:
+    """The monitor's values once two consecutive reports agree on ``keys`` (nothing more of them on its way)."""
+    def same():
+        found = monitor_reports(box)
+        return len(found) >= 2 and all(values_of(found[-1])[k] == values_of(found[-2])[k] for k in keys)
+    n = len(monitor_reports(box))
+    probe.wait_for(lambda: len(monitor_reports(box)) >= n + 2 and same(), 20.0, f"settled {keys}")
+    return values_of(monitor_reports(box)[-1])
 
 
 def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
@@ -191,8 +210,7 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
         assert time.monotonic() < deadline, "no rejection counted"
         publish_all()
         time.sleep(0.2)
-    time.sleep(1.2)  # > one 1 Hz diagnostics period, so the snapshot is settled
-    base = values_of(monitor_status(box))
+    base = settled_counters(probe, box, [f"rejected_{r}" for r in bad])  # the warm-up's last ones counted
     for _ in range(3):
         publish_all()
         time.sleep(0.05)
@@ -281,7 +299,7 @@ def dump_and_reload(probe, tmp_path) -> None:
             path = tmp_path / f"{node}.yaml"
             path.write_text(yaml.safe_dump({f"/roundtrip/{node}": {"ros__parameters": dumps[node]}}))
             copies[node] = NodeProcess(executable, "-r", "__ns:=/roundtrip", "-r", f"__node:={node}",
-                                       params_file=str(path))
+                                       params_file=str(path), domain=probe.domain_id)
         for node, proc in copies.items():
             print(f"\n{node} copy ready after {proc.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
             assert all_parameters(probe, f"roundtrip/{node}") == dumps[node], node
@@ -380,20 +398,34 @@ def test_perturb_blow_up_and_reset(ros):
     probe, _, box = ros
     response = probe.call(Trigger, "/simulator/perturb", Trigger.Request())
     assert response.success and "velocity push" in response.message
+    states = probe.collect(JointState, "/joint_states", qos_profile_sensor_data)  # (unsubscribed below)
+    probe.wait_for(lambda: len(states) >= 10, 10.0, "joint states")
     # Explicit Euler with Kd/m·dt = 200/0.01·1e-3 = 20 per step diverges within a few hundred steps.
     results = probe.set_parameters("simulator", {"m": [0.01, 0.01], "Kd": [200.0, 200.0]})
     assert all(r.successful for r in results), [r.reason for r in results]
 
+    def simulator_reports():
+        return [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
+
     def simulator_error():
-        statuses = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
+        statuses = simulator_reports()
         return statuses and statuses[-1].level == DiagnosticStatus.ERROR
-    probe.wait_for(simulator_error, 10.0, "simulator ERROR diagnostics")
-    assert "non-finite" in [s for m in list(box["diagnostics"]) for s in m.status
-                            if s.name == "simulator: manipulator"][-1].message
-    time.sleep(0.5)
-    # (not the monitor's output: at load 7 it still published the windows of blocks queued before the stop)
-    stopped = probe.listen(JointState, "/joint_states", 1.0, qos_profile_sensor_data)
-    assert stopped == [], "no stepping while in error"
+    try:
+        probe.wait_for(simulator_error, 10.0, "simulator ERROR diagnostics")
+        message = simulator_reports()[-1].message
+        assert "non-finite" in message, message
+        last_t = float(message.split("after t=")[1].split(" s")[0])  # the last finite state, published
+        # no stepping while in error: the simulator's step count stands still over two more reports, and no
+        # JointState after its last finite state arrives meanwhile (not the monitor's output: at load 7 it
+        # still published the windows of blocks queued before the stop)
+        n = len(simulator_reports())
+        probe.wait_for(lambda: len(simulator_reports()) >= n + 2, 10.0, "two reports in error")
+        steps = [values_of(s)["steps"] for s in simulator_reports()[n - 1:]]
+        assert len(set(steps)) == 1, steps
+    finally:
+        probe.unsubscribe_last()
+    latest = max(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in states)
+    assert latest <= last_t + 1e-6, f"no stepping while in error: a JointState at {latest} s, error after {last_t} s"
     assert all(r.successful for r in probe.set_parameters("simulator", {"m": [0.5, 0.5], "Kd": [5.0, 5.0]}))
     assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
     msgs = probe.sample(JointState, "/joint_states", 20, 10.0, qos_profile_sensor_data)
@@ -459,8 +491,11 @@ def test_two_robots_in_two_namespaces_do_not_cross_talk():
         # a gain change in /arm2 reaches /arm2's monitor only
         assert probe.set_parameters("arm2/simulator", {"Kd": [8.0, 8.0]})[0].successful
         procs["arm2/monitor"].wait_for_log("following simulator parameters: Kd=[8.0, 8.0]", 10.0)
-        time.sleep(2.0)
+        # then one in /arm1: once /arm1's monitor follows it, the earlier /arm2 event has passed it by too
+        assert probe.set_parameters("arm1/simulator", {"Kd": [7.0, 7.0]})[0].successful
+        procs["arm1/monitor"].wait_for_log("following simulator parameters: Kd=[7.0, 7.0]", 10.0)
         assert "Kd=[8.0, 8.0]" not in procs["arm1/monitor"].log()
+        assert "Kd=[7.0, 7.0]" not in procs["arm2/monitor"].log()
         for ns in ("arm1", "arm2"):
             probe.wait_for(lambda: status(f"/{ns}/lyap_monitor: manipulator") is not None
                            and status(f"/{ns}/simulator: manipulator") is not None, 10.0, f"{ns} diagnostics")
