@@ -400,6 +400,7 @@ def test_perturb_blow_up_and_reset(ros):
     assert response.success and "velocity push" in response.message
     states = probe.collect(JointState, "/joint_states", qos_profile_sensor_data)  # (unsubscribed below)
     probe.wait_for(lambda: len(states) >= 10, 10.0, "joint states")
+    restore = probe.get_parameters("simulator", ["m", "Kd"])  # (another test may have tuned Kd)
     # Explicit Euler with Kd/m·dt = 200/0.01·1e-3 = 20 per step diverges within a few hundred steps.
     results = probe.set_parameters("simulator", {"m": [0.01, 0.01], "Kd": [200.0, 200.0]})
     assert all(r.successful for r in results), [r.reason for r in results]
@@ -426,7 +427,7 @@ def test_perturb_blow_up_and_reset(ros):
         probe.unsubscribe_last()
     latest = max(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in states)
     assert latest <= last_t + 1e-6, f"no stepping while in error: a JointState at {latest} s, error after {last_t} s"
-    assert all(r.successful for r in probe.set_parameters("simulator", {"m": [0.5, 0.5], "Kd": [5.0, 5.0]}))
+    assert all(r.successful for r in probe.set_parameters("simulator", {k: list(v) for k, v in restore.items()}))
     assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
     msgs = probe.sample(JointState, "/joint_states", 20, 10.0, qos_profile_sensor_data)
     assert min(m.header.stamp.sec for m in msgs) == 0  # time restarts at 0
