@@ -331,7 +331,7 @@ class Monitor(Node):
         now = time.perf_counter()
         arrivals = self._arrivals
         arrivals.append(now)
-        if len(arrivals) >= 2:  # over the last blocks: the executor hands them over in bunches
+        if len(arrivals) == ARRIVALS:  # over the last blocks: the executor hands them over in bunches
             self._interval_s = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
         self._queue.put((block, self.theta, now))
 
@@ -346,9 +346,9 @@ class Monitor(Node):
                 continue
             start = time.perf_counter()
             m = budget.states_to_compute(
-                self._costs, s.hop, queued=self._queue.qsize(),
-                max_latency_s=self._budget_s(),
-                max_fraction=s.sample_fraction)
+                self._costs, s.hop, queued=self._queue.qsize(), max_latency_s=self._budget_s(),
+                waited_s=start - received, interval_s=self._interval_s, max_fraction=s.sample_fraction,
+                any_batch=self._jacobians.any_batch)
             self._jacobians.seconds, self._jacobians.calls = 0.0, 0
             est, result, non_finite = samples.feed(
                 est, block.generation, block.states, self._jacobians, theta, method=s.method, window=s.window,
