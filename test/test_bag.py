@@ -266,14 +266,17 @@ def test_recorder_node_writes_a_bag_that_lyap_bag_reads(tmp_path, storage, relia
         assert [i.qos_profile.reliability for i in subscribers()] == [
             ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT], subscribers()
         latest = []
-        probe.subscribe(JointState, "/joint_states", lambda m: latest.append(m.header.stamp.sec), qos_profile_sensor_data)
+        probe.subscribe(JointState, "/joint_states", lambda m: latest.append(
+            m.header.stamp.sec + m.header.stamp.nanosec * 1e-9), qos_profile_sensor_data)
         simulator = NodeProcess("simulator", params=dict(robot="manipulator", backend="mujoco"))
         simulator.wait_for_log("ready", 120.0)
         # the recorder's own match with the simulator may come later than the probe's (discovery under
         # load): from its first message on, ≥ 1000 steps however slowly a loaded machine runs the simulator
         recorder.wait_for_log("first message on /joint_states", 60.0)
-        first = latest[-1] if latest else 0
-        probe.wait_for(lambda: latest and latest[-1] >= first + 2, 120.0, "2 s of simulation time recorded")
+        # (3 s of 1 ms steps: ≥ 1000 of them reach a best-effort recorder that loses up to 2 in 3; seen: 895 after
+        # what the whole seconds of the stamps made 1.1 s)
+        first = latest[-1] if latest else 0.0
+        probe.wait_for(lambda: latest and latest[-1] >= first + 3.0, 120.0, "3 s of simulation time recorded")
         assert simulator.stop() == 0
     finally:
         probe.close()

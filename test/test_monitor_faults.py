@@ -97,7 +97,7 @@ class Rig:
         except TimeoutError:
             pytest.fail(f"{what}: counters {self.counters() if self.status() else None}\n{self.proc.log()[-3000:]}")
         n = len(self.reports())
-        self.probe.wait_for(lambda: len(self.reports()) > n, 10.0, "the next diagnostics report")  # the settled counters
+        self.probe.wait_for(lambda: len(self.reports()) > n, 10.0, "the next diagnostics report")  # settled counters
         return self.counters()
 
     def quiet(self, timeout: float, what: str) -> dict:
