@@ -443,8 +443,10 @@ def test_floating_base_over_dds(robot, dim, base):
     """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor (both contact robots)."""
     private_domain()
     procs = [NodeProcess("simulator", params=dict(robot=robot, backend="mujoco")),
+             # (a contact robot's Jacobians can cost more than its period on a loaded machine; the latency budget
+             # would then subsample and publish no spectrum: this test is about the floating base, so it may lag)
              NodeProcess("monitor", params=dict(robot=robot, backend="fd", fd_differences="forward", max_threads=2,
-                                                window=200, hop=50, transient=50))]
+                                                window=200, hop=50, transient=50, max_latency_s=600.0))]
     probe = Probe()
     spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
