@@ -395,11 +395,19 @@ def test_optimizer_without_simulator_fails_cleanly(ros):
 
 def test_perturb_blow_up_and_reset(ros):
     """A push is accepted; a diverging state stops the simulator with ERROR until ~/reset."""
-    probe, _, box = ros
+    probe, procs, box = ros
     response = probe.call(Trigger, "/simulator/perturb", Trigger.Request())
     assert response.success and "velocity push" in response.message
     states = probe.collect(JointState, "/joint_states", qos_profile_sensor_data)  # (unsubscribed below)
     probe.wait_for(lambda: len(states) >= 10, 10.0, "joint states")
+
+    def monitor_took_in() -> int:
+        vals = values_of(monitor_status(box)) if monitor_status(box) is not None else {}
+        return int(vals.get("accepted", 0)) + int(vals.get("skipped_transient", 0))
+    # the monitor has states of this run (alone, this test can come before its DDS match): the reset's are then
+    # stamped backwards
+    probe.wait_for(lambda: monitor_took_in() > 0, 30.0, "states taken in by the monitor")
+    restarts = int(values_of(monitor_status(box))["restart_stamp_backwards"])
     restore = probe.get_parameters("simulator", ["m", "Kd"])  # (another test may have tuned Kd)
     # Explicit Euler with Kd/m·dt = 200/0.01·1e-3 = 20 per step diverges within a few hundred steps.
     results = probe.set_parameters("simulator", {"m": [0.01, 0.01], "Kd": [200.0, 200.0]})
@@ -433,9 +441,12 @@ def test_perturb_blow_up_and_reset(ros):
     assert min(m.header.stamp.sec for m in msgs) == 0  # time restarts at 0
     probe.wait_for(lambda: not simulator_error(), 5.0, "simulator OK after reset")
     # the monitor restarts its window on the backwards stamp and recovers
-    probe.wait_for(lambda: int(values_of(monitor_status(box))["restart_stamp_backwards"]) >= 1, 10.0,
-                   "monitor restart")
-    probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
+    try:
+        probe.wait_for(lambda: int(values_of(monitor_status(box))["restart_stamp_backwards"]) > restarts, 10.0,
+                       "monitor restart")
+        probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
+    except TimeoutError as exc:
+        pytest.fail(f"{exc}: {values_of(monitor_status(box))}\n{procs['monitor'].log()[-3000:]}")
 
 
 @pytest.mark.parametrize("robot, dim, base", [("quadruped", 28, "base"), ("spider", 44, "torso")])
