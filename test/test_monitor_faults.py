@@ -214,10 +214,13 @@ def test_matching_stream_recovers_and_publishes(rig):
 
 
 def warmed(rig) -> dict:
-    """A fresh run of 100 states past its transient, so that a test starts on a running window in any order."""
+    """A fresh run of 150 states past its transient, so that a test starts on a running window in any order,
+    with at least one block queued since the monitor started (its first restart before any block is logged
+    as a start-up one, not as "window restarted: <reason>")."""
     rig.k += 1000
-    rig.send(cycle(rig.states, 100, start=900), rate_hz=1000.0)
-    return rig.quiet(20.0, "the warm-up states")
+    rig.send(cycle(rig.states, 150, start=850), rate_hz=1000.0)
+    rig.quiet(20.0, "the warm-up states")
+    return rig.settled(lambda c: c["windows_computed"] >= 1, 20.0, "a block since the monitor started")
 
 
 def test_invalid_messages_are_rejected_by_reason_and_never_enter_the_window(rig):
