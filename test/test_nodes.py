@@ -107,8 +107,13 @@ def wait_all_ready(procs: dict, timeout: float) -> dict:
     return ready
 
 
+def monitor_reports(box) -> list:
+    """The monitor's diagnostics statuses so far, in order of arrival."""
+    return [s for m in list(box["diagnostics"]) for s in m.status if s.name == "lyap_monitor: manipulator"]
+
+
 def monitor_status(box) -> DiagnosticStatus | None:
-    statuses = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "lyap_monitor: manipulator"]
+    statuses = monitor_reports(box)
     return statuses[-1] if statuses else None
 
 
@@ -118,6 +123,9 @@ def values_of(status: DiagnosticStatus) -> dict:
 
 def test_spectrum_robustness_and_diagnostics(ros):
     probe, _, box = ros
+    # the counters are the monitor's since its start: other tests of the module inject faults
+    probe.wait_for(lambda: monitor_status(box) is not None, 30.0, "monitor diagnostics")
+    start = values_of(monitor_status(box))
     waited = probe.wait_for(lambda: len(box["spectrum"]) >= 3 and len(box["robustness"]) >= 3, 60.0,
                             "spectrum")
     print(f"first spectra after {waited:.1f} s")
@@ -146,7 +154,8 @@ def test_spectrum_robustness_and_diagnostics(ros):
     probe.wait_for(lambda: simulator_statuses(), 10.0, "simulator diagnostics")
     # its "auto" on a CPU: what the monitor differentiates
     assert values_of(simulator_statuses()[-1])["backend"] == "mujoco"
-    assert int(vals["rejected_non_finite"]) == 0 and int(vals["dropped_jacobians"]) == 0
+    assert vals["rejected_non_finite"] == start["rejected_non_finite"], (start, vals)
+    assert vals["dropped_jacobians"] == start["dropped_jacobians"], (start, vals)
 
 
 def test_joint_states_are_consecutive_steps(ros):
@@ -158,6 +167,16 @@ def test_joint_states_are_consecutive_steps(ros):
     assert np.median(steps) == pytest.approx(1e-3, abs=1e-9)
     assert tuple(msgs[-1].name) == JOINTS
     assert len(msgs[-1].effort) == 2 and np.all(np.isfinite(msgs[-1].effort))
+
+
+def settled_counters(probe, box, keys) -> dict:
+    """The monitor's values once two consecutive reports agree on ``keys`` (nothing more of them on its way)."""
+    def same():
+        found = monitor_reports(box)
+        return len(found) >= 2 and all(values_of(found[-1])[k] == values_of(found[-2])[k] for k in keys)
+    n = len(monitor_reports(box))
+    probe.wait_for(lambda: len(monitor_reports(box)) >= n + 2 and same(), 20.0, f"settled {keys}")
+    return values_of(monitor_reports(box)[-1])
 
 
 def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
@@ -191,8 +210,7 @@ def test_monitor_rejects_invalid_joint_states_with_reasons(ros):
         assert time.monotonic() < deadline, "no rejection counted"
         publish_all()
         time.sleep(0.2)
-    time.sleep(1.2)  # > one 1 Hz diagnostics period, so the snapshot is settled
-    base = values_of(monitor_status(box))
+    base = settled_counters(probe, box, [f"rejected_{r}" for r in bad])  # the warm-up's last ones counted
     for _ in range(3):
         publish_all()
         time.sleep(0.05)
@@ -281,7 +299,7 @@ def dump_and_reload(probe, tmp_path) -> None:
             path = tmp_path / f"{node}.yaml"
             path.write_text(yaml.safe_dump({f"/roundtrip/{node}": {"ros__parameters": dumps[node]}}))
             copies[node] = NodeProcess(executable, "-r", "__ns:=/roundtrip", "-r", f"__node:={node}",
-                                       params_file=str(path))
+                                       params_file=str(path), domain=probe.domain_id)
         for node, proc in copies.items():
             print(f"\n{node} copy ready after {proc.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
             assert all_parameters(probe, f"roundtrip/{node}") == dumps[node], node
@@ -377,32 +395,58 @@ def test_optimizer_without_simulator_fails_cleanly(ros):
 
 def test_perturb_blow_up_and_reset(ros):
     """A push is accepted; a diverging state stops the simulator with ERROR until ~/reset."""
-    probe, _, box = ros
+    probe, procs, box = ros
     response = probe.call(Trigger, "/simulator/perturb", Trigger.Request())
     assert response.success and "velocity push" in response.message
+    states = probe.collect(JointState, "/joint_states", qos_profile_sensor_data)  # (unsubscribed below)
+    probe.wait_for(lambda: len(states) >= 10, 10.0, "joint states")
+
+    def monitor_took_in() -> int:
+        vals = values_of(monitor_status(box)) if monitor_status(box) is not None else {}
+        return int(vals.get("accepted", 0)) + int(vals.get("skipped_transient", 0))
+    # the monitor has states of this run (alone, this test can come before its DDS match): the reset's are then
+    # stamped backwards
+    probe.wait_for(lambda: monitor_took_in() > 0, 30.0, "states taken in by the monitor")
+    restarts = int(values_of(monitor_status(box))["restart_stamp_backwards"])
+    restore = probe.get_parameters("simulator", ["m", "Kd"])  # (another test may have tuned Kd)
     # Explicit Euler with Kd/m·dt = 200/0.01·1e-3 = 20 per step diverges within a few hundred steps.
     results = probe.set_parameters("simulator", {"m": [0.01, 0.01], "Kd": [200.0, 200.0]})
     assert all(r.successful for r in results), [r.reason for r in results]
 
+    def simulator_reports():
+        return [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
+
     def simulator_error():
-        statuses = [s for m in list(box["diagnostics"]) for s in m.status if s.name == "simulator: manipulator"]
+        statuses = simulator_reports()
         return statuses and statuses[-1].level == DiagnosticStatus.ERROR
-    probe.wait_for(simulator_error, 10.0, "simulator ERROR diagnostics")
-    assert "non-finite" in [s for m in list(box["diagnostics"]) for s in m.status
-                            if s.name == "simulator: manipulator"][-1].message
-    time.sleep(0.5)
-    # (not the monitor's output: at load 7 it still published the windows of blocks queued before the stop)
-    stopped = probe.listen(JointState, "/joint_states", 1.0, qos_profile_sensor_data)
-    assert stopped == [], "no stepping while in error"
-    assert all(r.successful for r in probe.set_parameters("simulator", {"m": [0.5, 0.5], "Kd": [5.0, 5.0]}))
+    try:
+        probe.wait_for(simulator_error, 10.0, "simulator ERROR diagnostics")
+        message = simulator_reports()[-1].message
+        assert "non-finite" in message, message
+        last_t = float(message.split("after t=")[1].split(" s")[0])  # the last finite state, published
+        # no stepping while in error: the simulator's step count stands still over two more reports, and no
+        # JointState after its last finite state arrives meanwhile (not the monitor's output: at load 7 it
+        # still published the windows of blocks queued before the stop)
+        n = len(simulator_reports())
+        probe.wait_for(lambda: len(simulator_reports()) >= n + 2, 10.0, "two reports in error")
+        steps = [values_of(s)["steps"] for s in simulator_reports()[n - 1:]]
+        assert len(set(steps)) == 1, steps
+    finally:
+        probe.unsubscribe_last()
+    latest = max(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in states)
+    assert latest <= last_t + 1e-6, f"no stepping while in error: a JointState at {latest} s, error after {last_t} s"
+    assert all(r.successful for r in probe.set_parameters("simulator", {k: list(v) for k, v in restore.items()}))
     assert probe.call(Trigger, "/simulator/reset", Trigger.Request()).success
     msgs = probe.sample(JointState, "/joint_states", 20, 10.0, qos_profile_sensor_data)
     assert min(m.header.stamp.sec for m in msgs) == 0  # time restarts at 0
     probe.wait_for(lambda: not simulator_error(), 5.0, "simulator OK after reset")
     # the monitor restarts its window on the backwards stamp and recovers
-    probe.wait_for(lambda: int(values_of(monitor_status(box))["restart_stamp_backwards"]) >= 1, 10.0,
-                   "monitor restart")
-    probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
+    try:
+        probe.wait_for(lambda: int(values_of(monitor_status(box))["restart_stamp_backwards"]) > restarts, 10.0,
+                       "monitor restart")
+        probe.wait_for(lambda: monitor_status(box).level == DiagnosticStatus.OK, 20.0, "monitor OK after reset")
+    except TimeoutError as exc:
+        pytest.fail(f"{exc}: {values_of(monitor_status(box))}\n{procs['monitor'].log()[-3000:]}")
 
 
 @pytest.mark.parametrize("robot, dim, base", [("quadruped", 28, "base"), ("spider", 44, "torso")])
@@ -410,8 +454,10 @@ def test_floating_base_over_dds(robot, dim, base):
     """Floating base: /odom joined to /joint_states by stamp, MuJoCo C simulator, FD monitor (both contact robots)."""
     private_domain()
     procs = [NodeProcess("simulator", params=dict(robot=robot, backend="mujoco")),
+             # (a contact robot's Jacobians can cost more than its period on a loaded machine; the latency budget
+             # would then subsample and publish no spectrum: this test is about the floating base, so it may lag)
              NodeProcess("monitor", params=dict(robot=robot, backend="fd", fd_differences="forward", max_threads=2,
-                                                window=200, hop=50, transient=50))]
+                                                window=200, hop=50, transient=50, max_latency_s=600.0))]
     probe = Probe()
     spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
@@ -459,8 +505,11 @@ def test_two_robots_in_two_namespaces_do_not_cross_talk():
         # a gain change in /arm2 reaches /arm2's monitor only
         assert probe.set_parameters("arm2/simulator", {"Kd": [8.0, 8.0]})[0].successful
         procs["arm2/monitor"].wait_for_log("following simulator parameters: Kd=[8.0, 8.0]", 10.0)
-        time.sleep(2.0)
+        # then one in /arm1: once /arm1's monitor follows it, the earlier /arm2 event has passed it by too
+        assert probe.set_parameters("arm1/simulator", {"Kd": [7.0, 7.0]})[0].successful
+        procs["arm1/monitor"].wait_for_log("following simulator parameters: Kd=[7.0, 7.0]", 10.0)
         assert "Kd=[8.0, 8.0]" not in procs["arm1/monitor"].log()
+        assert "Kd=[7.0, 7.0]" not in procs["arm2/monitor"].log()
         for ns in ("arm1", "arm2"):
             probe.wait_for(lambda: status(f"/{ns}/lyap_monitor: manipulator") is not None
                            and status(f"/{ns}/simulator: manipulator") is not None, 10.0, f"{ns} diagnostics")
@@ -522,3 +571,49 @@ def test_optimize_on_the_default_launch_makes_the_arm_more_robust_at_no_task_cos
         assert ev.robustness == pytest.approx(report[side]["robustness"], rel=1e-9), side
         assert ev.cost == pytest.approx(report[side]["cost"], rel=1e-9), side
 
+
+
+def test_realtime_paces_the_simulator_and_false_steps_as_fast_as_it_can():
+    """``realtime`` (settable at run time): paced at ``rate_hz`` = 5 the simulator's step counter grows by at most
+    5 per second of its own diagnostics stamps; with ``realtime: false`` it outgrows that pace by far (any
+    machine steps the arm more than 50 times a second); paced again, it keeps the pace again (no catch-up burst).
+    One simulator, compared with its own clock: no twin, no rate a loaded machine must reach."""
+    rate = 5.0
+    private_domain()
+    sim = NodeProcess("simulator", "-r", "__node:=pacer", params=dict(backend="mujoco", rate_hz=rate))
+    probe = Probe()
+    diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
+
+    def reports() -> list:
+        """(publication stamp [s], steps) of each diagnostics report of the pacer, in order."""
+        return [(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, int(values_of(s)["steps"]))
+                for m in list(diagnostics) for s in m.status if s.hardware_id == "/pacer"]
+
+    def steps_per_second(after: int):
+        """Steps per second between the first report after index ``after`` and the latest one, once ≥ 2 s apart."""
+        found = reports()[after:]
+        if len(found) < 2 or found[-1][0] - found[0][0] < 2.0:
+            return None
+        return (found[-1][1] - found[0][1]) / (found[-1][0] - found[0][0]), found[-1][0] - found[0][0]
+
+    def paced(what: str) -> None:
+        after = len(reports())
+        probe.wait_for(lambda: steps_per_second(after) is not None, 30.0, what)
+        measured, span = steps_per_second(after)
+        print(f"\n{what}: {measured:.2f} steps/s over {span:.1f} s")
+        assert measured * span <= rate * span + 2, (what, reports()[after:])  # ±1 step at each end
+
+    try:
+        sim.wait_for_log("ready", STARTUP_TIMEOUT)
+        paced("paced at 5 Hz")
+        assert probe.set_parameters("pacer", {"realtime": False})[0].successful
+        after = len(reports())
+        probe.wait_for(lambda: (r := steps_per_second(after)) is not None and r[0] > 10 * rate, 60.0,
+                       "the unpaced simulator past ten times its pace")
+        print(f"unpaced: {steps_per_second(after)[0]:.0f} steps/s")
+        assert probe.set_parameters("pacer", {"realtime": True})[0].successful
+        probe.wait_for(lambda: len(reports()) > after + 3, 10.0, "a report after the switch")  # (applied by then)
+        paced("paced again")
+    finally:
+        probe.close()
+        assert sim.stop() == 0, sim.log()
