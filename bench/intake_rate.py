@@ -30,9 +30,9 @@ import time
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians
-from lyap_monitor.nodes import domain
+from lyap_monitor.nodes import demo, domain
 from monitor_rate import (MODEL_WINDOW_HOP, WINDOW_HOP, Listener, Publisher, build_messages, robot_under_test,
-                          stop_group)
+                          wait_ready)
 
 # Runs the monitor and writes {thread name: native id} to argv[1] every 0.5 s.
 WRAPPER = """
@@ -116,11 +116,7 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
     publisher, listener = Publisher(), Listener(system.name)
     rows = []
     try:
-        t0 = time.perf_counter()
-        while "ready" not in pathlib.Path(log.name).read_text():
-            if proc.poll() is not None or time.perf_counter() - t0 > 600:
-                raise RuntimeError(pathlib.Path(log.name).read_text()[-3000:])
-            time.sleep(0.2)
+        wait_ready(proc, log.name)
         n = int(max(args.rates) * (args.seconds + 6.0))
         messages = build_messages(system, jacobians.c_trajectory(system, system.params, n))
         time.sleep(2.0)  # discovery
@@ -134,7 +130,7 @@ def run(entry: str, is_model: bool, args) -> list[dict]:
     finally:
         listener.close()
         publisher.close()
-        stop_group(proc)
+        demo.stop(proc)
     return rows
 
 

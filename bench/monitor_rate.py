@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import signal
 import subprocess
 import sys
 import tempfile
@@ -53,7 +52,7 @@ import numpy as np
 
 import lyap_monitor  # noqa: F401  (float64, XLA flag)
 from lyap_monitor import jacobians, message_fields, systems
-from lyap_monitor.nodes import domain
+from lyap_monitor.nodes import demo, domain
 
 RATES = {"manipulator": (1000, 2000, 4000, 5000, 6000, 8000), "quadruped": (100, 200, 400, 500, 700, 1000),
          "spider": (100, 200, 500, 700, 1000)}
@@ -255,12 +254,7 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
     rows = []
     publisher, bench = Publisher(), Listener(robot)
     try:
-        t0 = time.perf_counter()
-        while "ready" not in pathlib.Path(log.name).read_text():
-            if proc.poll() is not None or time.perf_counter() - t0 > 600:
-                raise RuntimeError(pathlib.Path(log.name).read_text()[-3000:])
-            time.sleep(0.2)
-        startup = time.perf_counter() - t0
+        startup = wait_ready(proc, log.name)
         n = int(max(rates) * seconds)
         n -= n % hop
         xs = jacobians.c_trajectory(system, system.params, n)
@@ -306,18 +300,18 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
     finally:
         bench.close()
         publisher.close()
-        stop_group(proc)
+        demo.stop(proc)
     return rows
 
 
-def stop_group(proc: subprocess.Popen, timeout: float = 15.0) -> None:
-    """SIGINT to ``proc``'s process group (started with ``start_new_session``), SIGKILL after ``timeout`` s."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+def wait_ready(proc: subprocess.Popen, log_path: str, timeout: float = 600.0) -> float:
+    """Seconds until the monitor ``proc`` logs "ready" in ``log_path``; its log's tail if it exits or times out."""
+    t0 = time.perf_counter()
+    while "ready" not in pathlib.Path(log_path).read_text():
+        if proc.poll() is not None or time.perf_counter() - t0 > timeout:
+            raise RuntimeError(pathlib.Path(log_path).read_text()[-3000:])
+        time.sleep(0.2)
+    return time.perf_counter() - t0
 
 
 def cpu_seconds(pid: int) -> float:
