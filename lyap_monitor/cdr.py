@@ -68,6 +68,18 @@ def _doubles(buf: bytes, offset: int, u32: struct.Struct, f8: np.dtype) -> tuple
     return np.frombuffer(buf, f8, count, offset), offset + 8 * count
 
 
+def _header(buf: bytes, codec) -> tuple[int, int, int]:
+    """``(sec, nanosec, offset after frame_id)`` of a message that starts with a ``std_msgs/Header``.
+
+    Raises:
+      struct.error: a payload too short for it.
+    """
+    u32, stamp, _, _ = codec
+    sec, nanosec = stamp.unpack_from(buf, ENCAPSULATION)
+    (frame_len,) = u32.unpack_from(buf, ENCAPSULATION + 8)
+    return sec, nanosec, _align4(ENCAPSULATION + 12 + frame_len)
+
+
 def _payload(buf) -> bytes:
     return buf if isinstance(buf, bytes) else bytes(buf)
 
@@ -96,11 +108,9 @@ class JointStateReader:
         codec = _CODECS.get(order)
         if codec is None:
             return None
-        u32, stamp, f8, _ = codec
+        u32, _, f8, _ = codec
         try:
-            sec, nanosec = stamp.unpack_from(buf, ENCAPSULATION)
-            (frame_len,) = u32.unpack_from(buf, ENCAPSULATION + 8)
-            start = _align4(ENCAPSULATION + 12 + frame_len)
+            sec, nanosec, start = _header(buf, codec)
             names, offset = self._names(buf, start, u32, self._recent[order])
             positions, offset = _doubles(buf, offset, u32, f8)
             velocities, offset = _doubles(buf, offset, u32, f8)
@@ -131,11 +141,9 @@ def odometry(buf) -> tuple[int, int, tuple[float, ...]] | None:
     codec = _CODECS.get(buf[:2])
     if codec is None:
         return None
-    u32, stamp, _, pose_twist = codec
+    u32, _, _, pose_twist = codec
     try:
-        sec, nanosec = stamp.unpack_from(buf, ENCAPSULATION)
-        (frame_len,) = u32.unpack_from(buf, ENCAPSULATION + 8)
-        offset = _align4(ENCAPSULATION + 12 + frame_len)
+        sec, nanosec, offset = _header(buf, codec)
         (child_len,) = u32.unpack_from(buf, offset)
         base = pose_twist.unpack_from(buf, _align8(offset + 4 + child_len))
     except struct.error:
