@@ -24,7 +24,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64, Header, String
+from std_msgs.msg import Float64MultiArray, Header, String
 
 import independent_fd as ref
 from ros_harness import NodeProcess, Probe, private_domain
@@ -58,11 +58,11 @@ def _heavy_arm_params() -> str:
     return path.name
 
 
-def _assert_window_matches(probe, stamps, robustness, model, qpos0, ctrl_fn, substeps, label):
+def _assert_window_matches(probe, stamps, spectra, model, qpos0, ctrl_fn, substeps, label):
     """The last full window's L_λ equals the reference over the same states (stamps = step indices)."""
     dt = model.opt.timestep * substeps
-    probe.wait_for(lambda: len(stamps) >= 8 and len(robustness) >= 8, 120.0, "monitor windows")
-    pairs = list(zip(list(stamps), list(robustness)))
+    probe.wait_for(lambda: len(stamps) >= 8 and len(spectra) >= 8, 120.0, "monitor windows")
+    pairs = list(zip(list(stamps), [float(np.sum(m.data)) for m in list(spectra)]))
     full = [(h, r) for h, r in pairs if (_ns(h.stamp) - _window_start(h)[1]) / (dt * 1e9) + 1 >= WINDOW + 0.5]
     assert full, "no full window"
     header, value = full[-1]
@@ -70,9 +70,9 @@ def _assert_window_matches(probe, stamps, robustness, model, qpos0, ctrl_fn, sub
     states = ref.rollout(model, qpos0, np.zeros(model.nv), np.zeros(model.na), ctrl_fn, substeps, last + 1)
     jacs = ref.jacobians(model, states[last + 1 - WINDOW:], ctrl_fn, substeps)
     _, expected = ref.qr_spectrum(jacs, dt)
-    print(f"{label} window ending at step {last}: L_lambda monitor {value.data:.9g} 1/s, "
-          f"independent {expected:.9g} 1/s (rel {abs(value.data / expected - 1):.1e})")
-    assert value.data == pytest.approx(expected, rel=1e-6)
+    print(f"{label} window ending at step {last}: L_lambda monitor {value:.9g} 1/s, "
+          f"independent {expected:.9g} 1/s (rel {abs(value / expected - 1):.1e})")
+    assert value == pytest.approx(expected, rel=1e-6)
 
 
 def test_servo_arm_from_model_parameter():
@@ -82,7 +82,8 @@ def test_servo_arm_from_model_parameter():
     private_domain()
     probe = Probe()
     stamps = probe.collect(Header, "/monitor/window_stamp")
-    robustness = probe.collect(Float64, "/monitor/robustness")
+    # ~/spectrum is published with each ~/window_stamp (a subsampled window has ~/robustness only)
+    spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
     diagnostics = probe.collect(DiagnosticArray, "/diagnostics")
     procs = [NodeProcess("simulator", params=dict(model=str(MODEL), controller="", backend="mujoco")),
              NodeProcess("monitor", params=dict(model=str(MODEL), backend="fd", window=WINDOW, hop=HOP,
@@ -102,7 +103,7 @@ def test_servo_arm_from_model_parameter():
             mujoco.mj_forward(model, data)
             np.testing.assert_allclose(msg.effort, data.qfrc_actuator, rtol=1e-12, atol=1e-9)
         # --- the window L_lambda against the independent reference at the window's states
-        _assert_window_matches(probe, stamps, robustness, model, model.key_qpos[0],
+        _assert_window_matches(probe, stamps, spectra, model, model.key_qpos[0],
                                lambda qpos, qvel, i: ctrl, 1, "servo arm")
         # --- diagnostics under the model's name
         def status(node="/monitor"):  # both monitors report "lyap_monitor: servo_arm6"
@@ -139,7 +140,8 @@ def test_urdf_arm_from_robot_description_topic(tmp_path):
     description = probe.publisher(String, "/robot_description", qos)
     description.publish(String(data=(MODELS / "urdf_arm6.urdf").read_text()))
     stamps = probe.collect(Header, "/monitor/window_stamp")
-    robustness = probe.collect(Float64, "/monitor/robustness")
+    # ~/spectrum is published with each ~/window_stamp (a subsampled window has ~/robustness only)
+    spectra = probe.collect(Float64MultiArray, "/monitor/spectrum")
     procs = [NodeProcess("simulator", params=dict(model=str(MODELS / "urdf_arm6.urdf"), controller=case["spec"],
                                                   backend="mujoco")),
              NodeProcess("monitor", params=dict(robot_description_topic="/robot_description",
@@ -149,7 +151,7 @@ def test_urdf_arm_from_robot_description_topic(tmp_path):
         for p in procs:
             print(f"\n{p.name} ready after {p.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")
         assert "mesh geoms dropped" in procs[1].log()
-        _assert_window_matches(probe, stamps, robustness, model, case["qpos0"], case["ctrl_fn"], 1, "URDF arm")
+        _assert_window_matches(probe, stamps, spectra, model, case["qpos0"], case["ctrl_fn"], 1, "URDF arm")
     finally:
         probe.close()
         assert [p.stop() for p in procs] == [0, 0], [p.log() for p in procs]
