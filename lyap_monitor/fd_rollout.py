@@ -82,14 +82,14 @@ class PeriodFD:
         self._template = np.empty(0)
         self._slices: dict[str, slice] = {}
         self.plant_dim = 2 * layout.nv + layout.na  # the plant's tangent directions (no controller state)
-        d, nu, c = self.plant_dim, self.nu, 1 + self.centred
-        # rows of the K starts per state: the base, c·d state perturbations, c·nu control ones
-        self.rollouts_per_state = 1 + c * (d + nu)
-        self._dx = np.zeros((self.rollouts_per_state, d))
-        self._dx[1:1 + d] = self.eps * np.eye(d)
-        if self.centred:
-            self._dx[1 + d:1 + 2 * d] = -self.eps * np.eye(d)
-        self._pos_rows = np.flatnonzero(np.any(self._dx[:, :layout.nv] != 0, axis=1))
+        # rows of the K starts per state: the base, then +ε along each of the d state and nu control
+        # directions, then (centred) −ε along each: plus rows 1…d+nu, minus rows d+nu+1…
+        self.rollouts_per_state = 1 + (1 + self.centred) * (self.plant_dim + self.nu)
+        sides = (1.0, -1.0) if self.centred else (1.0,)
+        self._delta = np.concatenate([np.zeros((1, self.plant_dim + self.nu))]
+                                     + [s * self.eps * np.eye(self.plant_dim + self.nu) for s in sides])
+        self._pos_rows = np.flatnonzero(np.any(self._delta[:, :layout.nv] != 0, axis=1))
+        self._ctrl_rows = np.flatnonzero(np.any(self._delta[:, self.plant_dim:] != 0, axis=1))
 
     def close(self) -> None:
         """Stop the pool's threads now (idempotent)."""
@@ -104,52 +104,83 @@ class PeriodFD:
         self._datas = [mujoco.MjData(model) for _ in range(max(1, self.threads))]
         self._template = np.empty(mujoco.mj_stateSize(model, _FULL))
         mujoco.mj_getState(model, self._datas[0], self._template, _FULL)
-        self._slices = _state_slices(model)
+        self._slices = sl = _state_slices(model)
+        # each row's perturbation in FULLPHYSICS coordinates where they simply add (K, nstate)
+        nv, d = self.layout.nv, self.plant_dim
+        self._added = np.zeros((self.rollouts_per_state, self._template.size))
+        self._added[:, sl["qpos"].start + self._index.add_q] = self._delta[:, self._index.add_v]
+        self._added[:, sl["qvel"]] = self._delta[:, nv:2 * nv]
+        self._added[:, sl["act"]] = self._delta[:, 2 * nv:d]
+        # the tangent difference from the difference of the contiguous (qpos, qvel, act) span: the
+        # span's columns that simply subtract, then the quaternions' logs (none: the span itself)
+        index, nq = self._index, self.layout.nq
+        self._span = slice(sl["qpos"].start, sl["act"].stop)
+        self._gather = None
+        if index.quat_q.size or nq != nv:
+            gather = np.zeros(d, int)
+            gather[index.add_v] = index.add_q
+            gather[nv:] = nq + np.arange(d - nv)
+            self._gather = gather
         self._model = model
 
-    def _starts(self, states: np.ndarray, ctrls: np.ndarray, sides) -> tuple[np.ndarray, np.ndarray]:
-        """Start states (n, K, nstate) and held controls (n, K, nu) of every rollout."""
-        lay, sl = self.layout, self._slices
-        nq, nv, na, nu, d = lay.nq, lay.nv, lay.na, self.nu, self.plant_dim
-        n, k = len(states), self.rollouts_per_state
-        x = states[:, None, :]
-        start = np.empty((n, k, self._template.size))
-        start[...] = self._template
-        start[..., sl["time"]] = START_TIME
-        start[..., sl["qpos"]] = x[..., :nq]  # as given where qpos is not perturbed (no renormalisation)
-        start[:, self._pos_rows, sl["qpos"]] = tangent_numpy.integrate_pos(
-            self._index, x[..., :nq], self._dx[self._pos_rows, :nv])
-        start[..., sl["qvel"]] = x[..., nq:nq + nv] + self._dx[:, nv:2 * nv]
-        start[..., sl["act"]] = x[..., nq + nv:nq + nv + na] + self._dx[:, 2 * nv:]
-        u = np.repeat(ctrls[:, None, :], k, axis=1)
-        first = 1 + (1 + self.centred) * d
-        eye = self.eps * np.eye(nu)
-        if self.centred:
-            u[:, first:first + nu] += eye
-            u[:, first + nu:] -= eye
-        else:  # backward where the forward side leaves the ctrlrange
-            u[:, first:] += np.where(sides[0][:, :, None], 1.0, -1.0) * eye
+    def _starts(self, states: np.ndarray, ctrls: np.ndarray, fwd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Start states (n, K, nstate) and held controls (n, K, nu) of every rollout.
+
+        Each start is the state's own FULLPHYSICS vector plus the row's perturbation where the
+        coordinates simply add; a row that perturbs a position moves the quaternions on the right of
+        the normalised ones (`tangent_numpy.integrate_pos`); elsewhere qpos is as given.
+        """
+        lay, sl, index, d = self.layout, self._slices, self._index, self.plant_dim
+        nq, nv, na = lay.nq, lay.nv, lay.na
+        base = np.empty((len(states), self._template.size))
+        base[:] = self._template
+        base[:, sl["time"]] = START_TIME
+        base[:, sl["qpos"]] = states[:, :nq]
+        base[:, sl["qvel"]] = states[:, nq:nq + nv]
+        base[:, sl["act"]] = states[:, nq + nv:nq + nv + na]
+        start = base[:, None, :] + self._added
+        if index.quat_q.size:
+            quat = states[:, None, index.quat_q]
+            quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+            moved = tangent_numpy.quat_mul(quat, tangent_numpy.quat_exp(self._delta[self._pos_rows][:, index.quat_v]))
+            for j, address in enumerate(sl["qpos"].start + index.quat_q[:, 0]):
+                start[:, self._pos_rows, address:address + 4] = moved[:, :, j]
+        u = ctrls[:, None, :] + self._delta[:, d:]
+        if not self.centred:  # backward where the forward side leaves the ctrlrange
+            rows = self._ctrl_rows
+            u[:, rows] = np.where(fwd[:, None, :], u[:, rows], ctrls[:, None, :] - self._delta[rows, d:])
         return start, u
 
     def _difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``a ⊖ b`` (..., d) of FULLPHYSICS states (..., nstate)."""
-        sl = self._slices
-        dq = tangent_numpy.differentiate_pos(self._index, a[..., sl["qpos"]], b[..., sl["qpos"]])
-        return np.concatenate([dq, a[..., sl["qvel"]] - b[..., sl["qvel"]], a[..., sl["act"]] - b[..., sl["act"]]],
-                              axis=-1)
+        """``a ⊖ b`` (..., d) of FULLPHYSICS states (..., nstate), as `tangent_numpy.differentiate_pos`."""
+        span, index = self._span, self._index
+        diff = a[..., span] - b[..., span]
+        if self._gather is None:
+            return diff
+        out = diff[..., self._gather]
+        if index.quat_q.size:
+            q0 = self._slices["qpos"].start
+            qa, qb = a[..., q0 + index.quat_q], b[..., q0 + index.quat_q]
+            out[..., index.quat_v] = tangent_numpy.quat_log(tangent_numpy.quat_mul(qb * tangent_numpy.CONJUGATE, qa))
+        return out
 
-    def _control_columns(self, end: np.ndarray, sides) -> np.ndarray:
-        """∂Φ/∂u as rows (n, nu, d) from the end states, one-sided where a side leaves the ctrlrange."""
+    def _columns(self, end: np.ndarray, sides) -> np.ndarray:
+        """∂Φ/∂(x, u) as rows (n, d + nu, d) from the end states (n, K, nstate); a control's row is
+        one-sided where one side leaves the ctrlrange, zero where both do."""
         d, nu, eps = self.plant_dim, self.nu, self.eps
-        base, first = end[:, :1], 1 + (1 + self.centred) * d
-        fwd, back = (s[:, :, None] for s in sides)
+        fwd, back = sides
         if not self.centred:
-            sign = np.where(fwd, 1.0, -1.0)
-            return np.where(fwd | back, sign * self._difference(end[:, first:], base) / eps, 0.0)
-        plus, minus = end[:, first:first + nu], end[:, first + nu:]
-        both = self._difference(plus, minus) / (2 * eps)
-        one = np.where(fwd, self._difference(plus, base), self._difference(base, minus)) / eps
-        return np.where(fwd & back, both, np.where(fwd | back, one, 0.0))
+            rows = self._difference(end[:, 1:], end[:, :1]) / eps
+            rows[:, d:] *= np.where(fwd, 1.0, -1.0)[..., None]
+            rows[:, d:] *= (fwd | back)[..., None]
+            return rows
+        rows = self._difference(end[:, 1:1 + d + nu], end[:, 1 + d + nu:]) / (2 * eps)
+        i, k = np.nonzero(~(fwd & back))  # controls within ε of a limit: one side, or none
+        if i.size:
+            plus, minus, base = end[i, 1 + d + k], end[i, 1 + 2 * d + nu + k], end[i, 0]
+            one_side = np.where(fwd[i, k, None], self._difference(plus, base), self._difference(base, minus)) / eps
+            rows[i, d + k] = np.where((fwd | back)[i, k, None], one_side, 0.0)
+        return rows
 
     def __call__(self, model: mujoco.MjModel, states: np.ndarray, ctrls: np.ndarray) -> PlantDerivatives:
         if self._pool is None:
@@ -158,19 +189,16 @@ class PeriodFD:
         d, nu = self.plant_dim, self.nu
         n, k, nstep = len(states), self.rollouts_per_state, self.substeps
         sides = _ctrl_sides(model, ctrls, self.eps)
-        start, u = self._starts(states, ctrls, sides)
+        start, u = self._starts(states, ctrls, sides[0])
         control = np.ascontiguousarray(np.broadcast_to(u.reshape(n * k, 1, nu), (n * k, nstep, nu)))
         out = np.empty((n * k, nstep, start.shape[-1]))
         self._pool.rollout([model] * (n * k), self._datas, start.reshape(n * k, -1), control,
                            control_spec=_CTRL, skip_checks=True, nstep=nstep, state=out)
         end = out[:, -1].reshape(n, k, -1)
         ran = end[..., self._slices["time"].start] > START_TIME + (nstep - 0.5) * model.opt.timestep
-        if self.centred:
-            dx = self._difference(end[:, 1:1 + d], end[:, 1 + d:1 + 2 * d]) / (2 * self.eps)
-        else:
-            dx = self._difference(end[:, 1:1 + d], end[:, :1]) / self.eps
-        m = np.ascontiguousarray(dx.swapaxes(1, 2))
-        n_u = np.ascontiguousarray(self._control_columns(end, sides).swapaxes(1, 2))
+        rows = self._columns(end, sides)
+        m = np.ascontiguousarray(rows[:, :d].swapaxes(1, 2))
+        n_u = np.ascontiguousarray(rows[:, d:].swapaxes(1, 2))
         bad = ~ran.all(axis=1)
         m[bad], n_u[bad] = np.nan, np.nan
         return PlantDerivatives(m, n_u)

@@ -19,6 +19,8 @@ import numpy as np
 
 from lyap_monitor.systems.mjx_robot import TangentLayout
 
+CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])  # a quaternion times this is its conjugate
+
 
 @dataclasses.dataclass(frozen=True)
 class QposIndex:
@@ -95,5 +97,5 @@ def differentiate_pos(index: QposIndex, qpos_a: np.ndarray, qpos_b: np.ndarray) 
     out[..., index.add_v] = qpos_a[..., index.add_q] - qpos_b[..., index.add_q]
     if index.quat_q.size:
         qa, qb = qpos_a[..., index.quat_q], qpos_b[..., index.quat_q]
-        out[..., index.quat_v] = quat_log(quat_mul(qb * np.array([1.0, -1.0, -1.0, -1.0]), qa))
+        out[..., index.quat_v] = quat_log(quat_mul(qb * CONJUGATE, qa))
     return out
