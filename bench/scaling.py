@@ -20,14 +20,17 @@ same implementation.  ``--impls``: ``rollout`` (the fd backend,
 `lyap_monitor.fd_rollout`) and ``loop`` (the per-state Python loop it
 replaced: ``mjd_transitionFD`` per substep, `jacobians.closed_loop_fd`,
 contiguous chunks of states on a ThreadPoolExecutor), so that both are
-measured on the same host in one run.  The ``controller`` column is the
+measured on the same host in one run; ``rollouts-only`` times the rollout
+implementation's MuJoCo C call alone (the starts prepared once, outside the
+timing): what the serial numpy and JAX work around it costs.  ``--ceiling``
+adds the host's own limit: T independent long rollouts on T threads.  The ``controller`` column is the
 part of the rollout implementation's time spent in the JAX controller
 derivative (serial).  No ROS, no MJX: it runs where only mujoco, jax and
 numpy are installed.
 
     .venv/bin/python bench/scaling.py --fd-threads 1 2 [--robots quadruped spider]
-        [--models test/models/quad12.xml=bench/specs/quad12_pd.yaml] [--impls rollout loop]
-        [--states 128] [--out docs/bench_scaling.md --append]
+        [--models test/models/quad12.xml=bench/specs/quad12_pd.yaml] [--impls rollout rollouts-only loop]
+        [--states 128] [--ceiling] [--out docs/bench_scaling.md --append]
 """
 from __future__ import annotations
 
@@ -41,9 +44,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
 import numpy as np
+from mujoco import rollout
 
 import lyap_monitor  # noqa: F401
-from lyap_monitor import jacobians, lyapunov, systems
+from lyap_monitor import fd_rollout, jacobians, lyapunov, systems
 
 DIMS = (4, 28, 44)          # arm, quadruped, spider (2nv)
 WINDOWS = (500, 1000, 5000)
@@ -116,6 +120,68 @@ def loop_fn(system, centred: bool, threads: int):
     return call
 
 
+def rollouts_only_fn(system, centred: bool, threads: int):
+    """The fd backend's MuJoCo C rollout call alone, on the starts of ``states`` (prepared once, outside
+    the timing): the part of a call that runs on the pool, without the serial numpy and JAX around it."""
+    fn = jacobians.make_jacobian_fn(system, "fd", centred=centred, threads=threads)
+    plant, model = fn._plant, fn._fd_model(system.params)
+    plant._bind(model)
+    prepared = {}
+
+    def call(states, params):
+        if "args" not in prepared:
+            ctrls = fn.controller_terms(states, params)[0]
+            start, u = plant._starts(states, ctrls, fd_rollout._ctrl_sides(model, ctrls, plant.eps)[0])
+            n, nstep = start.shape[0] * start.shape[1], plant.substeps
+            control = np.ascontiguousarray(np.broadcast_to(u.reshape(n, 1, -1), (n, nstep, u.shape[-1])))
+            prepared["args"] = ([model] * n, start.reshape(n, -1), control, np.empty((n, nstep, start.shape[-1])))
+        models, start, control, out = prepared["args"]
+        plant._pool.rollout(models, plant._datas, start, control, control_spec=fd_rollout._CTRL,
+                            skip_checks=True, nstep=plant.substeps, state=out)
+
+    call.close = fn.close
+    return call
+
+
+def ceiling_rows(system, threads_list, repeats: int, seconds: float = 0.1) -> list[dict]:
+    """The host's own limit: T independent rollouts of about ``seconds`` each (nothing shared, nothing
+    serial) on T MuJoCo C threads against one on one thread; speed-up = T · t(1) / t(T)."""
+    model = system.robot.mj_model_for(system.params)
+    data = mujoco.MjData(model)
+    start = np.empty(mujoco.mj_stateSize(model, fd_rollout._FULL))
+    mujoco.mj_getState(model, data, start, fd_rollout._FULL)
+    probe = _timed(lambda: [mujoco.mj_step(model, data) for _ in range(200)]) / 200
+    nstep = max(100, int(seconds / probe))
+    rows, base = [], None
+    for threads in threads_list:
+        pool = rollout.Rollout(nthread=threads if threads > 1 else 0)
+        datas = [mujoco.MjData(model) for _ in range(threads)]
+        starts = np.repeat(start[None], threads, axis=0)
+        out = np.empty((threads, nstep, start.size))
+        call = lambda: pool.rollout([model] * threads, datas, starts, nstep=nstep, state=out,  # noqa: E731
+                                    chunk_size=1, skip_checks=True)
+        call()
+        seconds = statistics.median(_timed(call) for _ in range(repeats))
+        pool.close()
+        base = seconds if base is None else base
+        rows.append(dict(robot=system.name, threads=threads, speedup=threads * base / seconds))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def _timed(call) -> float:
+    start = time.perf_counter()
+    call()
+    return time.perf_counter() - start
+
+
+def ceiling_table(rows: list[dict]) -> str:
+    lines = ["Ceiling: T independent rollouts of about 0.1 s each on T threads against one on one thread.", "",
+             "| robot | threads | speed-up | efficiency |", "|---|---|---|---|"]
+    lines += [f"| {r['robot']} | {r['threads']} | {r['speedup']:.2f} | {r['speedup'] / r['threads']:.2f} |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
 def _median_call(fn, states, params, repeats: int) -> float:
     fn(states, params)  # warm-up: the controller derivative's compile, scratch data
     times = []
@@ -137,6 +203,8 @@ def fd_rows(system, threads_list, impls, differences, n_states: int, repeats: in
                 if impl == "rollout":
                     fn = jacobians.make_jacobian_fn(system, "fd", centred=centred, threads=threads)
                     ctrl_s = _median_call(fn.controller_terms, states, system.params, repeats)
+                elif impl == "rollouts-only":
+                    fn, ctrl_s = rollouts_only_fn(system, centred, threads), float("nan")
                 else:
                     fn, ctrl_s = loop_fn(system, centred, threads), float("nan")
                 per = _median_call(fn, states, system.params, repeats) / n_states
@@ -176,21 +244,24 @@ def main(argv: list[str] | None = None) -> None:
                         help="fd thread-scaling mode: these thread counts (the first is the baseline)")
     parser.add_argument("--robots", nargs="+", default=["quadruped", "spider"])
     parser.add_argument("--models", nargs="+", default=[], metavar="MODEL=SPEC")
-    parser.add_argument("--impls", nargs="+", default=["rollout", "loop"], choices=["rollout", "loop"])
+    parser.add_argument("--impls", nargs="+", default=["rollout", "loop"], choices=["rollout", "rollouts-only", "loop"])
     parser.add_argument("--differences", nargs="+", default=["forward", "centred"],
                         choices=jacobians.FD_DIFFERENCES)
     parser.add_argument("--states", type=int, default=128, help="states per fd call")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="also time independent long rollouts on each thread count (the host's limit)")
     args = parser.parse_args(argv)
     if args.fd_threads is None:
         table = estimator_table(args.repeats)
     else:
         from lyap_monitor.systems import closed_loop
-        rows = []
+        rows, ceiling = [], []
         for entry in args.robots + args.models:
             model, _, spec = entry.partition("=")
             system = systems.get(entry) if entry in args.robots else closed_loop.load(model, spec or None)
             rows += fd_rows(system, args.fd_threads, args.impls, args.differences, args.states, args.repeats)
-        table = fd_table(rows, argv, args.states)
+            ceiling += ceiling_rows(system, args.fd_threads, args.repeats) if args.ceiling else []
+        table = fd_table(rows, argv, args.states) + ("\n" + ceiling_table(ceiling) if ceiling else "")
     print(table)
     out = pathlib.Path(args.out)
     previous = out.read_text() + "\n" if args.append and out.exists() else ""

@@ -67,8 +67,9 @@ class PeriodFD:
     ``fd(model, states (n, state_dim), ctrls (n, nu)) -> PlantDerivatives`` for any n ≥ 1, states
     laid out as ``layout`` says (``(qpos, qvel, act, ...)``, the tail ignored); ``eps`` in tangent
     and actuator units.  The cost is ``rollouts_per_state = 1 + (1 + centred)(d + nu)`` rollouts of
-    ``substeps`` steps per state.  One caller at a time.  `close` stops the thread pool (else it
-    stops when the object is garbage collected).
+    ``substeps`` steps per state.  One caller at a time; the rollouts' arrays of the largest call so
+    far are kept for the next.  `close` stops the thread pool (else it stops when the object is
+    garbage collected).
     """
 
     def __init__(self, layout: TangentLayout, nu: int, substeps: int, *, threads: int, eps: float,
@@ -81,6 +82,7 @@ class PeriodFD:
         self._datas: list[mujoco.MjData] = []
         self._template = np.empty(0)
         self._slices: dict[str, slice] = {}
+        self._buffers: tuple[np.ndarray, ...] = ()  # starts, controls, states of the rollouts, reused
         self.plant_dim = 2 * layout.nv + layout.na  # the plant's tangent directions (no controller state)
         # rows of the K starts per state: the base, then +ε along each of the d state and nu control
         # directions, then (centred) −ε along each: plus rows 1…d+nu, minus rows d+nu+1…
@@ -102,6 +104,7 @@ class PeriodFD:
         if self._model is model:
             return
         self._datas = [mujoco.MjData(model) for _ in range(max(1, self.threads))]
+        self._buffers = ()
         self._template = np.empty(mujoco.mj_stateSize(model, _FULL))
         mujoco.mj_getState(model, self._datas[0], self._template, _FULL)
         self._slices = sl = _state_slices(model)
@@ -123,8 +126,19 @@ class PeriodFD:
             self._gather = gather
         self._model = model
 
-    def _starts(self, states: np.ndarray, ctrls: np.ndarray, fwd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Start states (n, K, nstate) and held controls (n, K, nu) of every rollout.
+    def _rollout_buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start states (n·K, nstate), controls (n·K, substeps, nu) and states (n·K, substeps, nstate) of
+        the rollouts: views of arrays kept across calls (fresh ones cost a page fault per 4 KiB written)."""
+        rows = n * self.rollouts_per_state
+        if not self._buffers or self._buffers[0].shape[0] < rows:
+            size, steps = self._template.size, self.substeps
+            self._buffers = (np.empty((rows, size)), np.empty((rows, steps, self.nu)), np.empty((rows, steps, size)))
+        return tuple(b[:rows] for b in self._buffers)
+
+    def _starts(self, states: np.ndarray, ctrls: np.ndarray, fwd: np.ndarray,
+                start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Start states (n, K, nstate), written into ``start`` if given, and held controls (n, K, nu) of
+        every rollout.
 
         Each start is the state's own FULLPHYSICS vector plus the row's perturbation where the
         coordinates simply add; a row that perturbs a position moves the quaternions on the right of
@@ -138,7 +152,8 @@ class PeriodFD:
         base[:, sl["qpos"]] = states[:, :nq]
         base[:, sl["qvel"]] = states[:, nq:nq + nv]
         base[:, sl["act"]] = states[:, nq + nv:nq + nv + na]
-        start = base[:, None, :] + self._added
+        start = np.add(base[:, None, :], self._added,
+                       out=None if start is None else start.reshape(len(states), *self._added.shape))
         if index.quat_q.size:
             quat = states[:, None, index.quat_q]
             quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
@@ -189,10 +204,10 @@ class PeriodFD:
         d, nu = self.plant_dim, self.nu
         n, k, nstep = len(states), self.rollouts_per_state, self.substeps
         sides = _ctrl_sides(model, ctrls, self.eps)
-        start, u = self._starts(states, ctrls, sides[0])
-        control = np.ascontiguousarray(np.broadcast_to(u.reshape(n * k, 1, nu), (n * k, nstep, nu)))
-        out = np.empty((n * k, nstep, start.shape[-1]))
-        self._pool.rollout([model] * (n * k), self._datas, start.reshape(n * k, -1), control,
+        starts, control, out = self._rollout_buffers(n)
+        _, u = self._starts(states, ctrls, sides[0], starts)
+        control[:] = u.reshape(n * k, 1, nu)
+        self._pool.rollout([model] * (n * k), self._datas, starts, control,
                            control_spec=_CTRL, skip_checks=True, nstep=nstep, state=out)
         end = out[:, -1].reshape(n, k, -1)
         ran = end[..., self._slices["time"].start] > START_TIME + (nstep - 0.5) * model.opt.timestep
