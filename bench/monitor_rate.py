@@ -113,11 +113,9 @@ class Publisher:
         start = time.perf_counter()
         for i, (js, odom) in enumerate(messages):
             target = start + i * period
-            while True:
-                lag = target - time.perf_counter()
-                if lag <= 0:
-                    break
-                time.sleep(min(lag, 0.001) if lag > 2e-4 else 0)
+            lag = target - time.perf_counter()
+            if lag > 0:  # sleep, as a robot's driver waits for its next cycle (a spin would take a core)
+                time.sleep(lag)
             if odom is not None:
                 self.pub_odom.publish(odom)
             self.pub_js.publish(js)
@@ -266,9 +264,11 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
             before = bench.counters()
             first_spectrum, first_status = len(bench.spectra), len(bench.statuses)
             first_value, first_stderr = len(bench.values), len(bench.stderrs)
-            cpu_before = cpu_seconds(proc.pid)
+            cpu_before, publisher_before = cpu_seconds(proc.pid), time.thread_time()
             sent_at = publisher.replay(messages[:count], rate)
-            cpu = (cpu_seconds(proc.pid) - cpu_before) / (sent_at[-1] - sent_at[0]) if count > 1 else float("nan")
+            span = sent_at[-1] - sent_at[0] if count > 1 else float("nan")
+            cpu = (cpu_seconds(proc.pid) - cpu_before) / span
+            publisher_cpu = (time.thread_time() - publisher_before) / span
             time.sleep(3.0 + 2 * hop / rate)
             after = bench.counters()
             delta = {k: after[k] - before[k] for k in after}
@@ -294,7 +294,7 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
                              internal_p95=float((bench.status or {}).get("publish_latency_p95_ms", "nan")),
                              fraction_min=min(fractions, default=float("nan")),
                              fraction_mean=float(np.mean(fractions)) if fractions else float("nan"),
-                             subsampled=delta["subsampled_blocks"], cpu=cpu, **quality,
+                             subsampled=delta["subsampled_blocks"], cpu=cpu, publisher_cpu=publisher_cpu, **quality,
                              sustained=sustained, startup=startup))
             print(rows[-1], flush=True)
     finally:
@@ -365,7 +365,7 @@ def table(rows: list[dict]) -> str:
     lines = ["| robot | backend | target Hz | achieved Hz | received / sent | window restarts | "
              "windows / expected | latency median / p95 [ms] | latency growth [ms] | monitor recv→pub median / p95 [ms] | "
              "sampled fraction min / mean | subsampled blocks | L_λ stderr median [1/s] | "
-             "within 2 SE of offline full / exact windows max diff [1/s] | monitor CPU [cores] | sustained |",
+             "within 2 SE of offline full / exact windows max diff [1/s] | monitor / publisher CPU [cores] | sustained |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['robot']} | {r['backend']} | {r['rate']} | {r['achieved']:.0f} | "
@@ -373,7 +373,7 @@ def table(rows: list[dict]) -> str:
                      f"{r['lat_med']:.1f} / {r['lat_p95']:.1f} | {r['growth']:.0f} | {r['internal']:.1f} / {r['internal_p95']:.1f} | "
                      f"{r['fraction_min']:.2f} / {r['fraction_mean']:.2f} | {r['subsampled']} | "
                      f"{r['stderr_med']:.3g} | {r['within_2se']:.0%} / {r['exact_diff']:.1e} ({r['compared']}) | "
-                     f"{r['cpu']:.2f} | {'yes' if r['sustained'] else 'no'} |")
+                     f"{r['cpu']:.2f} / {r['publisher_cpu']:.2f} | {'yes' if r['sustained'] else 'no'} |")
     starts = sorted({(r['robot'], r['backend'], round(r['startup'], 1)) for r in rows})
     lines.append("")
     lines.append("Monitor start-up incl. JIT compile [s]: " + ", ".join(f"{a}/{b}: {c}" for a, b, c in starts))

@@ -136,7 +136,7 @@ def rollouts_only_fn(system, centred: bool, threads: int):
             control = np.ascontiguousarray(np.broadcast_to(u.reshape(n, 1, -1), (n, nstep, u.shape[-1])))
             prepared["args"] = ([model] * n, start.reshape(n, -1), control, np.empty((n, nstep, start.shape[-1])))
         models, start, control, out = prepared["args"]
-        plant._pool.rollout(models, plant._datas, start, control, control_spec=fd_rollout._CTRL,
+        plant._pool.rollout(models, plant._datas, start, control, control_spec=fd_rollout.CTRL,
                             skip_checks=True, nstep=plant.substeps, state=out)
 
     call.close = fn.close
@@ -148,8 +148,8 @@ def ceiling_rows(system, threads_list, repeats: int, seconds: float = 0.1) -> li
     serial) on T MuJoCo C threads against one on one thread; speed-up = T · t(1) / t(T)."""
     model = system.robot.mj_model_for(system.params)
     data = mujoco.MjData(model)
-    start = np.empty(mujoco.mj_stateSize(model, fd_rollout._FULL))
-    mujoco.mj_getState(model, data, start, fd_rollout._FULL)
+    start = np.empty(mujoco.mj_stateSize(model, fd_rollout.FULLPHYSICS))
+    mujoco.mj_getState(model, data, start, fd_rollout.FULLPHYSICS)
     probe = _timed(lambda: [mujoco.mj_step(model, data) for _ in range(200)]) / 200
     nstep = max(100, int(seconds / probe))
     rows, base = [], None

@@ -28,8 +28,8 @@ from lyap_monitor.systems.mjx_robot import TangentLayout
 # hits any warning stops stepping: a start time above one timestep tells both apart from a
 # period that ran to its end.  Nothing in the physics reads the time.
 START_TIME = 1.0
-_FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
-_CTRL = mujoco.mjtState.mjSTATE_CTRL.value
+FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS.value  # the rollouts' state vectors
+CTRL = mujoco.mjtState.mjSTATE_CTRL.value  # the rollouts' control vectors
 
 
 class PlantDerivatives(NamedTuple):
@@ -105,8 +105,8 @@ class PeriodFD:
             return
         self._datas = [mujoco.MjData(model) for _ in range(max(1, self.threads))]
         self._buffers = ()
-        self._template = np.empty(mujoco.mj_stateSize(model, _FULL))
-        mujoco.mj_getState(model, self._datas[0], self._template, _FULL)
+        self._template = np.empty(mujoco.mj_stateSize(model, FULLPHYSICS))
+        mujoco.mj_getState(model, self._datas[0], self._template, FULLPHYSICS)
         self._slices = sl = _state_slices(model)
         # each row's perturbation in FULLPHYSICS coordinates where they simply add (K, nstate)
         nv, d = self.layout.nv, self.plant_dim
@@ -208,7 +208,7 @@ class PeriodFD:
         _, u = self._starts(states, ctrls, sides[0], starts)
         control[:] = u.reshape(n * k, 1, nu)
         self._pool.rollout([model] * (n * k), self._datas, starts, control,
-                           control_spec=_CTRL, skip_checks=True, nstep=nstep, state=out)
+                           control_spec=CTRL, skip_checks=True, nstep=nstep, state=out)
         end = out[:, -1].reshape(n, k, -1)
         ran = end[..., self._slices["time"].start] > START_TIME + (nstep - 0.5) * model.opt.timestep
         rows = self._columns(end, sides)

@@ -66,7 +66,7 @@ from lyap_monitor.choices import JACOBIAN_BACKENDS as BACKENDS  # ("mjx", "fd")
 from lyap_monitor.systems.base import System
 from lyap_monitor.systems.mjx_robot import MjxUnsupportedError, clear_divergence, diverged
 
-CONTROLLER_CHUNK = 32  # states per jitted call of the fd backend's controller derivative
+CONTROLLER_CHUNK = 128  # states per jitted call of the fd controller derivative (128 cost what 32 did)
 
 
 @functools.cache

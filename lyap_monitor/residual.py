@@ -4,7 +4,8 @@ For consecutive recorded states ``x_i, x_{i+1}`` (one control period apart)
 
     r_i = ‖x_{i+1} ⊖ Φ(x_i)‖ / max(‖x_{i+1} ⊖ x_i‖, REST)
 
-with Φ the robot's closed loop stepped by MuJoCo C (`RobotInfo.step_c`) and
+with Φ the robot's closed loop stepped by MuJoCo C (the twin of `RobotInfo.step_c`: one
+``mujoco.rollout`` call predicts a block's pairs) and
 ``⊖`` the tangent difference (position, velocity, activation coordinates, as
 ``mj_differentiatePos``; held ctrl entries excluded).  ``r ≈ 0`` when the
 model and the controller spec reproduce the data; ``r ≳ 1`` means the
@@ -34,6 +35,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import rollout
+
+from lyap_monitor import fd_rollout, tangent_numpy
 
 # A window whose median one-step prediction error exceeds half of the state's own change per step.
 THRESHOLD = 0.5
@@ -48,12 +52,13 @@ CHANGE_SPAN_S = 1.0
 
 
 class _Model(NamedTuple):
-    """θ with its MuJoCo model, scratch data and the JAX copy the controller takes."""
+    """θ with its MuJoCo model, scratch data, FULLPHYSICS start template and the JAX copy the controller takes."""
 
     params: dict
     theta: dict
     model: mujoco.MjModel
     data: mujoco.MjData
+    template: np.ndarray
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -78,7 +83,7 @@ class Residuals:
         self._recent: collections.deque = collections.deque()
         self._generation = None
         self._last: tuple[np.ndarray, int] | None = None  # the newest state and its stamp [ns]
-        self._dq = np.empty(self._robot.nv)
+        self._index = tangent_numpy.qpos_index(self._robot.layout)
         self._ctrl = jax.jit(jax.vmap(self._robot.controller, in_axes=(0, None)))
         self._current = self._model(params)
         self._previous: _Model | None = None
@@ -86,19 +91,30 @@ class Residuals:
 
     def _model(self, params) -> _Model:
         model = self._robot.mj_model_for(params)
-        return _Model(params, {k: jnp.asarray(v) for k, v in params.items()}, model, mujoco.MjData(model))
+        data = mujoco.MjData(model)
+        template = np.empty(mujoco.mj_stateSize(model, fd_rollout.FULLPHYSICS))
+        mujoco.mj_getState(model, data, template, fd_rollout.FULLPHYSICS)
+        return _Model(params, {k: jnp.asarray(v) for k, v in params.items()}, model, data, template)
 
-    def _diff(self, model: mujoco.MjModel, a: np.ndarray, b: np.ndarray) -> float:
-        """``‖a ⊖ b‖`` over the tangent coordinates."""
+    def _norms(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``‖a ⊖ b‖`` (p,) over the tangent coordinates of states (p, ≥ nq + nv + na)."""
         r = self._robot
-        mujoco.mj_differentiatePos(model, self._dq, 1.0, b[:r.nq], a[:r.nq])
         n = r.nq + r.nv + r.na
-        return float(np.sqrt(self._dq @ self._dq + np.sum((a[r.nq:n] - b[r.nq:n]) ** 2)))
+        dq = tangent_numpy.differentiate_pos(self._index, a[:, :r.nq], b[:, :r.nq])
+        return np.sqrt(np.sum(dq ** 2, axis=1) + np.sum((a[:, r.nq:n] - b[:, r.nq:n]) ** 2, axis=1))
 
-    def _ratio(self, m: _Model, x: np.ndarray, x_next: np.ndarray, ctrl: np.ndarray) -> float:
-        """``r`` of one pair under ``m``'s θ, ``ctrl`` = its controller's output at ``x``."""
-        predicted = self._robot.step_c(m.model, m.data, x, m.params, ctrl)
-        return self._diff(m.model, x_next, predicted) / max(self._diff(m.model, x_next, x), REST)
+    def _pair_ratios(self, m: _Model, xs: np.ndarray, x_next: np.ndarray, ctrls: np.ndarray) -> np.ndarray:
+        """``r`` (p,) of the pairs ``xs[i] → x_next[i]`` (p, state_dim) under ``m``'s θ, ``ctrls`` (p, nu)
+        its controller's outputs at ``xs``: one period each from a zero warm start, as ``step_c``."""
+        r = self._robot
+        n = r.nq + r.nv + r.na
+        start = np.repeat(m.template[None], len(xs), axis=0)
+        start[:, 1:1 + n] = xs[:, :n]  # FULLPHYSICS: time, then qpos, qvel, act
+        control = np.repeat(np.asarray(ctrls, np.float64)[:, None, :], r.substeps, axis=1)
+        states = np.empty((len(xs), r.substeps, start.shape[1]))
+        rollout.rollout([m.model] * len(xs), m.data, start, control, control_spec=fd_rollout.CTRL,
+                        nstep=r.substeps, skip_checks=True, state=states)
+        return self._norms(x_next, states[:, -1, 1:]) / np.maximum(self._norms(x_next, xs), REST)
 
     def set_params(self, params) -> None:
         """Predict with ``params`` from now on; a change re-judges the recent pairs (module docstring)."""
@@ -109,8 +125,8 @@ class Residuals:
             xs = np.stack([x for _, _, x, _ in self._recent])
             ctrls = np.asarray(self._ctrl(jnp.asarray(xs), new.theta))
             first = self._appended - len(self._ratios)  # index of the window's oldest ratio
-            for (index, _, x, x_next), ctrl in zip(self._recent, ctrls):
-                value = self._ratio(new, x, x_next, ctrl)
+            values = self._pair_ratios(new, xs, np.stack([x_next for *_, x_next in self._recent]), ctrls)
+            for (index, *_), value in zip(self._recent, values):
                 if index >= first and np.isfinite(value) and value < self._ratios[index - first]:
                     self._ratios[index - first] = value
         self._previous, self._current = self._current, new
@@ -133,13 +149,15 @@ class Residuals:
         models = [self._current]
         if self._previous is not None and stamps[0] <= self._previous_until_ns:
             models.append(self._previous)
-        ctrls = [np.asarray(self._ctrl(jnp.asarray(xs), m.theta)) for m in models]
-        for i in range(1, len(xs)):
-            if abs(stamps[i] - stamps[i - 1] - self._dt_ns) < 0.5 * self._dt_ns:
-                values = [v for v in (self._ratio(m, xs[i - 1], xs[i], c[i - 1]) for m, c in zip(models, ctrls))
-                          if np.isfinite(v)]
-                if values:
-                    self._append(min(values), int(stamps[i]), xs[i - 1], xs[i])
+        pairs = np.flatnonzero(np.abs(np.diff(stamps) - self._dt_ns) < 0.5 * self._dt_ns)  # one period apart
+        if pairs.size:
+            before, after = xs[pairs], xs[pairs + 1]
+            ratios = np.stack([self._pair_ratios(m, before, after, np.asarray(self._ctrl(jnp.asarray(before), m.theta)))
+                               for m in models])
+            best = np.fmin.reduce(np.where(np.isfinite(ratios), ratios, np.nan), axis=0)  # NaN: none finite
+            for i, value in zip(pairs, best):
+                if np.isfinite(value):
+                    self._append(float(value), int(stamps[i + 1]), xs[i], xs[i + 1])
         self._last = (np.array(xs[-1]), int(stamps[-1]))
         return self.median()
 
