@@ -23,7 +23,9 @@ jump back to 0).  From the monitor's ``/diagnostics`` counters:
 * L_λ against the full-window value computed here offline from the same
   states with the same backend: the share of subsampled windows within 2
   published standard errors, and the largest difference of the exact ones;
-* the monitor process's CPU time per second of replay [cores].
+* the monitor process's CPU time per second of replay [cores], and the
+  publisher's (its thread sleeps to each message's time, as a driver waits
+  for its next cycle; it spun before 2026-12-21, taking a core at 5 kHz).
 
 A rate is *sustained* when every message arrived, no window restarted,
 every update was computed, and the latency did not grow over the replay
@@ -31,8 +33,8 @@ every update was computed, and the latency did not grow over the replay
 otherwise a backlog is building up and would eventually overflow).  Latency
 is measured end to end: from publishing the last state of a hop (this
 process) to receiving its ``~/robustness`` (every published window has one,
-with or without a spectrum) in a separate listener process, so that the
-publisher's busy loop does not delay the receipt (median and 95th
+with or without a spectrum) in a separate listener process, so that
+publishing does not delay the receipt (median and 95th
 percentile, ms); and the monitor's own receive→publish time.
 
 Prints a markdown table (and writes it to ``--out``).

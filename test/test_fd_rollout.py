@@ -110,7 +110,7 @@ def test_one_step_period_equals_mjd_transition_fd(chain, centred):
 
 def test_any_subset_of_states_gives_the_rows_of_the_whole_block():
     """The monitor may differentiate a random subset of a block: each state's Jacobian is the same
-    whatever else is in the call and however many threads run it."""
+    whatever else is in the call (and whatever calls came before it)."""
     quad = systems.get("quadruped")
     states = jacobians.c_trajectory(quad, quad.params, 40)[10:]
     whole = jacobians.make_jacobian_fn(quad, "fd", centred=False, threads=2)
@@ -118,6 +118,10 @@ def test_any_subset_of_states_gives_the_rows_of_the_whole_block():
     for idx in ([0], [3, 17, 29], list(range(1, 30, 2))):
         part = whole(states[idx], quad.params).jacobians
         np.testing.assert_allclose(part, full[idx], rtol=0, atol=1e-12 * np.abs(full).max())
+    # the rollouts' arrays are kept across calls: a larger call after smaller ones, then the first again
+    twice = whole(np.concatenate([states, states]), quad.params).jacobians
+    np.testing.assert_allclose(twice, np.concatenate([full, full]), rtol=0, atol=1e-12 * np.abs(full).max())
+    np.testing.assert_array_equal(whole(states, quad.params).jacobians, full)
     whole.close()
 
 
