@@ -128,7 +128,7 @@ class PeriodFD:
 
     def _rollout_buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start states (n·K, nstate), controls (n·K, substeps, nu) and states (n·K, substeps, nstate) of
-        the rollouts: views of arrays kept across calls (fresh ones cost a page fault per 4 KiB written)."""
+        the rollouts: views of arrays kept across calls (no new allocation per call)."""
         rows = n * self.rollouts_per_state
         if not self._buffers or self._buffers[0].shape[0] < rows:
             size, steps = self._template.size, self.substeps
@@ -141,8 +141,9 @@ class PeriodFD:
         every rollout.
 
         Each start is the state's own FULLPHYSICS vector plus the row's perturbation where the
-        coordinates simply add; a row that perturbs a position moves the quaternions on the right of
-        the normalised ones (`tangent_numpy.integrate_pos`); elsewhere qpos is as given.
+        coordinates simply add; with quaternions, a row that perturbs a position takes its qpos from
+        `tangent_numpy.integrate_pos` (they move on the right of the normalised ones); elsewhere qpos
+        is as given.
         """
         lay, sl, index, d = self.layout, self._slices, self._index, self.plant_dim
         nq, nv, na = lay.nq, lay.nv, lay.na
@@ -154,12 +155,9 @@ class PeriodFD:
         base[:, sl["act"]] = states[:, nq + nv:nq + nv + na]
         start = np.add(base[:, None, :], self._added,
                        out=None if start is None else start.reshape(len(states), *self._added.shape))
-        if index.quat_q.size:
-            quat = states[:, None, index.quat_q]
-            quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
-            moved = tangent_numpy.quat_mul(quat, tangent_numpy.quat_exp(self._delta[self._pos_rows][:, index.quat_v]))
-            for j, address in enumerate(sl["qpos"].start + index.quat_q[:, 0]):
-                start[:, self._pos_rows, address:address + 4] = moved[:, :, j]
+        if index.quat_q.size:  # the rows that move a position: qpos ⊕ δ, quaternions included
+            start[:, self._pos_rows, sl["qpos"]] = tangent_numpy.integrate_pos(
+                index, states[:, None, :nq], self._delta[self._pos_rows, :nv])
         u = ctrls[:, None, :] + self._delta[:, d:]
         if not self.centred:  # backward where the forward side leaves the ctrlrange
             rows = self._ctrl_rows
