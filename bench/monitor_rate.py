@@ -25,7 +25,8 @@ jump back to 0).  From the monitor's ``/diagnostics`` counters:
   published standard errors, and the largest difference of the exact ones;
 * the monitor process's CPU time per second of replay [cores], and the
   publisher's (its thread sleeps to each message's time, as a driver waits
-  for its next cycle; it spun before 2026-12-21, taking a core at 5 kHz).
+  for its next cycle, and publishes prebuilt CDR bytes; before 2026-12-21 it
+  spun and converted each message, taking a core at 5 kHz).
 
 A rate is *sustained* when every message arrived, no window restarted,
 every update was computed, and the latency did not grow over the replay
@@ -90,6 +91,14 @@ def build_messages(system, xs):
     return out
 
 
+def serialized(messages) -> list[tuple[bytes, bytes | None]]:
+    """The CDR bytes of `build_messages`' pairs: published as they are, like a driver's prebuilt
+    buffers (rclpy's message conversion per publish would make this process, not the monitor, the
+    load on the machine)."""
+    from rclpy.serialization import serialize_message
+    return [(serialize_message(js), None if odom is None else serialize_message(odom)) for js, odom in messages]
+
+
 class Publisher:
     """The replay publisher, on its own rclpy context in this process."""
 
@@ -109,7 +118,8 @@ class Publisher:
         self.pub_odom = self.node.create_publisher(Odometry, "/odom", qos)
 
     def replay(self, messages, rate: float) -> np.ndarray:
-        """Publish ``messages`` at ``rate`` Hz; returns the publish times (perf_counter)."""
+        """Publish ``messages`` at ``rate`` Hz: (JointState, Odometry or None) pairs, as message objects
+        or as their CDR bytes (`serialized`); returns the publish times (perf_counter)."""
         times = np.empty(len(messages))
         period = 1.0 / rate
         start = time.perf_counter()
@@ -260,6 +270,7 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
         xs = jacobians.c_trajectory(system, system.params, n)
         messages = build_messages(system, xs)
         full = full_window_values(system, received_states(system, messages, hop), backend, window, hop)
+        wire = serialized(messages)
         time.sleep(2.0)  # discovery
         for rate in rates:
             count = int(rate * seconds) - int(rate * seconds) % hop
@@ -267,7 +278,7 @@ def run(entry: str, is_model: bool, backend: str, seconds: float, rates) -> list
             first_spectrum, first_status = len(bench.spectra), len(bench.statuses)
             first_value, first_stderr = len(bench.values), len(bench.stderrs)
             cpu_before, publisher_before = cpu_seconds(proc.pid), time.thread_time()
-            sent_at = publisher.replay(messages[:count], rate)
+            sent_at = publisher.replay(wire[:count], rate)
             span = sent_at[-1] - sent_at[0] if count > 1 else float("nan")
             cpu = (cpu_seconds(proc.pid) - cpu_before) / span
             publisher_cpu = (time.thread_time() - publisher_before) / span
