@@ -125,18 +125,13 @@ def rollouts_only_fn(system, centred: bool, threads: int):
     the timing): the part of a call that runs on the pool, without the serial numpy and JAX around it."""
     fn = jacobians.make_jacobian_fn(system, "fd", centred=centred, threads=threads)
     plant, model = fn._plant, fn._fd_model(system.params)
-    plant._bind(model)
     prepared = {}
 
     def call(states, params):
         if "args" not in prepared:
-            ctrls = fn.controller_terms(states, params)[0]
-            start, u = plant._starts(states, ctrls, fd_rollout._ctrl_sides(model, ctrls, plant.eps)[0])
-            n, nstep = start.shape[0] * start.shape[1], plant.substeps
-            control = np.ascontiguousarray(np.broadcast_to(u.reshape(n, 1, -1), (n, nstep, u.shape[-1])))
-            prepared["args"] = ([model] * n, start.reshape(n, -1), control, np.empty((n, nstep, start.shape[-1])))
-        models, start, control, out = prepared["args"]
-        plant._pool.rollout(models, plant._datas, start, control, control_spec=fd_rollout.CTRL,
+            prepared["args"] = plant._prepare(model, states, fn.controller_terms(states, params)[0])[1:]
+        start, control, out = prepared["args"]
+        plant._pool.rollout([model] * len(start), plant._datas, start, control, control_spec=fd_rollout.CTRL,
                             skip_checks=True, nstep=plant.substeps, state=out)
 
     call.close = fn.close
@@ -160,8 +155,7 @@ def ceiling_rows(system, threads_list, repeats: int, seconds: float = 0.1) -> li
         out = np.empty((threads, nstep, start.size))
         call = lambda: pool.rollout([model] * threads, datas, starts, nstep=nstep, state=out,  # noqa: E731
                                     chunk_size=1, skip_checks=True)
-        call()
-        seconds = statistics.median(_timed(call) for _ in range(repeats))
+        seconds = _median_seconds(call, repeats)
         pool.close()
         base = seconds if base is None else base
         rows.append(dict(robot=system.name, threads=threads, speedup=threads * base / seconds))
@@ -182,14 +176,10 @@ def ceiling_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _median_call(fn, states, params, repeats: int) -> float:
-    fn(states, params)  # warm-up: the controller derivative's compile, scratch data
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn(states, params)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def _median_seconds(call, repeats: int) -> float:
+    """Median wall seconds of ``call()`` over ``repeats`` calls after one warm-up (compiles, scratch data)."""
+    call()
+    return statistics.median(_timed(call) for _ in range(repeats))
 
 
 def fd_rows(system, threads_list, impls, differences, n_states: int, repeats: int) -> list[dict]:
@@ -202,12 +192,12 @@ def fd_rows(system, threads_list, impls, differences, n_states: int, repeats: in
                 centred = diff == "centred"
                 if impl == "rollout":
                     fn = jacobians.make_jacobian_fn(system, "fd", centred=centred, threads=threads)
-                    ctrl_s = _median_call(fn.controller_terms, states, system.params, repeats)
+                    ctrl_s = _median_seconds(lambda: fn.controller_terms(states, system.params), repeats)
                 elif impl == "rollouts-only":
                     fn, ctrl_s = rollouts_only_fn(system, centred, threads), float("nan")
                 else:
                     fn, ctrl_s = loop_fn(system, centred, threads), float("nan")
-                per = _median_call(fn, states, system.params, repeats) / n_states
+                per = _median_seconds(lambda: fn(states, system.params), repeats) / n_states
                 fn.close()
                 base = per if base is None else base
                 rows.append(dict(robot=system.name, d=system.tangent_dim, nu=system.robot.nu,

@@ -119,7 +119,7 @@ class PeriodFD:
         index, nq = self._index, self.layout.nq
         self._span = slice(sl["qpos"].start, sl["act"].stop)
         self._gather = None
-        if index.quat_q.size or nq != nv:
+        if index.quat_q.size:  # nq > nv: the span's columns of the tangent coordinates
             gather = np.zeros(d, int)
             gather[index.add_v] = index.add_q
             gather[nv:] = nq + np.arange(d - nv)
@@ -135,10 +135,8 @@ class PeriodFD:
             self._buffers = (np.empty((rows, size)), np.empty((rows, steps, self.nu)), np.empty((rows, steps, size)))
         return tuple(b[:rows] for b in self._buffers)
 
-    def _starts(self, states: np.ndarray, ctrls: np.ndarray, fwd: np.ndarray,
-                start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Start states (n, K, nstate), written into ``start`` if given, and held controls (n, K, nu) of
-        every rollout.
+    def _starts(self, states: np.ndarray, ctrls: np.ndarray, fwd: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """Write the start states of every rollout into ``start`` (n·K, nstate); the held controls (n, K, nu).
 
         Each start is the state's own FULLPHYSICS vector plus the row's perturbation where the
         coordinates simply add; with quaternions, a row that perturbs a position takes its qpos from
@@ -153,8 +151,7 @@ class PeriodFD:
         base[:, sl["qpos"]] = states[:, :nq]
         base[:, sl["qvel"]] = states[:, nq:nq + nv]
         base[:, sl["act"]] = states[:, nq + nv:nq + nv + na]
-        start = np.add(base[:, None, :], self._added,
-                       out=None if start is None else start.reshape(len(states), *self._added.shape))
+        start = np.add(base[:, None, :], self._added, out=start.reshape(len(states), *self._added.shape))
         if index.quat_q.size:  # the rows that move a position: qpos ⊕ δ, quaternions included
             start[:, self._pos_rows, sl["qpos"]] = tangent_numpy.integrate_pos(
                 index, states[:, None, :nq], self._delta[self._pos_rows, :nv])
@@ -162,7 +159,15 @@ class PeriodFD:
         if not self.centred:  # backward where the forward side leaves the ctrlrange
             rows = self._ctrl_rows
             u[:, rows] = np.where(fwd[:, None, :], u[:, rows], ctrls[:, None, :] - self._delta[rows, d:])
-        return start, u
+        return u
+
+    def _prepare(self, model: mujoco.MjModel, states: np.ndarray, ctrls: np.ndarray) -> tuple:
+        """``(sides, starts, controls, states buffer)`` of a call's rollouts (`_ctrl_sides`, `_rollout_buffers`)."""
+        self._bind(model)
+        sides = _ctrl_sides(model, ctrls, self.eps)
+        starts, control, out = self._rollout_buffers(len(states))
+        control[:] = self._starts(states, ctrls, sides[0], starts).reshape(len(starts), 1, self.nu)
+        return sides, starts, control, out
 
     def _difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """``a ⊖ b`` (..., d) of FULLPHYSICS states (..., nstate), as `tangent_numpy.differentiate_pos`."""
@@ -174,7 +179,7 @@ class PeriodFD:
         if index.quat_q.size:
             q0 = self._slices["qpos"].start
             qa, qb = a[..., q0 + index.quat_q], b[..., q0 + index.quat_q]
-            out[..., index.quat_v] = tangent_numpy.quat_log(tangent_numpy.quat_mul(qb * tangent_numpy.CONJUGATE, qa))
+            out[..., index.quat_v] = tangent_numpy.quat_difference(qa, qb)
         return out
 
     def _columns(self, end: np.ndarray, sides) -> np.ndarray:
@@ -198,16 +203,11 @@ class PeriodFD:
     def __call__(self, model: mujoco.MjModel, states: np.ndarray, ctrls: np.ndarray) -> PlantDerivatives:
         if self._pool is None:
             raise RuntimeError("PeriodFD used after close()")
-        self._bind(model)
-        d, nu = self.plant_dim, self.nu
-        n, k, nstep = len(states), self.rollouts_per_state, self.substeps
-        sides = _ctrl_sides(model, ctrls, self.eps)
-        starts, control, out = self._rollout_buffers(n)
-        _, u = self._starts(states, ctrls, sides[0], starts)
-        control[:] = u.reshape(n * k, 1, nu)
-        self._pool.rollout([model] * (n * k), self._datas, starts, control,
+        d, n, nstep = self.plant_dim, len(states), self.substeps
+        sides, starts, control, out = self._prepare(model, states, ctrls)
+        self._pool.rollout([model] * len(starts), self._datas, starts, control,
                            control_spec=CTRL, skip_checks=True, nstep=nstep, state=out)
-        end = out[:, -1].reshape(n, k, -1)
+        end = out[:, -1].reshape(n, self.rollouts_per_state, -1)
         ran = end[..., self._slices["time"].start] > START_TIME + (nstep - 0.5) * model.opt.timestep
         rows = self._columns(end, sides)
         m = np.ascontiguousarray(rows[:, :d].swapaxes(1, 2))

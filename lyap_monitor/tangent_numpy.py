@@ -19,7 +19,7 @@ import numpy as np
 
 from lyap_monitor.systems.mjx_robot import TangentLayout
 
-CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])  # a quaternion times this is its conjugate
+_CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])  # a quaternion times this is its conjugate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +78,11 @@ def quat_log(q: np.ndarray) -> np.ndarray:
     return np.divide(angle, s, out=np.zeros_like(s), where=s > 0) * v
 
 
+def quat_difference(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] from unit quaternions ``q_b`` to ``q_a`` (..., 4): ``log(conj(q_b) ⊗ q_a)``."""
+    return quat_log(quat_mul(q_b * _CONJUGATE, q_a))
+
+
 def integrate_pos(index: QposIndex, qpos: np.ndarray, dq: np.ndarray) -> np.ndarray:
     """``qpos ⊕ dq``: qpos (..., nq), position tangents dq (..., nv), broadcast; a new array."""
     shape = np.broadcast_shapes(qpos.shape[:-1], dq.shape[:-1]) + (index.nq,)
@@ -97,5 +102,5 @@ def differentiate_pos(index: QposIndex, qpos_a: np.ndarray, qpos_b: np.ndarray) 
     out[..., index.add_v] = qpos_a[..., index.add_q] - qpos_b[..., index.add_q]
     if index.quat_q.size:
         qa, qb = qpos_a[..., index.quat_q], qpos_b[..., index.quat_q]
-        out[..., index.quat_v] = quat_log(quat_mul(qb * CONJUGATE, qa))
+        out[..., index.quat_v] = quat_difference(qa, qb)
     return out
