@@ -23,6 +23,7 @@ from std_msgs.msg import Float64MultiArray
 
 import lyap_monitor  # noqa: F401
 from lyap_monitor import jacobians, message_fields, samples, systems
+from lyap_monitor.nodes import monitor
 from ros_harness import NodeProcess, Probe, private_domain
 
 pytestmark = pytest.mark.ros
@@ -211,6 +212,19 @@ def test_matching_stream_recovers_and_publishes(rig):
     assert blocks_accounted(c, MONITOR["hop"]) and c["windows_computed"] - before["windows_computed"] >= 5
     assert "joint names" not in rig.status().message  # the start-up error is over (levels now judge λ)
     assert len(rig.spectra) > n and np.isfinite(rig.spectra[-1].data).all()
+
+
+def test_diagnostics_come_at_most_every_period_and_end_on_the_last_window(rig):
+    """20 windows a second (hop 50 at 1 kHz) give statuses at most every `DIAGNOSTICS_PERIOD_S`, yet
+    more often than the idle heartbeat, and the last one counts the last window."""
+    warmed(rig)
+    n, start = len(rig.reports()), time.monotonic()
+    rig.send(cycle(rig.states, 2000, start=100), rate_hz=1000.0)  # 40 blocks in 2 s
+    sent_s = time.monotonic() - start
+    during = len(rig.reports()) - n
+    c = rig.quiet(30.0, "the 2000 states")
+    assert 1.5 * sent_s <= during <= sent_s / monitor.DIAGNOSTICS_PERIOD_S + 3, (during, sent_s)
+    assert blocks_accounted(c, MONITOR["hop"]) and c["backlog_blocks"] == 0, c
 
 
 def warmed(rig) -> dict:

@@ -41,6 +41,7 @@ PARAM_SOURCES = ("simulator", "own")
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
 ARRIVALS = 11  # blocks over whose arrival times the interval between blocks is measured
 RECENT = 200  # windows over which the latency quantiles and the spectrum's duty cycle are reported
+DIAGNOSTICS_PERIOD_S = 0.1  # /diagnostics: at most this often after new windows; a heartbeat once a second
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
 
@@ -200,7 +201,8 @@ class Monitor(Node):
         if self.node_settings.param_source == "simulator":
             self.follower = SimulatorTheta(self, self.system, self.node_settings.simulator_node, self.theta,
                                            self._on_simulator_theta, self._on_simulator_robot)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self._diagnostics_due, self._diagnostics_at = False, -math.inf
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._tick_diagnostics)
 
         start = time.perf_counter()
         self._warm_up()
@@ -414,7 +416,7 @@ class Monitor(Node):
         if not result.complete:  # a partial window is no estimate: progress only
             filled = result.spectrum.n_window if result.spectrum is not None else result.sampled.n_states
             self.board.set("estimate", status.STALE, f"window filling: {filled}/{self.settings.window} steps")
-            self._publish_diagnostics()
+            self._diagnostics_due = True
             return
         self._recent_spectrum.append(result.has_spectrum)
         if result.has_spectrum:
@@ -435,7 +437,7 @@ class Monitor(Node):
         if not result.has_spectrum and np.isfinite(result.robustness):
             reason += f" (± {result.stderr:.2g}; lambda1 unknown: no spectrum)"
         self.board.set("estimate", level, reason)
-        self._publish_diagnostics()
+        self._diagnostics_due = True
 
     def _report_budget(self, result: samples.Estimate) -> None:
         """WARN while the window's L_λ comes from part of its states; cleared once it is whole again."""
@@ -484,10 +486,18 @@ class Monitor(Node):
         }
         return self.board.status(values)
 
-    def _publish_diagnostics(self) -> None:
-        msg = DiagnosticArray(status=[self._diagnostics()])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self._pub_diag.publish(msg)
+    def _tick_diagnostics(self) -> None:
+        """Publish /diagnostics when a window came since the last (the worker marks it), else once a second.
+
+        The executor thread builds and publishes it (about 1.5 ms): a status per
+        window at 50 windows/s took a tenth of the worker's cycle (docs/monitor.md).
+        """
+        now = time.monotonic()
+        if self._diagnostics_due or now - self._diagnostics_at >= 1.0:
+            self._diagnostics_due, self._diagnostics_at = False, now
+            msg = DiagnosticArray(status=[self._diagnostics()])
+            msg.header.stamp = self.get_clock().now().to_msg()
+            self._pub_diag.publish(msg)
 
     def stop(self) -> None:
         """Stop the worker thread, then the Jacobians' MuJoCo threads (called before the node is destroyed).
