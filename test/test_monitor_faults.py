@@ -223,7 +223,7 @@ def test_diagnostics_come_at_most_every_period_and_end_on_the_last_window(rig):
     sent_s = time.monotonic() - start
     during = len(rig.reports()) - n
     c = rig.quiet(30.0, "the 2000 states")
-    assert 1.5 * sent_s <= during <= sent_s / monitor.DIAGNOSTICS_PERIOD_S + 3, (during, sent_s)
+    assert 2.5 * sent_s <= during <= sent_s / monitor.DIAGNOSTICS_PERIOD_S + 3, (during, sent_s)
     assert blocks_accounted(c, MONITOR["hop"]) and c["backlog_blocks"] == 0, c
 
 

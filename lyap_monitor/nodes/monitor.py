@@ -41,7 +41,7 @@ PARAM_SOURCES = ("simulator", "own")
 GIL_SWITCH_INTERVAL_S = 2e-4  # see main()
 ARRIVALS = 11  # blocks over whose arrival times the interval between blocks is measured
 RECENT = 200  # windows over which the latency quantiles and the spectrum's duty cycle are reported
-DIAGNOSTICS_PERIOD_S = 0.1  # /diagnostics: at most this often after new windows; a heartbeat once a second
+DIAGNOSTICS_PERIOD_S = 0.25  # /diagnostics: at most this often after new windows; a heartbeat once a second
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
 
@@ -454,7 +454,8 @@ class Monitor(Node):
     def _diagnostics(self) -> DiagnosticStatus:
         est, result = self._estimate, self._result
         full = self._full_windows > 0 and result is not None and result.complete
-        latency = np.asarray(tuple(self._recent_latency) or (np.nan,))  # a copy: the worker appends meanwhile
+        latency = tuple(self._recent_latency)  # a copy: the worker appends meanwhile
+        p50, p95 = np.quantile(latency, (0.5, 0.95)) if latency else (np.nan, np.nan)
         spectra = tuple(self._recent_spectrum)
         values = {
             "robustness": f"{result.robustness:.6g}" if full else "nan",
@@ -468,7 +469,7 @@ class Monitor(Node):
             "windows_computed": str(self._windows),
             "windows_published": str(self._full_windows),
             "subsampled_blocks": str(self._subsampled_blocks),
-            "spectrum_duty_cycle": f"{np.mean(spectra):.3g}" if spectra else "nan",
+            "spectrum_duty_cycle": f"{sum(spectra) / len(spectra):.3g}" if spectra else "nan",
             **{("samples_received" if k == "received" else k): str(n)
                for k, n in self.stream.counters().items()},
             "dropped_blocks_backlog": str(self._dropped_blocks),
@@ -476,8 +477,8 @@ class Monitor(Node):
             "non_finite_jacobians": str(self._non_finite),
             "compute_latency_ms": f"{self._compute_ms:.3f}",
             "publish_latency_ms": f"{self._latency_ms:.3f}",
-            "publish_latency_p50_ms": f"{np.median(latency):.3f}",
-            "publish_latency_p95_ms": f"{np.percentile(latency, 95):.3f}",
+            "publish_latency_p50_ms": f"{p50:.3f}",
+            "publish_latency_p95_ms": f"{p95:.3f}",
             "latency_budget_ms": f"{1e3 * self._budget_s():.3f}",
             "jacobian_cost_ms": f"{1e3 * self._costs.per_jacobian_s:.4f}",
             "backlog_blocks": str(self._queue.qsize()),
@@ -489,8 +490,8 @@ class Monitor(Node):
     def _tick_diagnostics(self) -> None:
         """Publish /diagnostics when a window came since the last (the worker marks it), else once a second.
 
-        The executor thread builds and publishes it (about 1.5 ms): a status per
-        window at 50 windows/s took a tenth of the worker's cycle (docs/monitor.md).
+        The executor thread builds and publishes it (about 1 ms): a status per window
+        at 50 windows/s took a tenth of the worker's cycle (docs/monitor.md).
         """
         now = time.monotonic()
         if self._diagnostics_due or now - self._diagnostics_at >= 1.0:
