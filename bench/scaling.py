@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--out", default="docs/bench_scaling.md")
+    parser.add_argument("--out", default=None, help="also write the table here (default: print only)")
     parser.add_argument("--append", action="store_true", help="add this run's table to --out")
     parser.add_argument("--fd-threads", nargs="+", type=int, default=None,
                         help="fd thread-scaling mode: these thread counts (the first is the baseline)")
@@ -253,6 +253,8 @@ def main(argv: list[str] | None = None) -> None:
             ceiling += ceiling_rows(system, args.fd_threads, args.repeats) if args.ceiling else []
         table = fd_table(rows, argv, args.states) + ("\n" + ceiling_table(ceiling) if ceiling else "")
     print(table)
+    if args.out is None:
+        return
     out = pathlib.Path(args.out)
     previous = out.read_text() + "\n" if args.append and out.exists() else ""
     out.write_text(previous + table)
