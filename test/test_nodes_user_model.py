@@ -88,8 +88,9 @@ def test_servo_arm_from_model_parameter():
     procs = [NodeProcess("simulator", params=dict(model=str(MODEL), controller="", backend="mujoco")),
              NodeProcess("monitor", params=dict(model=str(MODEL), backend="fd", window=WINDOW, hop=HOP,
                                                 transient=0)),
+             # hop 10: blocks 0.02 s apart, so the residual is evaluated on one block in five (RESIDUAL_PERIOD_S)
              NodeProcess("monitor", "-r", "__node:=wrong", params_file=_heavy_arm_params(),
-                         params=dict(backend="fd", window=WINDOW, hop=HOP, transient=0))]
+                         params=dict(backend="fd", window=WINDOW, hop=HOP // 5, transient=0))]
     try:
         for p in procs:
             print(f"\n{p.name} ready after {p.wait_for_log('ready', STARTUP_TIMEOUT):.1f} s")

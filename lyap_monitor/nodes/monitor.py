@@ -43,6 +43,7 @@ ARRIVALS = 11  # blocks over whose arrival times the interval between blocks is 
 RECENT = 200  # windows over which the latency quantiles and the spectrum's duty cycle are reported
 DIAGNOSTICS_PERIOD_S = 0.25  # /diagnostics: at most this often after new windows; a heartbeat once a second
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
+RESIDUAL_PERIOD_S = 0.1  # [s of stamps] about one block's pairs evaluated per period, at most one per block
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
 
 
@@ -182,6 +183,7 @@ class Monitor(Node):
         self._full_windows = 0
         self._residuals: residual.Residuals | None = None
         self._residual = float("nan")
+        self._residual_due = (None, 0)  # (generation, blocks to skip) before the next evaluated block
         self._started_restart_logged = False
 
         self._pub_stamp = self.create_publisher(Header, "~/window_stamp", 10)
@@ -388,15 +390,24 @@ class Monitor(Node):
     def _model_residual(self, generation: int, states: np.ndarray, stamps: np.ndarray, theta) -> float:
         """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
 
-        Only the first `RESIDUAL_PAIRS` pairs of each block are evaluated (the
-        median covers those of the window's blocks); a new θ (the block's) is
-        given to the tracker, which judges the pairs around the change by the
-        old and the new θ and keeps the window (`residual.Residuals.set_params`).
+        The first `RESIDUAL_PAIRS` pairs of a block are evaluated, of one block in
+        every `RESIDUAL_PERIOD_S` of stamps (the first of a generation; the median
+        covers those of the window: docs/design.md#the-monitors-model-residual-a-sample-of-each-block);
+        a new θ (the block's) is given to the tracker, which judges the pairs
+        around the change by the old and the new θ and keeps the window
+        (`residual.Residuals.set_params`).
         """
+        s = self.settings
+        every = max(1, round(RESIDUAL_PERIOD_S / (s.hop * self.system.dt)))  # blocks
         if self._residuals is None:
-            blocks = max(1, self.settings.window // self.settings.hop)
-            self._residuals = residual.Residuals(self.system, theta, blocks * RESIDUAL_PAIRS)
+            evaluated = -(-max(1, s.window // s.hop) // every)  # blocks of a window
+            self._residuals = residual.Residuals(self.system, theta, evaluated * RESIDUAL_PAIRS)
         self._residuals.set_params(theta)
+        due_generation, skip = self._residual_due
+        if generation == due_generation and skip > 0:
+            self._residual_due = (generation, skip - 1)
+            return self._residual
+        self._residual_due = (generation, every - 1)
         n = RESIDUAL_PAIRS + 1  # the first pairs of the block: a sample of the window
         value = self._residuals.update(generation, states[:n], stamps[:n])
         if np.isfinite(value) and value > residual.THRESHOLD:
