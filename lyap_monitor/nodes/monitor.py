@@ -43,7 +43,7 @@ ARRIVALS = 11  # blocks over whose arrival times the interval between blocks is 
 RECENT = 200  # windows over which the latency quantiles and the spectrum's duty cycle are reported
 DIAGNOSTICS_PERIOD_S = 0.25  # /diagnostics: at most this often after new windows; a heartbeat once a second
 RESIDUAL_PAIRS = 10  # consecutive pairs per block whose model residual is evaluated
-RESIDUAL_PERIOD_S = 0.1  # [s of stamps] about one block's pairs evaluated per period, at most one per block
+RESIDUAL_PERIOD_S = 0.1  # [s] about one block's pairs evaluated per period (measured block interval)
 # (docs/design.md#the-monitors-model-residual-a-sample-of-each-block)
 
 
@@ -391,17 +391,17 @@ class Monitor(Node):
         """Median one-step prediction residual of the window (`lyap_monitor.residual`); WARN above its threshold.
 
         The first `RESIDUAL_PAIRS` pairs of a block are evaluated, of one block in
-        every `RESIDUAL_PERIOD_S` of stamps (the first of a generation; the median
-        covers those of the window: docs/design.md#the-monitors-model-residual-a-sample-of-each-block);
+        every `RESIDUAL_PERIOD_S` at the measured block interval (the first of a
+        generation always); the median covers the pairs of the last window's worth
+        of evaluated blocks (docs/design.md#the-monitors-model-residual-a-sample-of-each-block);
         a new θ (the block's) is given to the tracker, which judges the pairs
         around the change by the old and the new θ and keeps the window
         (`residual.Residuals.set_params`).
         """
-        s = self.settings
-        every = max(1, round(RESIDUAL_PERIOD_S / (s.hop * self.system.dt)))  # blocks
+        s, interval = self.settings, self._interval_s
+        every = max(1, round(RESIDUAL_PERIOD_S / interval)) if interval > 0 else 1  # blocks (NaN: unknown yet)
         if self._residuals is None:
-            evaluated = -(-max(1, s.window // s.hop) // every)  # blocks of a window
-            self._residuals = residual.Residuals(self.system, theta, evaluated * RESIDUAL_PAIRS)
+            self._residuals = residual.Residuals(self.system, theta, max(1, s.window // s.hop) * RESIDUAL_PAIRS)
         self._residuals.set_params(theta)
         due_generation, skip = self._residual_due
         if generation == due_generation and skip > 0:
