@@ -118,8 +118,10 @@ def test_servo_arm_from_model_parameter():
         print(f"model_residual {values['model_residual']}")
         assert float(values["model_residual"]) < 1e-6
         # the heavy arm does not: WARN with the residual
-        probe.wait_for(lambda: status("/wrong") is not None and status("/wrong").level == DiagnosticStatus.WARN,
-                       60.0, "WARN of the monitor with the heavy arm")
+        # (a WARN alone may be "monitor behind" of its small blocks: wait for the residual's)
+        probe.wait_for(lambda: status("/wrong") is not None and status("/wrong").level == DiagnosticStatus.WARN
+                       and "model does not explain the data" in status("/wrong").message,
+                       60.0, "the residual's WARN of the monitor with the heavy arm")
         wrong = status("/wrong")
         values = {kv.key: kv.value for kv in wrong.values}
         print(f"heavy arm: {wrong.message}")

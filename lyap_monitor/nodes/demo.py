@@ -167,11 +167,11 @@ class Viewer:
     """The demo's node: window rows from the monitor's topics, the simulation time, service calls.
 
     The monitor publishes a window's ``~/window_stamp`` (stamp: its last
-    state), then its ``~/spectrum``, then its ``/diagnostics`` (with a new
-    ``windows_computed``; its 1 Hz repeats are skipped).  Stamps and spectra
-    are paired first in, first out, and each new diagnostics takes the oldest
-    pair, so a backlog in this process's executor (which takes one message per
-    topic in turn) cannot pair a level with a later window.  A row is the
+    state), then its ``~/spectrum``; its ``/diagnostics`` come at most every
+    `lyap_monitor.nodes.monitor.DIAGNOSTICS_PERIOD_S` (a new ``windows_computed``; the 1 Hz
+    repeats are skipped).  Stamps and spectra are paired first in, first out;
+    a new status takes every pair waiting, each a row with that status's level
+    and message (the level of a window up to a period before it).  A row is the
     window at its end in simulation time [s] since the first full window.  Rows are appended to
     ``rows`` under ``cond``; ``on_row`` prints.  `sim_now` reads the latest
     ``/clock`` on demand (a subscription of depth 1 outside the executor, so
@@ -246,20 +246,21 @@ class Viewer:
             if windows <= self._windows_seen or not self._pairs:
                 continue  # the 1 Hz repeat of a status already seen, or no window yet
             self._windows_seen = windows
-            stamp, spectrum = self._pairs.popleft()
             level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
                 else int(status.level)
             level_name = LEVELS.get(level, "?")
-            if level_name == "STALE" or stamp is None:  # a partial window, or its stamp was missed
-                continue
-            with self.cond:
-                if self.t0 is None:
-                    self.t0 = stamp
-                t = stamp - self.t0
-                row = demo_figure.Window(t, self.stage_at(t), spectrum, level_name, status.message)
-                self.rows.append(row)
-                self.cond.notify_all()
-            self.on_row(row)
+            while self._pairs:
+                stamp, spectrum = self._pairs.popleft()
+                if level_name == "STALE" or stamp is None:  # a partial window, or its stamp was missed
+                    continue
+                with self.cond:
+                    if self.t0 is None:
+                        self.t0 = stamp
+                    t = stamp - self.t0
+                    row = demo_figure.Window(t, self.stage_at(t), spectrum, level_name, status.message)
+                    self.rows.append(row)
+                    self.cond.notify_all()
+                self.on_row(row)
 
     def stage_at(self, t: float) -> str:
         """The stage a window ending at ``t`` [s] belongs to: the last one begun at or before it."""
