@@ -249,9 +249,12 @@ class Viewer:
             level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) \
                 else int(status.level)
             level_name = LEVELS.get(level, "?")
+            if level_name == "STALE":  # a partial window: no row
+                self._pairs.clear()
+                continue
             while self._pairs:
                 stamp, spectrum = self._pairs.popleft()
-                if level_name == "STALE" or stamp is None:  # a partial window, or its stamp was missed
+                if stamp is None:  # its stamp was missed
                     continue
                 with self.cond:
                     if self.t0 is None:
